@@ -1,0 +1,343 @@
+//! Disparity and mask images and their file codecs (DESIGN §3).
+//!
+//! Disparity is `f32` pixels with `0.0` = invalid; every reader maps its format's invalid marker
+//! (PFM `inf`, PNG `0`, NaN, negative values) to `0.0`.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::Path;
+
+use crate::error::{Error, Result};
+
+/// Largest image accepted from any file or message, so a corrupt header cannot make us
+/// allocate gigabytes before the data is checked.
+pub const MAX_PIXELS: usize = 8192 * 8192;
+
+/// A dense row-major image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Grid<T> {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<T>,
+}
+
+pub type Disparity = Grid<f32>;
+/// Non-zero = obstacle pixel to reconstruct.
+pub type Mask = Grid<u8>;
+
+impl<T: Copy + Default> Grid<T> {
+    pub fn new(width: usize, height: usize) -> Self {
+        Self::filled(width, height, T::default())
+    }
+    pub fn filled(width: usize, height: usize, value: T) -> Self {
+        Grid {
+            width,
+            height,
+            data: vec![value; width * height],
+        }
+    }
+    pub fn from_vec(width: usize, height: usize, data: Vec<T>) -> Result<Self> {
+        if data.len() != width * height {
+            return Err(Error::Invalid(format!(
+                "image data has {} values, {width}×{height} needs {}",
+                data.len(),
+                width * height
+            )));
+        }
+        Ok(Grid {
+            width,
+            height,
+            data,
+        })
+    }
+    #[inline]
+    pub fn get(&self, x: usize, y: usize) -> T {
+        self.data[y * self.width + x]
+    }
+    #[inline]
+    pub fn set(&mut self, x: usize, y: usize, v: T) {
+        self.data[y * self.width + x] = v;
+    }
+    pub fn same_size<U>(&self, other: &Grid<U>) -> bool {
+        self.width == other.width && self.height == other.height
+    }
+    /// Copy of the rectangle `[x0, x0+w) × [y0, y0+h)`; must lie inside the image.
+    pub fn crop(&self, x0: usize, y0: usize, w: usize, h: usize) -> Self {
+        let mut data = Vec::with_capacity(w * h);
+        for y in y0..y0 + h {
+            data.extend_from_slice(&self.data[y * self.width + x0..y * self.width + x0 + w]);
+        }
+        Grid {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+}
+
+impl Grid<f32> {
+    /// Maps NaN, ±inf and non-positive values to the invalid marker 0.
+    pub fn sanitize(&mut self) {
+        for d in &mut self.data {
+            if !d.is_finite() || *d <= 0.0 {
+                *d = 0.0;
+            }
+        }
+    }
+    pub fn valid_count(&self) -> usize {
+        self.data.iter().filter(|d| **d > 0.0).count()
+    }
+    /// (min, max) over valid pixels, None when none is valid.
+    pub fn valid_range(&self) -> Option<(f32, f32)> {
+        let mut it = self.data.iter().copied().filter(|d| *d > 0.0);
+        let first = it.next()?;
+        Some(it.fold((first, first), |(lo, hi), d| (lo.min(d), hi.max(d))))
+    }
+}
+
+impl Grid<u8> {
+    pub fn count(&self) -> usize {
+        self.data.iter().filter(|m| **m != 0).count()
+    }
+}
+
+pub fn check_size(width: usize, height: usize, what: &str) -> Result<()> {
+    if width == 0 || height == 0 {
+        return Err(Error::Invalid(format!("{what}: empty image {width}×{height}")));
+    }
+    match width.checked_mul(height) {
+        Some(n) if n <= MAX_PIXELS => Ok(()),
+        _ => Err(Error::Invalid(format!(
+            "{what}: image {width}×{height} exceeds the limit of {MAX_PIXELS} pixels"
+        ))),
+    }
+}
+
+/// How a 16-bit PNG encodes disparity.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PngScale {
+    /// d = (p − 1) / 256 for p > 0, p = 0 invalid.
+    Cityscapes,
+    /// d = p / 256, p = 0 invalid.
+    Kitti,
+}
+
+impl PngScale {
+    #[inline]
+    pub fn decode(self, p: u16) -> f32 {
+        match (self, p) {
+            (_, 0) => 0.0,
+            (PngScale::Cityscapes, p) => (p as f32 - 1.0) / 256.0,
+            (PngScale::Kitti, p) => p as f32 / 256.0,
+        }
+    }
+    #[inline]
+    pub fn encode(self, d: f32) -> u16 {
+        if !(d > 0.0) {
+            return 0;
+        }
+        match self {
+            PngScale::Cityscapes => (d * 256.0 + 1.0).round().clamp(1.0, 65535.0) as u16,
+            PngScale::Kitti => (d * 256.0).round().clamp(1.0, 65535.0) as u16,
+        }
+    }
+}
+
+fn open(path: &Path) -> Result<BufReader<std::fs::File>> {
+    std::fs::File::open(path)
+        .map(BufReader::new)
+        .map_err(|e| Error::io(path, e))
+}
+
+/// Reads a PFM (Middlebury layout: rows bottom-to-top, little-endian when scale < 0).
+/// Colour PFMs (`PF`) keep their first channel.
+pub fn read_pfm(path: &Path) -> Result<Disparity> {
+    let mut r = open(path)?;
+    let bad = |m: &str| Error::format(path, format!("not a valid PFM: {m}"));
+    let mut tokens = Vec::new();
+    // Header: three whitespace-separated tokens lines: "Pf", "W H", "scale".
+    let mut line = String::new();
+    while tokens.len() < 4 {
+        line.clear();
+        let n = r
+            .by_ref()
+            .take(256)
+            .read_line(&mut line)
+            .map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            return Err(bad("header ends early"));
+        }
+        tokens.extend(line.split_whitespace().map(str::to_string));
+    }
+    let channels = match tokens[0].as_str() {
+        "Pf" => 1,
+        "PF" => 3,
+        other => return Err(bad(&format!("magic {other:?}, expected Pf or PF"))),
+    };
+    let width: usize = tokens[1].parse().map_err(|_| bad("width"))?;
+    let height: usize = tokens[2].parse().map_err(|_| bad("height"))?;
+    let scale: f32 = tokens[3].parse().map_err(|_| bad("scale"))?;
+    check_size(width, height, &path.display().to_string())?;
+    let mut raw = vec![0u8; width * height * channels * 4];
+    r.read_exact(&mut raw)
+        .map_err(|_| bad(&format!("data shorter than {width}×{height}×{channels} floats")))?;
+    let mut out = Disparity::new(width, height);
+    for y in 0..height {
+        let src_row = height - 1 - y;
+        for x in 0..width {
+            let i = (src_row * width + x) * channels * 4;
+            let b = [raw[i], raw[i + 1], raw[i + 2], raw[i + 3]];
+            let v = if scale < 0.0 {
+                f32::from_le_bytes(b)
+            } else {
+                f32::from_be_bytes(b)
+            };
+            out.set(x, y, v);
+        }
+    }
+    out.sanitize();
+    Ok(out)
+}
+
+/// Writes a little-endian PFM; invalid pixels are written as `inf` (Middlebury convention).
+pub fn write_pfm(path: &Path, d: &Disparity) -> Result<()> {
+    let mut buf = Vec::with_capacity(d.data.len() * 4 + 32);
+    write!(buf, "Pf\n{} {}\n-1\n", d.width, d.height).expect("write to Vec");
+    for y in (0..d.height).rev() {
+        for x in 0..d.width {
+            let v = d.get(x, y);
+            let v = if v > 0.0 { v } else { f32::INFINITY };
+            buf.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    std::fs::write(path, buf).map_err(|e| Error::io(path, e))
+}
+
+/// Reads a disparity PNG: 16-bit with the given scale, or 8-bit as integer pixels.
+pub fn read_png_disparity(path: &Path, scale: PngScale) -> Result<Disparity> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?
+        .decode()
+        .map_err(|e| Error::format(path, e.to_string()))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    check_size(w, h, &path.display().to_string())?;
+    let data = match img {
+        image::DynamicImage::ImageLuma8(g) => g.into_raw().into_iter().map(f32::from).collect(),
+        image::DynamicImage::ImageLuma16(g) => {
+            g.into_raw().into_iter().map(|p| scale.decode(p)).collect()
+        }
+        other => {
+            return Err(Error::format(
+                path,
+                format!("disparity PNG must be 8- or 16-bit grey, found {:?}", other.color()),
+            ))
+        }
+    };
+    Disparity::from_vec(w, h, data)
+}
+
+pub fn write_png_disparity(path: &Path, d: &Disparity, scale: PngScale) -> Result<()> {
+    let raw: Vec<u16> = d.data.iter().map(|&v| scale.encode(v)).collect();
+    let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(d.width as u32, d.height as u32, raw)
+        .expect("buffer matches size");
+    img.save(path).map_err(|e| Error::format(path, e.to_string()))
+}
+
+/// Reads disparity by extension: `.pfm`, or `.png` with `scale` for 16-bit files.
+pub fn read_disparity(path: &Path, scale: PngScale) -> Result<Disparity> {
+    match ext(path).as_deref() {
+        Some("pfm") => read_pfm(path),
+        Some("png") => read_png_disparity(path, scale),
+        _ => Err(Error::format(path, "unknown disparity format: expected .pfm or .png")),
+    }
+}
+
+pub fn write_disparity(path: &Path, d: &Disparity, scale: PngScale) -> Result<()> {
+    match ext(path).as_deref() {
+        Some("pfm") => write_pfm(path, d),
+        Some("png") => write_png_disparity(path, d, scale),
+        _ => Err(Error::format(path, "unknown output format: expected .pfm or .png")),
+    }
+}
+
+/// Reads a mask PNG. 8-bit: non-zero = obstacle. 16-bit label images: pixels whose label is in
+/// `labels` (any non-zero label when `labels` is empty).
+pub fn read_mask(path: &Path, labels: &[u16]) -> Result<Mask> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?
+        .decode()
+        .map_err(|e| Error::format(path, e.to_string()))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let pick = |v: u16| -> u8 {
+        let hit = if labels.is_empty() { v != 0 } else { labels.contains(&v) };
+        if hit { 255 } else { 0 }
+    };
+    let data: Vec<u8> = match img {
+        image::DynamicImage::ImageLuma16(g) => g.into_raw().into_iter().map(pick).collect(),
+        other => other
+            .into_luma8()
+            .into_raw()
+            .into_iter()
+            .map(|v| pick(v as u16))
+            .collect(),
+    };
+    Mask::from_vec(w, h, data)
+}
+
+pub fn write_mask_png(path: &Path, m: &Mask) -> Result<()> {
+    let img = image::GrayImage::from_raw(m.width as u32, m.height as u32, m.data.clone())
+        .expect("buffer matches size");
+    img.save(path).map_err(|e| Error::format(path, e.to_string()))
+}
+
+fn ext(path: &Path) -> Option<String> {
+    path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png_scales_round_trip_to_1_256_px() {
+        for scale in [PngScale::Cityscapes, PngScale::Kitti] {
+            for d in [0.0f32, 0.5, 1.0, 17.25, 200.0] {
+                let back = scale.decode(scale.encode(d));
+                assert!((back - d).abs() <= 1.0 / 512.0, "{scale:?} {d} -> {back}");
+            }
+        }
+        assert_eq!(PngScale::Cityscapes.decode(1), 0.0);
+        assert_eq!(PngScale::Kitti.decode(256), 1.0);
+    }
+
+    #[test]
+    fn pfm_round_trip_keeps_orientation_and_invalid() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.pfm");
+        let mut d = Disparity::new(3, 2);
+        d.set(0, 0, 1.0);
+        d.set(2, 1, 5.5);
+        write_pfm(&p, &d).unwrap();
+        let back = read_pfm(&p).unwrap();
+        assert_eq!(back, d);
+    }
+
+    #[test]
+    fn pfm_with_huge_header_is_refused_before_allocating() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("huge.pfm");
+        std::fs::write(&p, b"Pf\n20000 20000\n-1\n\0\0\0\0").unwrap();
+        let err = read_pfm(&p).unwrap_err().to_string();
+        assert!(err.contains("exceeds the limit"), "{err}");
+    }
+
+    #[test]
+    fn sanitize_maps_nan_inf_negative_to_invalid() {
+        let mut d = Disparity::from_vec(4, 1, vec![f32::NAN, f32::INFINITY, -2.0, 3.0]).unwrap();
+        d.sanitize();
+        assert_eq!(d.data, vec![0.0, 0.0, 0.0, 3.0]);
+    }
+}

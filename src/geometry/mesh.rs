@@ -1,0 +1,390 @@
+//! Triangle meshes from disparity.
+//!
+//! `grid`: two triangles per pixel quad of the organised cloud. `adaptive`: a plane is an affine
+//! function of (u, v) in disparity, so planar parts need few vertices; vertices are inserted
+//! greedily where the piecewise-affine interpolation deviates, Delaunay-triangulated in the
+//! image plane with spade, and lifted to 3-D. Both drop triangles across depth
+//! discontinuities: an edge spanning L pixels is a discontinuity when its relative depth
+//! change exceeds `depth_jump`·L, i.e. the jump exceeds depth_jump·fx pixel footprints (Z/fx)
+//! per pixel of image distance.
+
+use spade::{DelaunayTriangulation, Point2, Triangulation};
+
+use crate::calib::StereoCamera;
+use crate::disparity::{Disparity, Mask};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+pub enum MeshMode {
+    None,
+    Grid,
+    Adaptive,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct MeshConfig {
+    /// Largest relative depth change per pixel of image distance along a triangle edge.
+    pub depth_jump: f32,
+    /// Adaptive mode: largest relative depth deviation from the per-pixel surface.
+    pub tolerance: f32,
+    /// Adaptive mode: spacing of the initial vertex lattice, pixels.
+    pub lattice: usize,
+    pub max_depth: f32,
+}
+
+impl Default for MeshConfig {
+    fn default() -> Self {
+        MeshConfig {
+            depth_jump: 0.05,
+            tolerance: 0.005,
+            lattice: 32,
+            max_depth: 80.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Mesh {
+    pub vertices: Vec<[f32; 3]>,
+    /// 1 where the vertex's disparity was filled by inpainting.
+    pub filled: Vec<u8>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+/// Adaptive mesh quality against the per-pixel (grid) surface, over the pixels it covers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct MeshStats {
+    pub triangles: usize,
+    pub vertices: usize,
+    /// Relative depth deviation |Z_mesh − Z_pixel| / Z_pixel.
+    pub max_deviation: f32,
+    pub mean_deviation: f32,
+}
+
+struct Surface<'a> {
+    d: &'a Disparity,
+    fb: f32,
+    doffs: f32,
+    max_depth: f32,
+}
+
+impl Surface<'_> {
+    #[inline]
+    fn depth(&self, i: usize) -> Option<f32> {
+        let disp = self.d.data[i];
+        let den = disp + self.doffs;
+        if disp <= 0.0 || den <= 0.0 {
+            return None;
+        }
+        let z = self.fb / den;
+        (z <= self.max_depth).then_some(z)
+    }
+}
+
+#[inline]
+fn jump(za: f32, zb: f32, len: f32, tau: f32) -> bool {
+    (za - zb).abs() > tau * len * za.min(zb)
+}
+
+fn lift(cam: &StereoCamera, u: usize, v: usize, z: f32) -> [f32; 3] {
+    [
+        ((u as f64 - cam.cx) / cam.fx) as f32 * z,
+        ((v as f64 - cam.cy) / cam.fy) as f32 * z,
+        z,
+    ]
+}
+
+/// Two triangles per pixel quad; quads with an invalid corner lose the triangles that use
+/// it, and triangles across a discontinuity are dropped.
+pub fn grid_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, cfg: &MeshConfig) -> Mesh {
+    let (w, h) = (d.width, d.height);
+    let s = Surface { d, fb: (cam.fx * cam.baseline) as f32, doffs: cam.doffs as f32, max_depth: cfg.max_depth };
+    let mut index = vec![u32::MAX; w * h];
+    let mut depth = vec![0f32; w * h];
+    let mut mesh = Mesh::default();
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            if let Some(z) = s.depth(i) {
+                index[i] = mesh.vertices.len() as u32;
+                depth[i] = z;
+                mesh.vertices.push(lift(cam, u, v, z));
+                mesh.filled.push(filled.map_or(0, |m| (m.data[i] != 0) as u8));
+            }
+        }
+    }
+    let tau = cfg.depth_jump;
+    let ok = |a: usize, b: usize, c: usize| {
+        index[a] != u32::MAX
+            && index[b] != u32::MAX
+            && index[c] != u32::MAX
+            && !jump(depth[a], depth[b], 1.0, tau)
+            && !jump(depth[b], depth[c], 1.0, tau)
+            && !jump(depth[a], depth[c], std::f32::consts::SQRT_2, tau)
+    };
+    for v in 0..h.saturating_sub(1) {
+        for u in 0..w.saturating_sub(1) {
+            let (a, b, c, e) = (v * w + u, v * w + u + 1, (v + 1) * w + u, (v + 1) * w + u + 1);
+            // Split along a–e; winding counter-clockwise as seen from the camera (y down).
+            if ok(a, c, e) {
+                mesh.triangles.push([index[a], index[c], index[e]]);
+            }
+            if ok(a, e, b) {
+                mesh.triangles.push([index[a], index[e], index[b]]);
+            }
+        }
+    }
+    mesh
+}
+
+/// Greedy-insertion adaptive mesh; returns the mesh and its deviation from the pixel surface.
+pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, cfg: &MeshConfig) -> (Mesh, MeshStats) {
+    let (w, h) = (d.width, d.height);
+    let s = Surface { d, fb: (cam.fx * cam.baseline) as f32, doffs: cam.doffs as f32, max_depth: cfg.max_depth };
+    let valid: Vec<bool> = (0..w * h).map(|i| s.depth(i).is_some()).collect();
+    let tau = cfg.depth_jump;
+    // Seeds: a coarse lattice, the image border every lattice step, and every valid pixel on
+    // the outline of a valid region or beside a discontinuity (where no plane continues).
+    let step = cfg.lattice.max(2);
+    let mut is_vertex = vec![false; w * h];
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            if !valid[i] {
+                continue;
+            }
+            let lattice = (u % step == 0 || u == w - 1) && (v % step == 0 || v == h - 1);
+            let z = s.depth(i).expect("valid");
+            let mut edge = false;
+            for (du, dv) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                let (nu, nv) = (u as i64 + du, v as i64 + dv);
+                if nu < 0 || nv < 0 || nu >= w as i64 || nv >= h as i64 {
+                    continue;
+                }
+                let j = nv as usize * w + nu as usize;
+                match s.depth(j) {
+                    None => edge = true,
+                    Some(zj) if jump(z, zj, 1.0, tau) => edge = true,
+                    _ => {}
+                }
+            }
+            is_vertex[i] = lattice || edge;
+        }
+    }
+    let seeds: Vec<Point2<f64>> = (0..w * h)
+        .filter(|&i| is_vertex[i])
+        .map(|i| Point2::new((i % w) as f64, (i / w) as f64))
+        .collect();
+    let mut stats = MeshStats::default();
+    if seeds.len() < 3 {
+        return (Mesh::default(), stats);
+    }
+    let Ok(mut tri) = DelaunayTriangulation::<Point2<f64>>::bulk_load(seeds) else {
+        return (Mesh::default(), stats);
+    };
+    let pix = |p: Point2<f64>| p.y as usize * w + p.x as usize;
+    // Refinement rounds: each bad triangle gets its worst pixel as a new vertex.
+    for _ in 0..64 {
+        let mut inserts = Vec::new();
+        for face in tri.inner_faces() {
+            let t = face.positions().map(pix);
+            let scan = scan_triangle(&s, w, t, cfg.tolerance);
+            if let Some(p) = scan.worst {
+                if !is_vertex[p] {
+                    inserts.push(p);
+                }
+            }
+        }
+        inserts.sort_unstable();
+        inserts.dedup();
+        if inserts.is_empty() {
+            break;
+        }
+        for p in inserts {
+            is_vertex[p] = true;
+            if tri.insert(Point2::new((p % w) as f64, (p / w) as f64)).is_err() {
+                continue;
+            }
+        }
+    }
+    // Keep triangles with every covered pixel valid and no edge across a discontinuity.
+    let mut mesh = Mesh::default();
+    let mut index = vec![u32::MAX; w * h];
+    let (mut dev_sum, mut dev_n, mut dev_max) = (0f64, 0usize, 0f32);
+    for face in tri.inner_faces() {
+        let t = face.positions().map(pix);
+        let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
+        let len = |a: usize, b: usize| {
+            let (ua, va, ub, vb) = ((t[a] % w) as f32, (t[a] / w) as f32, (t[b] % w) as f32, (t[b] / w) as f32);
+            ((ua - ub).powi(2) + (va - vb).powi(2)).sqrt()
+        };
+        if jump(z[0], z[1], len(0, 1), tau) || jump(z[1], z[2], len(1, 2), tau) || jump(z[0], z[2], len(0, 2), tau) {
+            continue;
+        }
+        let scan = scan_triangle(&s, w, t, f32::INFINITY);
+        if scan.invalid > 0 {
+            continue;
+        }
+        dev_sum += scan.dev_sum;
+        dev_n += scan.covered;
+        dev_max = dev_max.max(scan.dev_max);
+        let mut ids = [0u32; 3];
+        for k in 0..3 {
+            if index[t[k]] == u32::MAX {
+                index[t[k]] = mesh.vertices.len() as u32;
+                mesh.vertices.push(lift(cam, t[k] % w, t[k] / w, z[k]));
+                mesh.filled.push(filled.map_or(0, |m| (m.data[t[k]] != 0) as u8));
+            }
+            ids[k] = index[t[k]];
+        }
+        // Orient like the grid mesh (counter-clockwise in the y-down image = clockwise in math axes).
+        let (p0, p1, p2) = (t[0], t[1], t[2]);
+        let cross = ((p1 % w) as i64 - (p0 % w) as i64) * ((p2 / w) as i64 - (p0 / w) as i64)
+            - ((p1 / w) as i64 - (p0 / w) as i64) * ((p2 % w) as i64 - (p0 % w) as i64);
+        if cross > 0 {
+            ids.swap(1, 2);
+        }
+        mesh.triangles.push(ids);
+    }
+    stats.triangles = mesh.triangles.len();
+    stats.vertices = mesh.vertices.len();
+    stats.max_deviation = dev_max;
+    stats.mean_deviation = if dev_n > 0 { (dev_sum / dev_n as f64) as f32 } else { 0.0 };
+    (mesh, stats)
+}
+
+#[derive(Default)]
+struct Scan {
+    /// Pixel with the largest deviation above the tolerance (or a valid pixel beside an
+    /// invalid one, when the triangle mixes both).
+    worst: Option<usize>,
+    invalid: usize,
+    covered: usize,
+    dev_sum: f64,
+    dev_max: f32,
+}
+
+/// Visits the pixels inside triangle `t` (pixel indices) and compares each pixel's depth with
+/// the affine interpolation of disparity from the corners.
+fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32) -> Scan {
+    let p = t.map(|i| ((i % w) as f32, (i / w) as f32, s.d.data[i]));
+    let det = (p[1].1 - p[2].1) * (p[0].0 - p[2].0) + (p[2].0 - p[1].0) * (p[0].1 - p[2].1);
+    let mut scan = Scan::default();
+    if det.abs() < 1e-9 {
+        return scan;
+    }
+    let (x0, x1) = (p.iter().map(|q| q.0).fold(f32::MAX, f32::min), p.iter().map(|q| q.0).fold(f32::MIN, f32::max));
+    let (y0, y1) = (p.iter().map(|q| q.1).fold(f32::MAX, f32::min), p.iter().map(|q| q.1).fold(f32::MIN, f32::max));
+    let mut worst_dev = tolerance;
+    let mut mixed_candidate = None;
+    for y in y0 as usize..=y1 as usize {
+        for x in x0 as usize..=x1 as usize {
+            let (fx, fy) = (x as f32, y as f32);
+            let l0 = ((p[1].1 - p[2].1) * (fx - p[2].0) + (p[2].0 - p[1].0) * (fy - p[2].1)) / det;
+            let l1 = ((p[2].1 - p[0].1) * (fx - p[2].0) + (p[0].0 - p[2].0) * (fy - p[2].1)) / det;
+            let l2 = 1.0 - l0 - l1;
+            const E: f32 = -1e-4;
+            if l0 < E || l1 < E || l2 < E {
+                continue;
+            }
+            let i = y * w + x;
+            if t.contains(&i) {
+                continue;
+            }
+            let Some(z) = s.depth(i) else {
+                scan.invalid += 1;
+                continue;
+            };
+            let d_interp = l0 * p[0].2 + l1 * p[1].2 + l2 * p[2].2;
+            let z_interp = s.fb / (d_interp + s.doffs);
+            let dev = ((z_interp - z) / z).abs();
+            scan.covered += 1;
+            scan.dev_sum += dev as f64;
+            scan.dev_max = scan.dev_max.max(dev);
+            if dev > worst_dev {
+                worst_dev = dev;
+                scan.worst = Some(i);
+            }
+            if mixed_candidate.is_none() {
+                mixed_candidate = Some(i);
+            }
+        }
+    }
+    if scan.worst.is_none() && scan.invalid > 0 {
+        scan.worst = mixed_candidate;
+    }
+    scan
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cam() -> StereoCamera {
+        StereoCamera { fx: 600.0, fy: 600.0, cx: 159.5, cy: 119.5, baseline: 0.25, doffs: 0.0 }
+    }
+
+    /// A slanted plane in disparity: d = a + b·u + c·v.
+    fn plane(w: usize, h: usize) -> Disparity {
+        let mut d = Disparity::new(w, h);
+        for v in 0..h {
+            for u in 0..w {
+                d.set(u, v, 20.0 + 0.02 * u as f32 + 0.05 * v as f32);
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn grid_keeps_a_flat_plane_intact() {
+        let (w, h) = (40, 30);
+        let m = grid_mesh(&plane(w, h), &cam(), None, &MeshConfig::default());
+        assert_eq!(m.vertices.len(), w * h);
+        assert_eq!(m.triangles.len(), 2 * (w - 1) * (h - 1));
+    }
+
+    #[test]
+    fn grid_drops_the_faces_across_a_step_edge() {
+        let (w, h) = (40, 30);
+        let mut d = plane(w, h);
+        // Left half at 4 m, right half at 12 m: a step between columns 19 and 20.
+        for v in 0..h {
+            for u in 0..w {
+                d.set(u, v, if u < 20 { 37.5 } else { 12.5 });
+            }
+        }
+        let m = grid_mesh(&d, &cam(), None, &MeshConfig::default());
+        assert_eq!(m.triangles.len(), 2 * (w - 2) * (h - 1), "one column of quads lost");
+        for t in &m.triangles {
+            let zs = t.map(|i| m.vertices[i as usize][2]);
+            assert!(zs.iter().all(|z| (z - zs[0]).abs() < 1e-3), "a face spans the step: {zs:?}");
+        }
+    }
+
+    #[test]
+    fn adaptive_needs_ten_times_fewer_triangles_on_piecewise_planar_scenes() {
+        // Two slanted planes with a depth step, like a façade behind a car side.
+        let (w, h) = (320, 240);
+        let mut d = plane(w, h);
+        for v in 60..180 {
+            for u in 100..220 {
+                d.set(u, v, 45.0 - 0.03 * u as f32 + 0.01 * v as f32);
+            }
+        }
+        let c = MeshConfig { max_depth: 1000.0, ..MeshConfig::default() };
+        let grid = grid_mesh(&d, &cam(), None, &c);
+        let (adaptive, stats) = adaptive_mesh(&d, &cam(), None, &c);
+        assert!(
+            adaptive.triangles.len() * 10 <= grid.triangles.len(),
+            "adaptive {} vs grid {}",
+            adaptive.triangles.len(),
+            grid.triangles.len()
+        );
+        assert!(stats.max_deviation <= 0.01, "{stats:?}");
+        // No face of the adaptive mesh spans the step.
+        for t in &adaptive.triangles {
+            let zs = t.map(|i| adaptive.vertices[i as usize][2]);
+            let (lo, hi) = (zs.iter().cloned().fold(f32::MAX, f32::min), zs.iter().cloned().fold(0f32, f32::max));
+            assert!(hi / lo < 1.5, "face spans the step: {zs:?}");
+        }
+    }
+}

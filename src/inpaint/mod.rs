@@ -1,0 +1,41 @@
+//! Inpainters: given disparity and a hole mask, estimate the disparity inside the hole.
+//!
+//! Known pixels are valid (d > 0) and outside the hole; invalid pixels outside the hole are
+//! neither data nor unknowns.
+
+pub mod classical;
+
+use std::sync::Arc;
+
+use crate::disparity::{Disparity, Mask};
+use crate::error::{Error, Result};
+
+pub trait Inpainter: Send + Sync {
+    /// Name for summaries and reports, e.g. `classical:harmonic`.
+    fn name(&self) -> String;
+    /// A copy of `disparity` whose hole pixels (non-zero in `hole`) hold estimates; a hole
+    /// pixel stays 0 only where nothing around it can support an estimate.
+    fn inpaint(&self, disparity: &Disparity, hole: &Mask) -> Result<Disparity>;
+}
+
+/// Parses `classical:harmonic`, `classical:row` (and `gan:PATH` once a model exists).
+pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
+    match spec.split_once(':') {
+        Some(("classical", "harmonic")) => Ok(Arc::new(classical::Harmonic::default())),
+        Some(("classical", "row")) => Ok(Arc::new(classical::RowBackground)),
+        _ => Err(Error::Invalid(format!(
+            "unknown inpainter {spec:?}: expected classical:harmonic or classical:row"
+        ))),
+    }
+}
+
+/// Checks that disparity and hole agree in size.
+pub(crate) fn check_inputs(d: &Disparity, hole: &Mask) -> Result<()> {
+    if !d.same_size(hole) {
+        return Err(Error::Invalid(format!(
+            "hole mask is {}×{}, disparity is {}×{}",
+            hole.width, hole.height, d.width, d.height
+        )));
+    }
+    Ok(())
+}

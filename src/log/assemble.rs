@@ -1,0 +1,512 @@
+//! Frame assembly: chooses the disparity, mask and camera-info topics, decodes their
+//! messages, pairs each disparity with the mask whose header stamp matches, and attaches the
+//! calibration. Buffers are bounded, so memory does not grow with the log.
+
+use std::collections::{HashMap, VecDeque};
+
+use prost::Message as _;
+
+use super::foxglove;
+use super::image::RawImageRef;
+use super::reader::ChannelInfo;
+use super::ros2;
+use crate::calib::StereoCamera;
+use crate::disparity::{Disparity, Mask, PngScale};
+use crate::error::{Error, Result};
+use crate::frame::Frame;
+
+/// Topic choices from the command line; None = detect by schema name.
+#[derive(Clone, Debug, Default)]
+pub struct TopicFlags {
+    pub disparity: Option<String>,
+    pub mask: Option<String>,
+    /// Camera-info topics (left and/or right).
+    pub camera_info: Vec<String>,
+}
+
+#[derive(Clone, Debug)]
+pub struct AssemblerConfig {
+    pub topics: TopicFlags,
+    /// Largest header-stamp difference for a disparity and a mask to pair, ns.
+    pub stamp_tolerance_ns: u64,
+    /// `--calib FILE`: overrides calibration from the log.
+    pub calib: Option<StereoCamera>,
+    /// Scale of 16UC1 disparity images.
+    pub png_scale: PngScale,
+    /// Instance/label ids that form the mask (empty = any non-zero).
+    pub mask_labels: Vec<u16>,
+}
+
+impl Default for AssemblerConfig {
+    fn default() -> Self {
+        AssemblerConfig {
+            topics: TopicFlags::default(),
+            stamp_tolerance_ns: 5_000_000,
+            calib: None,
+            png_scale: PngScale::Kitti,
+            mask_labels: Vec::new(),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Role {
+    Disparity,
+    Mask,
+    CameraInfo,
+}
+
+/// What the assembler hands on: a frame, or a frame (or message) that had to be skipped.
+#[derive(Debug)]
+pub enum Event {
+    Frame(Frame),
+    Skipped { reason: &'static str, error: Error },
+}
+
+fn is_image_schema(schema: &str) -> bool {
+    schema == ros2::IMAGE_NAME || schema == foxglove::RAW_IMAGE_NAME
+}
+fn is_camera_schema(schema: &str) -> bool {
+    schema == ros2::CAMERA_INFO_NAME || schema == foxglove::CAMERA_CALIBRATION_NAME
+}
+fn is_ground_truth(topic: &str) -> bool {
+    let t = topic.to_ascii_lowercase();
+    t.contains("ground_truth") || t.contains("groundtruth") || t.contains("/gt")
+}
+fn disparity_score(c: &ChannelInfo) -> u8 {
+    if is_ground_truth(&c.topic) {
+        0
+    } else if c.schema_name == ros2::DISPARITY_NAME {
+        2
+    } else if is_image_schema(&c.schema_name) && c.topic.to_ascii_lowercase().contains("disp") {
+        1
+    } else {
+        0
+    }
+}
+fn mask_score(c: &ChannelInfo) -> u8 {
+    if !is_image_schema(&c.schema_name) || is_ground_truth(&c.topic) {
+        return 0;
+    }
+    let t = c.topic.to_ascii_lowercase();
+    if t.contains("mask") {
+        2
+    } else if ["instance", "label", "seg", "obstacle"].iter().any(|k| t.contains(k)) {
+        1
+    } else {
+        0
+    }
+}
+
+/// Picks the best-scoring channel; an error lists the candidates when two tie.
+fn pick(
+    channels: &[ChannelInfo],
+    score: fn(&ChannelInfo) -> u8,
+    what: &str,
+    flag: &str,
+) -> Result<Option<String>> {
+    let best = channels.iter().map(score).max().unwrap_or(0);
+    if best == 0 {
+        return Ok(None);
+    }
+    let mut tops: Vec<&str> = channels
+        .iter()
+        .filter(|c| score(c) == best)
+        .map(|c| c.topic.as_str())
+        .collect();
+    tops.dedup();
+    if tops.len() > 1 {
+        return Err(Error::Invalid(format!(
+            "several {what} topics in the log: {}; choose one with {flag}",
+            tops.join(", ")
+        )));
+    }
+    Ok(Some(tops[0].to_string()))
+}
+
+#[derive(Clone, Copy, Debug)]
+struct CameraRecord {
+    p: [f64; 12],
+    width: u32,
+    height: u32,
+}
+
+struct Pending {
+    log_time: u64,
+    stamp: u64,
+    topic: String,
+    frame_id: String,
+    disparity: Disparity,
+    f_t: Option<(f32, f32)>,
+    mask: Option<(u64, Mask)>,
+}
+
+/// Most frames held while waiting for their mask, and most masks held waiting for a frame.
+const PENDING_CAP: usize = 8;
+const MASK_CAP: usize = 16;
+
+pub struct Assembler {
+    cfg: AssemblerConfig,
+    disparity_topic: Option<String>,
+    mask_topic: Option<String>,
+    /// Decided role per channel id (None = not ours).
+    roles: HashMap<u16, Option<Role>>,
+    /// Whether topics were fixed up front (flags or summary) or are discovered as they come.
+    discovered: bool,
+    left: Option<CameraRecord>,
+    right: Option<CameraRecord>,
+    pending: VecDeque<Pending>,
+    masks: VecDeque<(u64, Mask)>,
+    max_mask_stamp: Option<u64>,
+    next_index: u64,
+    out: VecDeque<Event>,
+}
+
+impl Assembler {
+    /// `channels` is the log summary's channel list when it has one; topics are then resolved
+    /// up front and ambiguities are errors. Without it, the first matching channel wins.
+    pub fn new(cfg: AssemblerConfig, channels: Option<&[ChannelInfo]>) -> Result<Self> {
+        let mut disparity_topic = cfg.topics.disparity.clone();
+        let mut mask_topic = cfg.topics.mask.clone();
+        if let Some(chs) = channels {
+            let exists = |t: &str| chs.iter().any(|c| c.topic == t);
+            let list = || chs.iter().map(|c| format!("{} ({})", c.topic, c.schema_name)).collect::<Vec<_>>().join(", ");
+            for t in disparity_topic.iter().chain(mask_topic.iter()).chain(cfg.topics.camera_info.iter()) {
+                if !exists(t) {
+                    return Err(Error::Invalid(format!("topic {t} is not in the log; it has: {}", list())));
+                }
+            }
+            if disparity_topic.is_none() {
+                disparity_topic = pick(chs, disparity_score, "disparity", "--disparity-topic")?;
+                if disparity_topic.is_none() {
+                    return Err(Error::Invalid(format!(
+                        "no disparity topic found (stereo_msgs/msg/DisparityImage, or an image topic named *disp*); the log has: {}",
+                        list()
+                    )));
+                }
+            }
+            if mask_topic.is_none() {
+                mask_topic = pick(chs, mask_score, "mask", "--mask-topic")?;
+            }
+            tracing::info!(
+                "topics: disparity {}, mask {}",
+                disparity_topic.as_deref().unwrap_or("-"),
+                mask_topic.as_deref().unwrap_or("(none: frames pass through unfilled)")
+            );
+        }
+        Ok(Assembler {
+            discovered: channels.is_none(),
+            cfg,
+            disparity_topic,
+            mask_topic,
+            roles: HashMap::new(),
+            left: None,
+            right: None,
+            pending: VecDeque::new(),
+            masks: VecDeque::new(),
+            max_mask_stamp: None,
+            next_index: 0,
+            out: VecDeque::new(),
+        })
+    }
+
+    pub fn disparity_topic(&self) -> Option<&str> {
+        self.disparity_topic.as_deref()
+    }
+
+    fn role_of(&mut self, channel: &mcap::Channel) -> Option<Role> {
+        if let Some(r) = self.roles.get(&channel.id) {
+            return *r;
+        }
+        let info = ChannelInfo {
+            id: channel.id,
+            topic: channel.topic.clone(),
+            schema_name: channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+            message_encoding: channel.message_encoding.clone(),
+            message_count: None,
+        };
+        let t = info.topic.as_str();
+        let role = if Some(t) == self.disparity_topic.as_deref() {
+            Some(Role::Disparity)
+        } else if Some(t) == self.mask_topic.as_deref() {
+            Some(Role::Mask)
+        } else if is_camera_schema(&info.schema_name)
+            && (self.cfg.topics.camera_info.is_empty() || self.cfg.topics.camera_info.iter().any(|c| c == t))
+        {
+            Some(Role::CameraInfo)
+        } else if self.discovered && self.disparity_topic.is_none() && disparity_score(&info) > 0 {
+            tracing::info!("disparity topic: {t} (first candidate in a log without summary)");
+            self.disparity_topic = Some(t.to_string());
+            Some(Role::Disparity)
+        } else if self.discovered && self.mask_topic.is_none() && mask_score(&info) > 0 {
+            tracing::info!("mask topic: {t} (first candidate in a log without summary)");
+            self.mask_topic = Some(t.to_string());
+            Some(Role::Mask)
+        } else {
+            None
+        };
+        self.roles.insert(channel.id, role);
+        role
+    }
+
+    /// Takes one message from the log; frames become available through [`Self::pop`].
+    pub fn push(&mut self, msg: &mcap::Message) {
+        let Some(role) = self.role_of(&msg.channel) else { return };
+        let topic = msg.channel.topic.as_str();
+        let encoding = msg.channel.message_encoding.as_str();
+        let schema = msg.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+        let result = match role {
+            Role::Disparity => self.on_disparity(msg, topic, encoding, schema),
+            Role::Mask => self.on_mask(msg, topic, encoding, schema),
+            Role::CameraInfo => self.on_camera(msg, topic, encoding, schema),
+        };
+        if let Err((reason, error)) = result {
+            self.out.push_back(Event::Skipped { reason, error });
+        }
+        self.release(false);
+    }
+
+    /// Flushes frames still waiting for a mask (end of log).
+    pub fn finish(&mut self) {
+        self.release(true);
+    }
+
+    pub fn pop(&mut self) -> Option<Event> {
+        self.out.pop_front()
+    }
+
+    fn on_disparity(&mut self, msg: &mcap::Message, topic: &str, encoding: &str, schema: &str) -> Result<(), (&'static str, Error)> {
+        let fail = |stamp: u64, m: String| ("undecodable disparity message", Error::message(topic, stamp, m));
+        let (stamp, frame_id, disparity, f_t) = match (encoding, schema) {
+            ("cdr", ros2::DISPARITY_NAME) => {
+                let m: ros2::DisparityImage = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
+                let stamp = m.header.stamp.nanos();
+                let d = ros_image(&m.image).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
+                (stamp, m.header.frame_id, d, Some((m.f, m.t)))
+            }
+            ("cdr", ros2::IMAGE_NAME) => {
+                let m: ros2::Image = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
+                let stamp = m.header.stamp.nanos();
+                let d = ros_image(&m).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
+                (stamp, m.header.frame_id, d, None)
+            }
+            ("protobuf", foxglove::RAW_IMAGE_NAME) => {
+                let m = foxglove::RawImage::decode(msg.data.as_ref()).map_err(|e| fail(msg.log_time, format!("protobuf: {e}")))?;
+                let stamp = m.timestamp.map(|t| t.nanos_since_epoch()).unwrap_or(msg.log_time);
+                let d = fox_image(&m).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
+                (stamp, m.frame_id, d, None)
+            }
+            _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!(
+                "schema {schema:?} with encoding {encoding:?} is not a disparity image (expected stereo_msgs/msg/DisparityImage or sensor_msgs/msg/Image in cdr, foxglove.RawImage in protobuf)"))))
+        };
+        let mut p = Pending { log_time: msg.log_time, stamp, topic: topic.to_string(), frame_id, disparity, f_t, mask: None };
+        if let Some(i) = closest(self.masks.iter().map(|m| m.0), stamp, self.cfg.stamp_tolerance_ns) {
+            p.mask = self.masks.remove(i);
+        }
+        self.pending.push_back(p);
+        Ok(())
+    }
+
+    fn on_mask(&mut self, msg: &mcap::Message, topic: &str, encoding: &str, schema: &str) -> Result<(), (&'static str, Error)> {
+        let fail = |stamp: u64, m: String| ("undecodable mask message", Error::message(topic, stamp, m));
+        let labels = &self.cfg.mask_labels;
+        let (stamp, mask) = match (encoding, schema) {
+            ("cdr", ros2::IMAGE_NAME) => {
+                let m: ros2::Image = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
+                let stamp = m.header.stamp.nanos();
+                (stamp, ros_image(&m).to_mask(labels).map_err(|e| fail(stamp, e))?)
+            }
+            ("protobuf", foxglove::RAW_IMAGE_NAME) => {
+                let m = foxglove::RawImage::decode(msg.data.as_ref()).map_err(|e| fail(msg.log_time, format!("protobuf: {e}")))?;
+                let stamp = m.timestamp.map(|t| t.nanos_since_epoch()).unwrap_or(msg.log_time);
+                (stamp, fox_image(&m).to_mask(labels).map_err(|e| fail(stamp, e))?)
+            }
+            _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!(
+                "schema {schema:?} with encoding {encoding:?} is not a mask image (expected sensor_msgs/msg/Image or foxglove.RawImage)"))))
+        };
+        self.max_mask_stamp = Some(self.max_mask_stamp.map_or(stamp, |s| s.max(stamp)));
+        let waiting = self.pending.iter().enumerate().filter(|(_, p)| p.mask.is_none());
+        let idx: Vec<(usize, u64)> = waiting.map(|(i, p)| (i, p.stamp)).collect();
+        if let Some(j) = closest(idx.iter().map(|x| x.1), stamp, self.cfg.stamp_tolerance_ns) {
+            self.pending[idx[j].0].mask = Some((stamp, mask));
+        } else {
+            if self.masks.len() == MASK_CAP {
+                self.masks.pop_front();
+            }
+            self.masks.push_back((stamp, mask));
+        }
+        Ok(())
+    }
+
+    fn on_camera(&mut self, msg: &mcap::Message, topic: &str, encoding: &str, schema: &str) -> Result<(), (&'static str, Error)> {
+        let fail = |m: String| ("undecodable camera info", Error::message(topic, msg.log_time, m));
+        let rec = match (encoding, schema) {
+            ("cdr", ros2::CAMERA_INFO_NAME) => {
+                let m: ros2::CameraInfo = ros2::decode(&msg.data).map_err(fail)?;
+                CameraRecord { p: m.p, width: m.width, height: m.height }
+            }
+            ("protobuf", foxglove::CAMERA_CALIBRATION_NAME) => {
+                let m = foxglove::CameraCalibration::decode(msg.data.as_ref()).map_err(|e| fail(format!("protobuf: {e}")))?;
+                let p: [f64; 12] = m.p.as_slice().try_into().map_err(|_| fail(format!("P has {} values, expected 12", m.p.len())))?;
+                CameraRecord { p, width: m.width, height: m.height }
+            }
+            _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!("schema {schema:?} / {encoding:?} is not camera info")))),
+        };
+        if rec.p.iter().any(|v| !v.is_finite()) {
+            return Err(fail("non-finite projection matrix".into()));
+        }
+        if topic.to_ascii_lowercase().contains("right") || rec.p[3] != 0.0 {
+            self.right = Some(rec);
+        } else {
+            self.left = Some(rec);
+        }
+        Ok(())
+    }
+
+    fn camera_for(&self, p: &Pending) -> Result<StereoCamera> {
+        if let Some(c) = self.cfg.calib {
+            return Ok(c);
+        }
+        let (w, h) = (p.disparity.width, p.disparity.height);
+        let scale = |cam: StereoCamera, rec: &CameraRecord| {
+            if rec.width as usize != w && rec.width > 0 && rec.height > 0 {
+                cam.scaled(w as f64 / rec.width as f64, h as f64 / rec.height as f64)
+            } else {
+                cam
+            }
+        };
+        if let Some(r) = &self.right {
+            let mut left = self.left.map(|l| l.p).unwrap_or(r.p);
+            left[3] = 0.0;
+            return Ok(scale(StereoCamera::from_projections(&left, &r.p)?, r));
+        }
+        match (&self.left, p.f_t) {
+            (Some(l), Some((_, t))) => {
+                let mut right = l.p;
+                right[3] = -l.p[0] * t as f64;
+                Ok(scale(StereoCamera::from_projections(&l.p, &right)?, l))
+            }
+            (None, Some((f, t))) => StereoCamera::from_f_t(f as f64, t as f64, w, h),
+            _ => Err(Error::Calib(
+                "no calibration: the log has no right CameraInfo and the disparity carries no f/t; pass --calib FILE".into(),
+            )),
+        }
+    }
+
+    /// Emits pending frames, oldest first, once their mask is known or cannot come any more.
+    fn release(&mut self, all: bool) {
+        let tol = self.cfg.stamp_tolerance_ns;
+        while let Some(front) = self.pending.front() {
+            let ready = all
+                || front.mask.is_some()
+                || self.mask_topic.is_none() && !self.discovered
+                || self.max_mask_stamp.is_some_and(|m| m > front.stamp + tol)
+                || self.pending.len() > PENDING_CAP;
+            if !ready {
+                break;
+            }
+            let p = self.pending.pop_front().expect("front exists");
+            let ev = self.make_frame(p);
+            self.out.push_back(ev);
+        }
+    }
+
+    fn make_frame(&mut self, p: Pending) -> Event {
+        let camera = match self.camera_for(&p) {
+            Ok(c) => c,
+            Err(e) => {
+                return Event::Skipped {
+                    reason: "no calibration",
+                    error: Error::message(&p.topic, p.stamp, e.to_string()),
+                }
+            }
+        };
+        if let Some((_, m)) = &p.mask {
+            if !m.same_size(&p.disparity) {
+                return Event::Skipped {
+                    reason: "mask size differs from disparity",
+                    error: Error::message(&p.topic, p.stamp, format!(
+                        "mask is {}×{}, disparity is {}×{}",
+                        m.width, m.height, p.disparity.width, p.disparity.height
+                    )),
+                };
+            }
+        }
+        let index = self.next_index;
+        self.next_index += 1;
+        Event::Frame(Frame {
+            index,
+            log_time: p.log_time,
+            stamp: p.stamp,
+            topic: p.topic,
+            frame_id: p.frame_id,
+            disparity: p.disparity,
+            mask: p.mask.map(|m| m.1),
+            camera,
+        })
+    }
+}
+
+/// Index of the stamp closest to `target` within `tol`.
+fn closest(stamps: impl Iterator<Item = u64>, target: u64, tol: u64) -> Option<usize> {
+    stamps
+        .enumerate()
+        .map(|(i, s)| (i, s.abs_diff(target)))
+        .filter(|(_, d)| *d <= tol)
+        .min_by_key(|(_, d)| *d)
+        .map(|(i, _)| i)
+}
+
+fn ros_image<'a>(m: &'a ros2::Image<'a>) -> RawImageRef<'a> {
+    RawImageRef { width: m.width, height: m.height, encoding: &m.encoding, big_endian: m.is_bigendian != 0, step: m.step, data: m.data }
+}
+
+fn fox_image(m: &foxglove::RawImage) -> RawImageRef<'_> {
+    // Foxglove RawImage has no byte-order field: its data is little-endian.
+    RawImageRef { width: m.width, height: m.height, encoding: &m.encoding, big_endian: false, step: m.step, data: &m.data }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ch(id: u16, topic: &str, schema: &str) -> ChannelInfo {
+        ChannelInfo { id, topic: topic.into(), schema_name: schema.into(), message_encoding: "cdr".into(), message_count: None }
+    }
+
+    #[test]
+    fn topics_are_detected_by_schema_and_name() {
+        let chs = [
+            ch(1, "/stereo/disparity", ros2::DISPARITY_NAME),
+            ch(2, "/stereo/ground_truth/disparity", ros2::IMAGE_NAME),
+            ch(3, "/stereo/obstacle_mask", ros2::IMAGE_NAME),
+            ch(4, "/stereo/instances", ros2::IMAGE_NAME),
+            ch(5, "/stereo/left/camera_info", ros2::CAMERA_INFO_NAME),
+        ];
+        let a = Assembler::new(AssemblerConfig::default(), Some(&chs)).unwrap();
+        assert_eq!(a.disparity_topic.as_deref(), Some("/stereo/disparity"));
+        assert_eq!(a.mask_topic.as_deref(), Some("/stereo/obstacle_mask"));
+    }
+
+    #[test]
+    fn ambiguous_disparity_topics_list_the_candidates() {
+        let chs = [ch(1, "/a/disparity", ros2::DISPARITY_NAME), ch(2, "/b/disparity", ros2::DISPARITY_NAME)];
+        let e = Assembler::new(AssemblerConfig::default(), Some(&chs)).err().unwrap().to_string();
+        assert!(e.contains("/a/disparity") && e.contains("/b/disparity") && e.contains("--disparity-topic"), "{e}");
+    }
+
+    #[test]
+    fn a_flag_naming_a_missing_topic_is_an_error() {
+        let chs = [ch(1, "/a/disparity", ros2::DISPARITY_NAME)];
+        let mut cfg = AssemblerConfig::default();
+        cfg.topics.mask = Some("/nope".into());
+        let e = Assembler::new(cfg, Some(&chs)).err().unwrap().to_string();
+        assert!(e.contains("/nope is not in the log"), "{e}");
+    }
+
+    #[test]
+    fn closest_respects_the_tolerance() {
+        assert_eq!(closest([100u64, 205, 300].into_iter(), 200, 10), Some(1));
+        assert_eq!(closest([100u64, 300].into_iter(), 200, 10), None);
+    }
+}

@@ -1,0 +1,477 @@
+//! `depthfill` command line: parses arguments, calls the library, reports results.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+
+use depthfill::disparity::{self, PngScale};
+use depthfill::geometry::{self, MeshConfig, MeshMode};
+use depthfill::inpaint;
+use depthfill::log::{AssemblerConfig, TopicFlags};
+use depthfill::pipeline::{self, RunOptions, RunSummary};
+use depthfill::sinks::rerun::RerunTarget;
+use depthfill::StereoCamera;
+
+/// Exit status when some frames were skipped or the log ended early (the rest was processed).
+const EXIT_PARTIAL: u8 = 2;
+/// Exit status when not a single frame could be processed.
+const EXIT_NOTHING: u8 = 3;
+
+#[derive(Parser)]
+#[command(
+    name = "depthfill",
+    version,
+    about = "Reconstruct what dynamic obstacles hide in stereo disparity",
+    long_about = "Reads driving logs (MCAP: ROS 2 or Foxglove), removes masked obstacles from the \
+disparity by inpainting the hidden background, reprojects to 3-D points, meshes them, and \
+writes Rerun recordings, MCAP logs and PLY files.\n\n\
+Logging: RUST_LOG=depthfill=debug for detail (default: info).\n\
+Exit status: 0 all frames processed; 2 some frames skipped or the log ended early; \
+3 nothing could be processed; 1 a fatal error (unreadable input, unwritable output)."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Process a whole log: inpaint every masked frame, reproject, mesh, write outputs.
+    #[command(after_help = "Examples:\n  \
+depthfill run drive.mcap --out filled.mcap --rrd drive.rrd\n  \
+depthfill run drive.mcap --disparity-topic /stereo/disparity --mask-topic /seg/mask \\\n      \
+--camera-info-topic /stereo/left/camera_info --camera-info-topic /stereo/right/camera_info\n  \
+depthfill run kitti.mcap --calib calib/kitti_calib_cam_to_cam.txt --mesh grid --ply-dir ply/\n  \
+depthfill run drive.mcap --spawn --inpainter classical:row")]
+    Run(RunArgs),
+    /// Inpaint one disparity image (PFM or PNG) with a mask image.
+    #[command(after_help = "Examples:\n  \
+depthfill inpaint --disparity disp0.pfm --mask mask.png --out filled.pfm\n  \
+depthfill inpaint --disparity disp.png --png-scale cityscapes --mask labels.png --mask-labels 26,27 \\\n      \
+--out filled.png --calib camera.json --ply filled.ply")]
+    Inpaint(InpaintArgs),
+    /// Render procedural urban stereo sequences with exact ground truth behind the obstacles.
+    #[command(after_help = "Examples:\n  \
+depthfill synth --out street.mcap --frames 100\n  \
+depthfill synth --dataset data/synth --split train --seed 0 --frames 200 --width 512 --height 256\n\n\
+Splits never share scenes: the scene seed is --seed plus 0 (train), 1000000 (val) or 2000000 (test).")]
+    Synth(SynthArgs),
+    /// Synthesise a short street log and run the whole pipeline on it (the first thing to try).
+    #[command(after_help = "Example:\n  depthfill demo --dir demo && rerun demo/demo.rrd")]
+    Demo(DemoArgs),
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Write a ROS 2 MCAP log here.
+    #[arg(long, required_unless_present = "dataset")]
+    out: Option<PathBuf>,
+    /// Write a Cityscapes-style dataset folder here (DIR/<split>/...).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "train")]
+    split: depthfill::synth::Split,
+    #[arg(long, default_value_t = 30)]
+    frames: usize,
+    #[arg(long, default_value_t = 1024)]
+    width: usize,
+    #[arg(long, default_value_t = 512)]
+    height: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frame rate, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    fps: f32,
+    /// Camera speed, m/s.
+    #[arg(long, default_value_t = 8.0)]
+    speed: f32,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Folder for demo.mcap (input), demo_filled.mcap (output) and demo.rrd.
+    #[arg(long, default_value = "demo")]
+    dir: PathBuf,
+    #[arg(long, default_value_t = 30)]
+    frames: usize,
+    #[arg(long, default_value_t = 1024)]
+    width: usize,
+    #[arg(long, default_value_t = 512)]
+    height: usize,
+    /// Inpainting method.
+    #[arg(long, default_value = "classical:harmonic")]
+    inpainter: String,
+}
+
+#[derive(Args)]
+struct CommonArgs {
+    /// Inpainting method: classical:harmonic or classical:row.
+    #[arg(long, default_value = "classical:harmonic")]
+    inpainter: String,
+    /// Also fill pixels without a measurement, not only the masked obstacles.
+    #[arg(long)]
+    fill_invalid: bool,
+    /// Scale of 16-bit disparity (PNG files, 16UC1 images).
+    #[arg(long, value_enum, default_value = "kitti")]
+    png_scale: PngScale,
+    /// Label ids that form the mask in 16-bit instance/label images (default: any non-zero).
+    #[arg(long, value_delimiter = ',')]
+    mask_labels: Vec<u16>,
+    /// Calibration file (Cityscapes JSON, KITTI calib_cam_to_cam.txt, Middlebury calib.txt,
+    /// ROS camera_info YAML); overrides calibration in the log.
+    #[arg(long)]
+    calib: Option<PathBuf>,
+    /// Points farther than this (metres) are dropped.
+    #[arg(long, default_value_t = 80.0)]
+    max_depth: f32,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Input MCAP log.
+    log: PathBuf,
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Disparity topic (default: detected by schema name).
+    #[arg(long)]
+    disparity_topic: Option<String>,
+    /// Mask topic (default: an image topic named *mask*, else *instance*/*label*/*seg*).
+    #[arg(long)]
+    mask_topic: Option<String>,
+    /// Camera info topics (left and/or right); repeat for both.
+    #[arg(long)]
+    camera_info_topic: Vec<String>,
+    /// Largest header-stamp difference for a mask to pair with a disparity (e.g. 5ms, 0.01s).
+    #[arg(long, default_value = "5ms", value_parser = parse_duration_ns)]
+    stamp_tolerance: u64,
+    /// Meshing: none, grid (two triangles per pixel quad) or adaptive (spade, few vertices).
+    #[arg(long, value_enum, default_value = "adaptive")]
+    mesh: MeshMode,
+    /// Rerun recording file.
+    #[arg(long, default_value = "depthfill.rrd", conflicts_with_all = ["spawn", "connect"])]
+    rrd: PathBuf,
+    /// Stream to a newly spawned Rerun viewer instead of a file.
+    #[arg(long)]
+    spawn: bool,
+    /// Stream to a running Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long)]
+    connect: Option<String>,
+    /// Write no Rerun output.
+    #[arg(long)]
+    no_rerun: bool,
+    /// Output MCAP with densified PointCloud2, inpainted DisparityImage and CameraInfo.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Topic prefix in the output MCAP.
+    #[arg(long, default_value = "/depthfill")]
+    out_prefix: String,
+    /// Folder for one PLY point cloud (and mesh) per frame.
+    #[arg(long)]
+    ply_dir: Option<PathBuf>,
+    /// Stop after this many frames.
+    #[arg(long)]
+    max_frames: Option<u64>,
+    /// Write the run summary as JSON.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
+}
+
+#[derive(Args)]
+struct InpaintArgs {
+    /// Disparity image: .pfm, or .png (16-bit with --png-scale, or 8-bit integer pixels).
+    #[arg(long)]
+    disparity: PathBuf,
+    /// Mask image (8-bit: non-zero = fill; 16-bit labels with --mask-labels).
+    #[arg(long)]
+    mask: PathBuf,
+    /// Output disparity: .pfm or .png (16-bit, --png-scale).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Also write the filled point cloud as binary PLY (needs --calib).
+    #[arg(long, requires = "calib")]
+    ply: Option<PathBuf>,
+}
+
+/// "5ms", "0.01s", "2000us", "100ns", or a bare number of seconds.
+fn parse_duration_ns(s: &str) -> Result<u64, String> {
+    let s = s.trim();
+    let (num, scale) = if let Some(v) = s.strip_suffix("ns") {
+        (v, 1.0)
+    } else if let Some(v) = s.strip_suffix("us") {
+        (v, 1e3)
+    } else if let Some(v) = s.strip_suffix("ms") {
+        (v, 1e6)
+    } else if let Some(v) = s.strip_suffix('s') {
+        (v, 1e9)
+    } else {
+        (s, 1e9)
+    };
+    let v: f64 = num.trim().parse().map_err(|_| format!("not a duration: {s:?} (e.g. 5ms)"))?;
+    if !(v >= 0.0 && v.is_finite()) {
+        return Err(format!("duration must be non-negative: {s:?}"));
+    }
+    Ok((v * scale).round() as u64)
+}
+
+fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("depthfill=info,warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    let cli = Cli::parse();
+    match dispatch(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Run(a) => cmd_run(a),
+        Command::Inpaint(a) => cmd_inpaint(a),
+        Command::Synth(a) => cmd_synth(a),
+        Command::Demo(a) => cmd_demo(a),
+    }
+}
+
+fn load_calib(p: &Option<PathBuf>) -> Result<Option<StereoCamera>> {
+    p.as_ref()
+        .map(|p| StereoCamera::load(p).with_context(|| format!("loading calibration {}", p.display())))
+        .transpose()
+}
+
+fn cmd_run(a: RunArgs) -> Result<ExitCode> {
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // First signal: stop reading and finish the outputs; a second one ends at once.
+        let _ = ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("interrupted: finishing the frames in flight and closing outputs");
+        });
+    }
+    let rerun = if a.no_rerun {
+        None
+    } else if a.spawn {
+        Some(RerunTarget::Spawn)
+    } else if let Some(url) = &a.connect {
+        Some(RerunTarget::Connect(url.clone()))
+    } else {
+        Some(RerunTarget::File(a.rrd.clone()))
+    };
+    let opts = RunOptions {
+        input: a.log.clone(),
+        assembler: AssemblerConfig {
+            topics: TopicFlags { disparity: a.disparity_topic, mask: a.mask_topic, camera_info: a.camera_info_topic },
+            stamp_tolerance_ns: a.stamp_tolerance,
+            calib: load_calib(&a.common.calib)?,
+            png_scale: a.common.png_scale,
+            mask_labels: a.common.mask_labels.clone(),
+        },
+        inpainter: inpaint::from_spec(&a.common.inpainter)?,
+        fill_invalid: a.common.fill_invalid,
+        mesh: a.mesh,
+        mesh_config: MeshConfig { max_depth: a.common.max_depth, ..MeshConfig::default() },
+        rerun: rerun.clone(),
+        out_mcap: a.out.clone(),
+        out_prefix: a.out_prefix,
+        ply_dir: a.ply_dir.clone(),
+        progress: !a.no_progress,
+        max_frames: a.max_frames,
+        stop,
+    };
+    let summary = pipeline::run(opts).with_context(|| format!("processing {}", a.log.display()))?;
+    report(&summary);
+    if let Some(p) = &a.summary_json {
+        std::fs::write(p, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(RerunTarget::File(p)) = &rerun {
+        eprintln!("rerun recording: {}", p.display());
+    }
+    if let Some(p) = &a.out {
+        eprintln!("output log: {}", p.display());
+    }
+    Ok(if summary.frames_written == 0 {
+        ExitCode::from(EXIT_NOTHING)
+    } else if summary.skipped_total() > 0 || summary.log_error.is_some() {
+        ExitCode::from(EXIT_PARTIAL)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+fn report(s: &RunSummary) {
+    let secs = |k: &str| s.seconds.get(k).copied().unwrap_or(0.0);
+    eprintln!(
+        "frames: {} processed ({} inpainted, {} without mask), {} skipped",
+        s.frames_written,
+        s.frames_filled,
+        s.frames_unmasked,
+        s.skipped_total()
+    );
+    for (reason, n) in &s.skipped {
+        eprintln!("  skipped {n} × {reason}");
+    }
+    if let Some(e) = &s.log_error {
+        eprintln!("log ended early: {e}");
+    }
+    if s.interrupted {
+        eprintln!("interrupted: outputs hold the frames processed before the signal");
+    }
+    eprintln!(
+        "points: {} ({} filled), triangles: {}, filled pixels: {}",
+        s.points, s.filled_points, s.triangles, s.filled_pixels
+    );
+    eprintln!(
+        "seconds: read {:.2}, inpaint {:.2}, geometry {:.2}, outputs {:.2}, wall {:.2}",
+        secs("read"),
+        secs("inpaint"),
+        secs("geometry"),
+        secs("sinks"),
+        secs("wall")
+    );
+}
+
+fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
+    let d = disparity::read_disparity(&a.disparity, a.common.png_scale)?;
+    let mask = disparity::read_mask(&a.mask, &a.common.mask_labels)?;
+    if !mask.same_size(&d) {
+        bail!(
+            "{}: mask is {}×{}, disparity {} is {}×{}",
+            a.mask.display(),
+            mask.width,
+            mask.height,
+            a.disparity.display(),
+            d.width,
+            d.height
+        );
+    }
+    let cam = load_calib(&a.common.calib)?;
+    let inpainter = inpaint::from_spec(&a.common.inpainter)?;
+    let frame = depthfill::Frame {
+        index: 0,
+        log_time: 0,
+        stamp: 0,
+        topic: a.disparity.display().to_string(),
+        frame_id: String::new(),
+        disparity: d,
+        mask: Some(mask),
+        camera: cam.unwrap_or(StereoCamera { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, baseline: 1.0, doffs: 0.0 }),
+    };
+    let hole = pipeline::hole_mask(&frame, a.common.fill_invalid).expect("mask given");
+    let t = std::time::Instant::now();
+    let filled = inpainter.inpaint(&frame.disparity, &hole)?;
+    let secs = t.elapsed().as_secs_f64();
+    let unfilled = hole.data.iter().zip(&filled.data).filter(|(h, v)| **h != 0 && **v <= 0.0).count();
+    disparity::write_disparity(&a.out, &filled, a.common.png_scale)?;
+    eprintln!(
+        "{}: filled {} of {} hole pixels in {:.3} s with {} → {}",
+        a.disparity.display(),
+        hole.count() - unfilled,
+        hole.count(),
+        secs,
+        inpainter.name(),
+        a.out.display()
+    );
+    if let (Some(ply), Some(cam)) = (&a.ply, cam) {
+        let mut filled_px = hole.clone();
+        for (m, v) in filled_px.data.iter_mut().zip(&filled.data) {
+            if *v <= 0.0 {
+                *m = 0;
+            }
+        }
+        let cloud = geometry::reproject(&filled, &cam, Some(&filled_px), a.common.max_depth);
+        depthfill::sinks::ply::write_cloud(ply, &cloud)?;
+        eprintln!("{}: {} points ({} filled)", ply.display(), cloud.len(), cloud.filled_count());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn frame_bar(n: usize, what: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    indicatif::ProgressBar::new(n as u64).with_style(
+        indicatif::ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} frames  {{per_sec}}  ETA {{eta}}"))
+            .expect("valid template"),
+    )
+}
+
+fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
+    use depthfill::synth::{self, Sequence, SynthConfig};
+    let cfg = SynthConfig {
+        width: a.width,
+        height: a.height,
+        frames: a.frames,
+        seed: a.split.seed_offset() + a.seed,
+        fps: a.fps,
+        speed: a.speed,
+        ..SynthConfig::default()
+    };
+    let seq = Sequence::new(cfg)?;
+    let t = std::time::Instant::now();
+    if let Some(p) = &a.out {
+        let bar = frame_bar(a.frames, "synth");
+        synth::write_mcap(p, &seq, |i| bar.set_position(i as u64))?;
+        bar.finish_and_clear();
+        eprintln!("{}: {} frames {}×{} (scene seed {})", p.display(), a.frames, a.width, a.height, seq.cfg.seed);
+    }
+    if let Some(d) = &a.dataset {
+        let bar = frame_bar(a.frames, "dataset");
+        synth::write_dataset(d, a.split, &seq, |i| bar.set_position(i as u64))?;
+        bar.finish_and_clear();
+        eprintln!("{}/{}: {} frames", d.display(), a.split.name(), a.frames);
+    }
+    eprintln!("{:.1} s", t.elapsed().as_secs_f64());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
+    use depthfill::synth::{self, Sequence, Split, SynthConfig};
+    std::fs::create_dir_all(&a.dir).with_context(|| format!("creating {}", a.dir.display()))?;
+    let input = a.dir.join("demo.mcap");
+    let seq = Sequence::new(SynthConfig {
+        width: a.width,
+        height: a.height,
+        frames: a.frames,
+        seed: Split::Test.seed_offset(),
+        ..SynthConfig::default()
+    })?;
+    let bar = frame_bar(a.frames, "synth");
+    synth::write_mcap(&input, &seq, |i| bar.set_position(i as u64))?;
+    bar.finish_and_clear();
+    eprintln!("synthesised {} ({} frames {}×{})", input.display(), a.frames, a.width, a.height);
+    cmd_run(RunArgs::parse_from_args(&input, &a))
+}
+
+impl RunArgs {
+    fn parse_from_args(input: &std::path::Path, a: &DemoArgs) -> RunArgs {
+        let mut args: Vec<std::ffi::OsString> = vec!["run".into(), input.into()];
+        args.extend(["--inpainter".into(), a.inpainter.clone().into()]);
+        args.extend(["--out".into(), a.dir.join("demo_filled.mcap").into()]);
+        args.extend(["--rrd".into(), a.dir.join("demo.rrd").into()]);
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(subcommand)]
+            c: Command,
+        }
+        match Wrapper::parse_from(std::iter::once("depthfill".into()).chain(args)).c {
+            Command::Run(r) => r,
+            _ => unreachable!("parsed a run command"),
+        }
+    }
+}

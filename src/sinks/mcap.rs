@@ -1,0 +1,127 @@
+//! Output MCAP: densified `sensor_msgs/msg/PointCloud2` (x, y, z float32 + `filled` uint8),
+//! the inpainted `stereo_msgs/msg/DisparityImage` and the left `CameraInfo`, on the input's
+//! stamps, zstd-compressed chunks.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use super::{Processed, Sink};
+use crate::error::{Error, Result};
+use crate::log::ros2::{self, Header, Time};
+
+pub struct McapSink {
+    path: PathBuf,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    points: u16,
+    disparity: u16,
+    camera_info: u16,
+    sequence: u32,
+}
+
+/// Point layout: x, y, z float32 at 0, 4, 8; filled uint8 at 12; 16 bytes per point.
+pub const POINT_STEP: usize = 16;
+
+impl McapSink {
+    /// Topics are `<prefix>/points`, `<prefix>/disparity`, `<prefix>/camera_info`.
+    pub fn create(path: &Path, prefix: &str) -> Result<Self> {
+        let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        let merr = |source| Error::Mcap { path: path.to_path_buf(), source };
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("ros2")
+            .library(concat!("depthfill ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .map_err(merr)?;
+        let meta = BTreeMap::new();
+        let mut channel = |name: &str, schema: String, topic: &str| -> Result<u16> {
+            let sid = w.add_schema(name, "ros2msg", schema.as_bytes()).map_err(merr)?;
+            w.add_channel(sid, &format!("{prefix}/{topic}"), "cdr", &meta).map_err(merr)
+        };
+        let points = channel(ros2::POINTCLOUD2_NAME, ros2::pointcloud2_schema(), "points")?;
+        let disparity = channel(ros2::DISPARITY_NAME, ros2::disparity_schema(), "disparity")?;
+        let camera_info = channel(ros2::CAMERA_INFO_NAME, ros2::camera_info_schema(), "camera_info")?;
+        Ok(McapSink { path: path.to_path_buf(), writer: Some(w), points, disparity, camera_info, sequence: 0 })
+    }
+
+    fn put(&mut self, channel: u16, log_time: u64, data: &[u8]) -> Result<()> {
+        let w = self.writer.as_mut().ok_or_else(|| Error::Invalid("MCAP output already finished".into()))?;
+        self.sequence += 1;
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time, publish_time: log_time },
+            data,
+        )
+        .map_err(|source| Error::Mcap { path: self.path.clone(), source })
+    }
+}
+
+pub fn point_cloud_bytes(p: &Processed) -> Vec<u8> {
+    let mut data = vec![0u8; p.cloud.len() * POINT_STEP];
+    for (k, (pt, fl)) in p.cloud.points.iter().zip(&p.cloud.filled).enumerate() {
+        let o = k * POINT_STEP;
+        data[o..o + 4].copy_from_slice(&pt[0].to_le_bytes());
+        data[o + 4..o + 8].copy_from_slice(&pt[1].to_le_bytes());
+        data[o + 8..o + 12].copy_from_slice(&pt[2].to_le_bytes());
+        data[o + 12] = *fl;
+    }
+    data
+}
+
+impl Sink for McapSink {
+    fn write(&mut self, p: &Processed) -> Result<()> {
+        let f = &p.filled.frame;
+        let header = Header { stamp: Time::from_nanos(f.stamp), frame_id: f.frame_id.clone() };
+        let field = |name: &str, offset: u32, datatype: u8| ros2::PointField { name: name.into(), offset, datatype, count: 1 };
+        let data = point_cloud_bytes(p);
+        let cloud = ros2::PointCloud2 {
+            header: header.clone(),
+            height: 1,
+            width: p.cloud.len() as u32,
+            fields: vec![
+                field("x", 0, ros2::POINT_FIELD_FLOAT32),
+                field("y", 4, ros2::POINT_FIELD_FLOAT32),
+                field("z", 8, ros2::POINT_FIELD_FLOAT32),
+                field("filled", 12, ros2::POINT_FIELD_UINT8),
+            ],
+            is_bigendian: false,
+            point_step: POINT_STEP as u32,
+            row_step: data.len() as u32,
+            data: &data,
+            is_dense: true,
+        };
+        self.put(self.points, f.log_time, &ros2::encode(&cloud))?;
+
+        let d = &p.filled.filled;
+        let bytes: Vec<u8> = d.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let (lo, hi) = d.valid_range().unwrap_or((0.0, 0.0));
+        let disp = ros2::DisparityImage {
+            header: header.clone(),
+            image: ros2::Image {
+                header: header.clone(),
+                height: d.height as u32,
+                width: d.width as u32,
+                encoding: "32FC1".into(),
+                is_bigendian: 0,
+                step: (d.width * 4) as u32,
+                data: &bytes,
+            },
+            f: f.camera.fx as f32,
+            t: f.camera.baseline as f32,
+            valid_window: ros2::RegionOfInterest { x_offset: 0, y_offset: 0, height: d.height as u32, width: d.width as u32, do_rectify: false },
+            min_disparity: lo,
+            max_disparity: hi,
+            delta_d: 1.0 / 256.0,
+        };
+        self.put(self.disparity, f.log_time, &ros2::encode(&disp))?;
+        let info = ros2::camera_info_for(&f.camera, d.width, d.height, header, false);
+        self.put(self.camera_info, f.log_time, &ros2::encode(&info))
+    }
+
+    fn finish(&mut self) -> Result<()> {
+        if let Some(mut w) = self.writer.take() {
+            w.finish().map_err(|source| Error::Mcap { path: self.path.clone(), source })?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,86 @@
+//! Binary little-endian PLY point clouds (x, y, z float, filled uchar) and meshes.
+
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use super::{Processed, Sink};
+use crate::error::{Error, Result};
+use crate::geometry::{Cloud, Mesh};
+
+fn create(path: &Path) -> Result<BufWriter<std::fs::File>> {
+    std::fs::File::create(path)
+        .map(BufWriter::new)
+        .map_err(|e| Error::io(path, e))
+}
+
+pub fn write_cloud(path: &Path, c: &Cloud) -> Result<()> {
+    let mut f = create(path)?;
+    let io = |e| Error::io(path, e);
+    write!(
+        f,
+        "ply\nformat binary_little_endian 1.0\ncomment depthfill point cloud (camera optical frame, metres)\n\
+         element vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar filled\nend_header\n",
+        c.len()
+    )
+    .map_err(io)?;
+    for (p, fl) in c.points.iter().zip(&c.filled) {
+        for v in p {
+            f.write_all(&v.to_le_bytes()).map_err(io)?;
+        }
+        f.write_all(&[*fl]).map_err(io)?;
+    }
+    f.flush().map_err(io)
+}
+
+pub fn write_mesh(path: &Path, m: &Mesh) -> Result<()> {
+    let mut f = create(path)?;
+    let io = |e| Error::io(path, e);
+    write!(
+        f,
+        "ply\nformat binary_little_endian 1.0\ncomment depthfill mesh (camera optical frame, metres)\n\
+         element vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar filled\n\
+         element face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        m.vertices.len(),
+        m.triangles.len()
+    )
+    .map_err(io)?;
+    for (p, fl) in m.vertices.iter().zip(&m.filled) {
+        for v in p {
+            f.write_all(&v.to_le_bytes()).map_err(io)?;
+        }
+        f.write_all(&[*fl]).map_err(io)?;
+    }
+    for t in &m.triangles {
+        f.write_all(&[3u8]).map_err(io)?;
+        for i in t {
+            f.write_all(&(*i as i32).to_le_bytes()).map_err(io)?;
+        }
+    }
+    f.flush().map_err(io)
+}
+
+/// One `cloud_<stamp>.ply` (and `mesh_<stamp>.ply`) per frame in a folder.
+pub struct PlySink {
+    dir: PathBuf,
+}
+
+impl PlySink {
+    pub fn new(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        Ok(PlySink { dir: dir.to_path_buf() })
+    }
+}
+
+impl Sink for PlySink {
+    fn write(&mut self, p: &Processed) -> Result<()> {
+        let stamp = p.filled.frame.stamp;
+        write_cloud(&self.dir.join(format!("cloud_{stamp:020}.ply")), &p.cloud)?;
+        if let Some(m) = &p.mesh {
+            write_mesh(&self.dir.join(format!("mesh_{stamp:020}.ply")), m)?;
+        }
+        Ok(())
+    }
+    fn finish(&mut self) -> Result<()> {
+        Ok(())
+    }
+}

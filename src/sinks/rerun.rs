@@ -1,0 +1,140 @@
+//! Rerun recording of every stage, on the log's timelines (`log_time`, `stamp`, `frame`).
+//!
+//! Entity layout (a scene graph in the left camera's optical frame):
+//! ```text
+//! world                      view coordinates RDF (x right, y down, z forward)
+//! world/camera               pinhole of the left rectified camera
+//! world/camera/depth/input   measured depth (m), obstacles removed = holes
+//! world/camera/depth/filled  depth after inpainting
+//! world/camera/mask          obstacle mask (segmentation)
+//! world/camera/normals       surface normals of the filled disparity (RGB)
+//! world/points/measured      measured points
+//! world/points/filled        reconstructed points (orange)
+//! world/mesh                 triangulated surface
+//! ```
+
+use std::path::Path;
+
+use rerun::RecordingStream;
+
+use super::{Processed, Sink};
+use crate::disparity::Disparity;
+use crate::error::{Error, Result};
+use crate::StereoCamera;
+
+/// Where the recording goes.
+#[derive(Clone, Debug)]
+pub enum RerunTarget {
+    File(std::path::PathBuf),
+    Spawn,
+    Connect(String),
+}
+
+pub struct RerunSink {
+    rec: RecordingStream,
+}
+
+const FILLED_COLOR: [u8; 3] = [255, 140, 0];
+const MEASURED_COLOR: [u8; 3] = [90, 160, 230];
+
+fn rerr(e: impl std::fmt::Display) -> Error {
+    Error::Rerun(e.to_string())
+}
+
+impl RerunSink {
+    pub fn new(target: &RerunTarget) -> Result<Self> {
+        let b = rerun::RecordingStreamBuilder::new("depthfill");
+        let rec = match target {
+            RerunTarget::File(p) => {
+                check_writable(p)?;
+                b.save(p).map_err(rerr)?
+            }
+            RerunTarget::Spawn => b.spawn().map_err(rerr)?,
+            RerunTarget::Connect(url) => b.connect_grpc_opts(url.clone()).map_err(rerr)?,
+        };
+        rec.log_static("world", &rerun::ViewCoordinates::RDF()).map_err(rerr)?;
+        rec.log_static(
+            "world/camera/mask",
+            &rerun::AnnotationContext::new([(1, "obstacle", rerun::Rgba32::from_rgb(230, 40, 40))]),
+        )
+        .map_err(rerr)?;
+        Ok(RerunSink { rec })
+    }
+
+    fn depth_image(d: &Disparity, cam: &StereoCamera) -> rerun::DepthImage {
+        let bytes: Vec<u8> = d.data.iter().flat_map(|&v| cam.depth(v).unwrap_or(0.0).to_le_bytes()).collect();
+        rerun::DepthImage::from_data_type_and_bytes(bytes, [d.width as u32, d.height as u32], rerun::ChannelDatatype::F32)
+            .with_meter(1.0)
+            .with_colormap(rerun::components::Colormap::Turbo)
+    }
+}
+
+fn check_writable(p: &Path) -> Result<()> {
+    std::fs::OpenOptions::new().create(true).write(true).truncate(true).open(p).map_err(|e| Error::io(p, e))?;
+    Ok(())
+}
+
+impl Sink for RerunSink {
+    fn write(&mut self, p: &Processed) -> Result<()> {
+        let f = &p.filled.frame;
+        let rec = &self.rec;
+        rec.set_time("log_time", rerun::TimeCell::from_timestamp_nanos_since_epoch(f.log_time as i64));
+        rec.set_time("stamp", rerun::TimeCell::from_timestamp_nanos_since_epoch(f.stamp as i64));
+        rec.set_time_sequence("frame", f.index as i64);
+        let (w, h) = (f.disparity.width, f.disparity.height);
+        let cam = &f.camera;
+        rec.log(
+            "world/camera",
+            &rerun::Pinhole::from_focal_length_and_resolution([cam.fx as f32, cam.fy as f32], [w as f32, h as f32])
+                .with_principal_point([cam.cx as f32, cam.cy as f32])
+                .with_image_plane_distance(2.0),
+        )
+        .map_err(rerr)?;
+        // The input as the inpainter saw it: obstacle pixels removed.
+        let mut input = f.disparity.clone();
+        if let Some(m) = &f.mask {
+            for (v, mv) in input.data.iter_mut().zip(&m.data) {
+                if *mv != 0 {
+                    *v = 0.0;
+                }
+            }
+            let seg: Vec<u8> = m.data.iter().map(|&v| (v != 0) as u8).collect();
+            rec.log(
+                "world/camera/mask",
+                &rerun::SegmentationImage::new(seg, rerun::datatypes::ImageFormat::segmentation([w as u32, h as u32], rerun::ChannelDatatype::U8))
+                    .with_opacity(0.5),
+            )
+            .map_err(rerr)?;
+        }
+        rec.log("world/camera/depth/input", &Self::depth_image(&input, cam)).map_err(rerr)?;
+        rec.log("world/camera/depth/filled", &Self::depth_image(&p.filled.filled, cam)).map_err(rerr)?;
+        let d = &p.filled.filled;
+        let n = crate::surface::normals(&d.data, w, h);
+        let rgb = crate::surface::normals_rgb(&n, |i| d.data[i] > 0.0);
+        rec.log("world/camera/normals", &rerun::Image::from_rgb24(rgb, [w as u32, h as u32])).map_err(rerr)?;
+
+        let (mut measured, mut filled) = (Vec::new(), Vec::new());
+        for (pt, fl) in p.cloud.points.iter().zip(&p.cloud.filled) {
+            if *fl != 0 { filled.push(*pt) } else { measured.push(*pt) }
+        }
+        rec.log("world/points/measured", &rerun::Points3D::new(measured).with_colors([MEASURED_COLOR]).with_radii([-1.5f32]))
+            .map_err(rerr)?;
+        rec.log("world/points/filled", &rerun::Points3D::new(filled).with_colors([FILLED_COLOR]).with_radii([-2.0f32]))
+            .map_err(rerr)?;
+        if let Some(m) = &p.mesh {
+            let colors = m.filled.iter().map(|&fl| if fl != 0 { FILLED_COLOR } else { [180, 180, 180] });
+            rec.log(
+                "world/mesh",
+                &rerun::Mesh3D::new(m.vertices.iter().copied())
+                    .with_triangle_indices(m.triangles.iter().map(|t| rerun::datatypes::UVec3D::from(*t)))
+                    .with_vertex_colors(colors.map(|c| rerun::Rgba32::from_rgb(c[0], c[1], c[2]))),
+            )
+            .map_err(rerr)?;
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<()> {
+        self.rec.flush_blocking().map_err(rerr)
+    }
+}

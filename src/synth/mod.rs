@@ -1,0 +1,349 @@
+//! `synth`: procedural urban stereo sequences with exact ground truth behind the obstacles
+//! (DESIGN §6). Each frame is ray-cast twice in one pass — with and without the dynamic
+//! obstacles — so the background hidden by every car and pedestrian is known.
+
+pub mod render;
+pub mod scene;
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+use crate::calib::StereoCamera;
+use crate::disparity::{self, Disparity, Grid, Mask, PngScale};
+use crate::error::{Error, Result};
+use crate::log::ros2::{self, Header, Time};
+
+/// Seeds of the dataset splits are offset so they never overlap: scene seed = offset + `--seed`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+}
+
+impl Split {
+    pub fn seed_offset(self) -> u64 {
+        match self {
+            Split::Train => 0,
+            Split::Val => 1_000_000,
+            Split::Test => 2_000_000,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct SynthConfig {
+    pub width: usize,
+    pub height: usize,
+    pub frames: usize,
+    /// Scene seed (already offset by the split).
+    pub seed: u64,
+    pub fps: f32,
+    /// Camera speed along the street, m/s.
+    pub speed: f32,
+    /// Disparity noise, px (Gaussian truncated at 3σ).
+    pub noise_sigma: f32,
+    /// Probability per pixel of starting a speckle hole.
+    pub speckle: f64,
+    /// Farthest valid depth, m (stereo range).
+    pub max_range: f32,
+}
+
+impl Default for SynthConfig {
+    fn default() -> Self {
+        SynthConfig { width: 1024, height: 512, frames: 30, seed: 0, fps: 10.0, speed: 8.0, noise_sigma: 0.08, speckle: 0.002, max_range: 150.0 }
+    }
+}
+
+/// One rendered frame.
+pub struct SynthFrame {
+    pub index: usize,
+    pub stamp_ns: u64,
+    /// Stereo-like disparity with the obstacles (the input).
+    pub disparity: Disparity,
+    /// Exact disparity of the scene without obstacles.
+    pub ground_truth: Disparity,
+    pub mask: Mask,
+    /// Cityscapes-style instance ids: class·1000 + instance, 0 = background.
+    pub instances: Grid<u16>,
+    pub camera: StereoCamera,
+}
+
+/// First stamp of every sequence (2024-01-01T00:00:00Z), so logs are reproducible.
+pub const START_NS: u64 = 1_704_067_200_000_000_000;
+
+pub struct Sequence {
+    pub cfg: SynthConfig,
+    pub scene: scene::Scene,
+    pub camera: StereoCamera,
+}
+
+impl Sequence {
+    pub fn new(cfg: SynthConfig) -> Result<Self> {
+        disparity::check_size(cfg.width, cfg.height, "synth")?;
+        if !(cfg.fps > 0.0) || !(cfg.speed >= 0.0) {
+            return Err(Error::Invalid("synth: fps must be positive and speed non-negative".into()));
+        }
+        let length = cfg.frames as f32 * cfg.speed / cfg.fps + 60.0;
+        let scene = scene::generate(cfg.seed, length);
+        let camera = StereoCamera::cityscapes_like(cfg.width, cfg.height);
+        Ok(Sequence { cfg, scene, camera })
+    }
+
+    pub fn pose(&self, i: usize) -> render::Pose {
+        let t = i as f32 / self.cfg.fps;
+        let s = &self.scene;
+        render::Pose { origin: [s.camera_x, s.ground.road_y(s.camera_x) + s.camera_height, t * self.cfg.speed], pitch: s.camera_pitch }
+    }
+
+    pub fn frame(&self, i: usize) -> SynthFrame {
+        let (w, h) = (self.cfg.width, self.cfg.height);
+        let t = i as f32 / self.cfg.fps;
+        let r = render::render(&self.scene, &self.camera, self.pose(i), t, w, h);
+        let to_disp = |z: f32| -> f32 {
+            if z.is_finite() && z <= self.cfg.max_range { self.camera.disparity(z as f64) as f32 } else { 0.0 }
+        };
+        let mut input: Vec<f32> = r.depth.iter().map(|&z| to_disp(z)).collect();
+        let gt: Vec<f32> = r.depth_static.iter().map(|&z| to_disp(z)).collect();
+        let mut rng = render::frame_rng(self.cfg.seed, i as u64);
+        render::stereo_effects(&mut input, w, self.cfg.noise_sigma, self.cfg.speckle, &mut rng);
+        let mask: Vec<u8> = r.obstacle.iter().map(|&o| if o > 0 { 255 } else { 0 }).collect();
+        let instances: Vec<u16> = r
+            .obstacle
+            .iter()
+            .map(|&o| if o == 0 { 0 } else { let ob = &self.scene.objects[o as usize - 1]; ob.class * 1000 + ob.instance % 1000 })
+            .collect();
+        SynthFrame {
+            index: i,
+            stamp_ns: START_NS + (i as f64 * 1e9 / self.cfg.fps as f64).round() as u64,
+            disparity: Grid { width: w, height: h, data: input },
+            ground_truth: Grid { width: w, height: h, data: gt },
+            mask: Grid { width: w, height: h, data: mask },
+            instances: Grid { width: w, height: h, data: instances },
+            camera: self.camera,
+        }
+    }
+}
+
+/// Topics of a synth log.
+pub const TOPIC_DISPARITY: &str = "/stereo/disparity";
+pub const TOPIC_MASK: &str = "/stereo/obstacle_mask";
+pub const TOPIC_INSTANCES: &str = "/stereo/instances";
+pub const TOPIC_GROUND_TRUTH: &str = "/stereo/ground_truth/disparity";
+pub const TOPIC_LEFT_INFO: &str = "/stereo/left/camera_info";
+pub const TOPIC_RIGHT_INFO: &str = "/stereo/right/camera_info";
+
+/// Writes a ROS 2 MCAP log of the sequence (frames rendered in parallel batches).
+pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) -> Result<()> {
+    let file = File::create(path).map_err(|e| Error::io(path, e))?;
+    let merr = |source| Error::Mcap { path: path.to_path_buf(), source };
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .profile("ros2")
+        .library(concat!("depthfill-synth ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(file))
+        .map_err(merr)?;
+    let meta = BTreeMap::new();
+    let img = w.add_schema(ros2::IMAGE_NAME, "ros2msg", ros2::image_schema().as_bytes()).map_err(merr)?;
+    let dsp = w.add_schema(ros2::DISPARITY_NAME, "ros2msg", ros2::disparity_schema().as_bytes()).map_err(merr)?;
+    let inf = w.add_schema(ros2::CAMERA_INFO_NAME, "ros2msg", ros2::camera_info_schema().as_bytes()).map_err(merr)?;
+    let ch_disp = w.add_channel(dsp, TOPIC_DISPARITY, "cdr", &meta).map_err(merr)?;
+    let ch_mask = w.add_channel(img, TOPIC_MASK, "cdr", &meta).map_err(merr)?;
+    let ch_inst = w.add_channel(img, TOPIC_INSTANCES, "cdr", &meta).map_err(merr)?;
+    let ch_gt = w.add_channel(img, TOPIC_GROUND_TRUTH, "cdr", &meta).map_err(merr)?;
+    let ch_left = w.add_channel(inf, TOPIC_LEFT_INFO, "cdr", &meta).map_err(merr)?;
+    let ch_right = w.add_channel(inf, TOPIC_RIGHT_INFO, "cdr", &meta).map_err(merr)?;
+    let mut seqno = 0u32;
+    for i in 0..seq.cfg.frames {
+        let f = seq.frame(i);
+        let header = Header { stamp: Time::from_nanos(f.stamp_ns), frame_id: "stereo_left_optical".into() };
+        let (wd, ht) = (f.disparity.width as u32, f.disparity.height as u32);
+        let f32_bytes = |d: &Disparity| -> Vec<u8> { d.data.iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let image = |enc: &str, step: u32, data: &'_ [u8]| -> Vec<u8> {
+            ros2::encode(&ros2::Image { header: header.clone(), height: ht, width: wd, encoding: enc.into(), is_bigendian: 0, step, data })
+        };
+        let disp_bytes = f32_bytes(&f.disparity);
+        let (lo, hi) = f.disparity.valid_range().unwrap_or((0.0, 0.0));
+        let disp_msg = ros2::encode(&ros2::DisparityImage {
+            header: header.clone(),
+            image: ros2::Image { header: header.clone(), height: ht, width: wd, encoding: "32FC1".into(), is_bigendian: 0, step: wd * 4, data: &disp_bytes },
+            f: f.camera.fx as f32,
+            t: f.camera.baseline as f32,
+            valid_window: ros2::RegionOfInterest { x_offset: 0, y_offset: 0, height: ht, width: wd, do_rectify: false },
+            min_disparity: lo,
+            max_disparity: hi,
+            delta_d: 1.0 / 256.0,
+        });
+        let inst_bytes: Vec<u8> = f.instances.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let gt_bytes = f32_bytes(&f.ground_truth);
+        let msgs: [(u16, Vec<u8>); 6] = [
+            (ch_left, ros2::encode(&ros2::camera_info_for(&f.camera, wd as usize, ht as usize, header.clone(), false))),
+            (ch_right, ros2::encode(&ros2::camera_info_for(&f.camera, wd as usize, ht as usize, header.clone(), true))),
+            (ch_disp, disp_msg),
+            (ch_mask, image("mono8", wd, &f.mask.data)),
+            (ch_inst, image("16UC1", wd * 2, &inst_bytes)),
+            (ch_gt, image("32FC1", wd * 4, &gt_bytes)),
+        ];
+        for (ch, data) in msgs {
+            seqno += 1;
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader { channel_id: ch, sequence: seqno, log_time: f.stamp_ns, publish_time: f.stamp_ns },
+                &data,
+            )
+            .map_err(merr)?;
+        }
+        progress(i + 1);
+    }
+    w.finish().map_err(merr)?;
+    Ok(())
+}
+
+/// Cityscapes camera JSON for the synth rig.
+pub fn camera_json(cam: &StereoCamera) -> String {
+    serde_json::to_string_pretty(&serde_json::json!({
+        "extrinsic": {"baseline": cam.baseline, "pitch": 0.0, "roll": 0.0, "yaw": 0.0, "x": 0.0, "y": 0.0, "z": 0.0},
+        "intrinsic": {"fx": cam.fx, "fy": cam.fy, "u0": cam.cx, "v0": cam.cy}
+    }))
+    .expect("JSON of numbers")
+}
+
+/// Writes a Cityscapes-style dataset folder: `DIR/<split>/{disparity,ground_truth}/*.png`
+/// (16-bit, Cityscapes scale), `mask/*.png` (8-bit), `instances/*.png` (16-bit ids),
+/// `camera/*.json`.
+pub fn write_dataset(dir: &Path, split: Split, seq: &Sequence, mut progress: impl FnMut(usize)) -> Result<()> {
+    let root = dir.join(split.name());
+    for sub in ["disparity", "ground_truth", "mask", "instances", "camera"] {
+        let p = root.join(sub);
+        std::fs::create_dir_all(&p).map_err(|e| Error::io(&p, e))?;
+    }
+    for i in 0..seq.cfg.frames {
+        let f = seq.frame(i);
+        let name = format!("seed{:07}_{:06}", seq.cfg.seed, i);
+        disparity::write_png_disparity(&root.join("disparity").join(format!("{name}.png")), &f.disparity, PngScale::Cityscapes)?;
+        disparity::write_png_disparity(&root.join("ground_truth").join(format!("{name}.png")), &f.ground_truth, PngScale::Cityscapes)?;
+        disparity::write_mask_png(&root.join("mask").join(format!("{name}.png")), &f.mask)?;
+        let p = root.join("instances").join(format!("{name}.png"));
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(f.instances.width as u32, f.instances.height as u32, f.instances.data.clone())
+            .expect("size matches")
+            .save(&p)
+            .map_err(|e| Error::format(&p, e.to_string()))?;
+        let p = root.join("camera").join(format!("{name}.json"));
+        std::fs::write(&p, camera_json(&f.camera)).map_err(|e| Error::io(&p, e))?;
+        progress(i + 1);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small(seed: u64) -> SynthConfig {
+        SynthConfig { width: 256, height: 128, frames: 3, seed, ..SynthConfig::default() }
+    }
+
+    #[test]
+    fn a_flat_road_renders_the_affine_disparity_of_a_plane() {
+        // Empty scene: no camber, only road. For a level camera at height h the road's
+        // disparity is d = B·(v − cy)/h·(fx/fy): affine in v, constant in u.
+        let mut seq = Sequence::new(small(1)).unwrap();
+        seq.scene.objects.clear();
+        seq.scene.ground.camber = 0.0;
+        seq.scene.ground.half = 1000.0;
+        seq.scene.camera_pitch = 0.0;
+        let h = seq.scene.camera_height as f64;
+        let r = render::render(&seq.scene, &seq.camera, seq.pose(0), 0.0, 256, 128);
+        let cam = seq.camera;
+        for v in (70..128).step_by(7) {
+            for u in (0..256).step_by(31) {
+                let z = r.depth[v * 256 + u] as f64;
+                let d = cam.disparity(z);
+                let want = cam.baseline * (v as f64 - cam.cy) / h * cam.fx / cam.fy;
+                assert!((d - want).abs() < 1e-3, "({u},{v}): {d} vs {want}");
+            }
+        }
+        // Above the horizon: sky.
+        assert!(r.depth[10 * 256 + 100].is_infinite());
+    }
+
+    #[test]
+    fn an_obstacle_at_known_distance_has_disparity_fb_over_z() {
+        let mut seq = Sequence::new(SynthConfig { noise_sigma: 0.08, speckle: 0.0, ..small(2) }).unwrap();
+        seq.scene.objects.clear();
+        let z = 12.0f32;
+        let o = seq.pose(0).origin;
+        seq.scene.objects.push(scene::Object {
+            parts: vec![scene::Shape::Box { min: [o[0] - 1.0, 0.0, z + o[2]], max: [o[0] + 1.0, 3.0, z + o[2] + 2.0] }],
+            class: scene::CAR,
+            instance: 1,
+            velocity: [0.0; 3],
+        });
+        seq.scene.camera_pitch = 0.0;
+        let f = seq.frame(0);
+        let want = (seq.camera.fx * seq.camera.baseline / z as f64) as f32;
+        let (cu, cv) = (128, 64 + 5);
+        let got = f.disparity.get(cu, cv);
+        assert!(f.mask.get(cu, cv) != 0);
+        assert!((got - want).abs() <= 3.0 * 0.08 + 1.0 / 256.0, "{got} vs {want}");
+    }
+
+    #[test]
+    fn ground_truth_has_no_obstacles_and_the_mask_marks_what_changed() {
+        let seq = Sequence::new(SynthConfig { width: 512, height: 256, ..small(3) }).unwrap();
+        let f = seq.frame(1);
+        assert!(f.mask.count() > 0, "default density puts obstacles in view");
+        let tol = 3.0 * seq.cfg.noise_sigma + 1.0 / 256.0 + 1e-4;
+        let (mut in_mask, mut in_mask_differs) = (0, 0);
+        for i in 0..f.mask.data.len() {
+            let (d, g) = (f.disparity.data[i], f.ground_truth.data[i]);
+            if d <= 0.0 || g <= 0.0 {
+                continue;
+            }
+            let differs = (d - g).abs() > tol;
+            // Farther away, the bottom of a car a metre in front of the road behind it is
+            // within the noise.
+            let near = d > (seq.camera.fx * seq.camera.baseline / 20.0) as f32;
+            if f.mask.data[i] != 0 && near {
+                in_mask += 1;
+                in_mask_differs += differs as usize;
+            } else if f.mask.data[i] == 0 {
+                assert!(!differs, "pixel {i} outside the mask differs: {d} vs {g}");
+            }
+        }
+        // Only contact points (feet, tyres on the road) can match their background.
+        assert!(in_mask_differs as f64 >= 0.97 * in_mask as f64, "{in_mask_differs} of {in_mask}");
+    }
+
+    #[test]
+    fn same_seed_same_bytes_different_seed_different_scene() {
+        let a = Sequence::new(small(7)).unwrap().frame(2);
+        let b = Sequence::new(small(7)).unwrap().frame(2);
+        let c = Sequence::new(small(8)).unwrap().frame(2);
+        assert_eq!(a.disparity.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), b.disparity.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(a.mask, b.mask);
+        assert_ne!(a.disparity, c.disparity);
+    }
+
+    #[test]
+    fn stereo_effects_invalidate_left_occlusions() {
+        // Background 10 px, a foreground bar 30 px at columns 50..60: the right camera cannot
+        // see the 20 px of background just left of the bar.
+        let w = 100;
+        let mut row: Vec<f32> = (0..w).map(|u| if (50..60).contains(&u) { 30.0 } else { 10.0 }).collect();
+        let mut rng = render::frame_rng(0, 0);
+        render::stereo_effects(&mut row, w, 0.0, 0.0, &mut rng);
+        assert!(row[..10].iter().all(|d| *d == 0.0), "left border band");
+        assert!(row[31..50].iter().all(|d| *d == 0.0), "occlusion band {:?}", &row[28..50]);
+        assert!(row[15..29].iter().all(|d| *d == 10.0));
+        assert!(row[50..60].iter().all(|d| *d == 30.0));
+    }
+}
