@@ -16,6 +16,9 @@ use depthfill::pipeline::{self, RunOptions, RunSummary};
 use depthfill::sinks::rerun::RerunTarget;
 use depthfill::StereoCamera;
 
+/// The shipped model, relative to the working directory (the repository root).
+const DEFAULT_INPAINTER: &str = "gan:models/depthfill-urban-v1.safetensors";
+
 /// Exit status when some frames were skipped or the log ended early (the rest was processed).
 const EXIT_PARTIAL: u8 = 2;
 /// Exit status when not a single frame could be processed.
@@ -63,6 +66,56 @@ Splits never share scenes: the scene seed is --seed plus 0 (train), 1000000 (val
     /// Synthesise a short street log and run the whole pipeline on it (the first thing to try).
     #[command(after_help = "Example:\n  depthfill demo --dir demo && rerun demo/demo.rrd")]
     Demo(DemoArgs),
+    /// Train the disparity GAN (checkpoints, resume, loss log, Rerun samples).
+    #[command(after_help = "Examples:\n  \
+depthfill train --out runs/full --variant full --width 16 --steps 20000\n  \
+depthfill train --out runs/full --resume --steps 40000\n  \
+depthfill train --out runs/mb --data path/to/pfm_folder --variant ca\n\n\
+Data: synth scenes of the train split rendered on the fly (default), or --data DIR: a synth \
+dataset split folder (disparity/, ground_truth/, mask/), Cityscapes 16-bit disparity PNGs or \
+Middlebury PFMs (random rectangle and stroke holes, original values as ground truth).")]
+    Train(TrainArgs),
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Output folder: latest/ checkpoint, generator_stepN.safetensors snapshots, losses.csv.
+    #[arg(long)]
+    out: PathBuf,
+    /// Paper variant: ca, ca-vl, sa-vl, full.
+    #[arg(long, default_value = "full")]
+    variant: String,
+    /// Base width c (reference 32; slimmer trains faster on a CPU).
+    #[arg(long, default_value_t = 16)]
+    width: usize,
+    /// Network input size (crops are resized to it), a multiple of 16.
+    #[arg(long, default_value_t = 128)]
+    size: usize,
+    #[arg(long, default_value_t = 20000)]
+    steps: usize,
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: usize,
+    /// Continue from OUT/latest.
+    #[arg(long)]
+    resume: bool,
+    /// Training data folder (default: synth scenes rendered on the fly).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Synth scenes in the pool (4 frames each).
+    #[arg(long, default_value_t = 150)]
+    synth_scenes: usize,
+    /// Synth render width (height is half).
+    #[arg(long, default_value_t = 512)]
+    synth_width: usize,
+    /// Rerun recording of validation samples at each checkpoint.
+    #[arg(long)]
+    rrd: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -103,14 +156,14 @@ struct DemoArgs {
     #[arg(long, default_value_t = 512)]
     height: usize,
     /// Inpainting method.
-    #[arg(long, default_value = "classical:harmonic")]
+    #[arg(long, default_value = DEFAULT_INPAINTER)]
     inpainter: String,
 }
 
 #[derive(Args)]
 struct CommonArgs {
-    /// Inpainting method: classical:harmonic or classical:row.
-    #[arg(long, default_value = "classical:harmonic")]
+    /// Inpainting method: gan:MODEL.safetensors, classical:harmonic or classical:row.
+    #[arg(long, default_value = DEFAULT_INPAINTER)]
     inpainter: String,
     /// Also fill pixels without a measurement, not only the masked obstacles.
     #[arg(long)]
@@ -242,6 +295,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Inpaint(a) => cmd_inpaint(a),
         Command::Synth(a) => cmd_synth(a),
         Command::Demo(a) => cmd_demo(a),
+        Command::Train(a) => cmd_train(a),
     }
 }
 
@@ -474,4 +528,38 @@ impl RunArgs {
             _ => unreachable!("parsed a run command"),
         }
     }
+}
+
+fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
+    use depthfill::inpaint::gan::train::{self, Source, TrainConfig};
+    use depthfill::inpaint::gan::Config;
+    let model = Config::variant(&a.variant, a.width, a.size)
+        .with_context(|| format!("unknown variant {:?}: expected ca, ca-vl, sa-vl or full", a.variant))?;
+    if a.size % 16 != 0 || a.width < 2 {
+        bail!("--size must be a multiple of 16 and --width at least 2");
+    }
+    let source = match &a.data {
+        Some(d) => Source::Folder(d.clone()),
+        None => Source::Synth { scenes: a.synth_scenes, width: a.synth_width, height: a.synth_width / 2, split: depthfill::synth::Split::Train },
+    };
+    let mut cfg = TrainConfig::new(model, source, a.out.clone());
+    cfg.steps = a.steps;
+    cfg.batch = a.batch;
+    cfg.lr = a.lr;
+    cfg.seed = a.seed;
+    cfg.checkpoint_every = a.checkpoint_every.max(1);
+    cfg.resume = a.resume;
+    cfg.rrd = a.rrd.clone();
+    let bar = frame_bar(a.steps, "train");
+    let t = std::time::Instant::now();
+    train::train(cfg, |step, l| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("l1 {:.4} vl {:.4} d {:.4}", l.l1, l.vl, l.d));
+        if step % 50 == 0 && bar.is_hidden() {
+            tracing::info!("step {step}: l1 {:.4} (hole {:.4}) vl {:.4} adv {:.4} d {:.4} gp {:.4}", l.l1, l.l1_hole, l.vl, l.adv, l.d, l.gp);
+        }
+    })?;
+    bar.finish_and_clear();
+    eprintln!("trained to step {} in {:.0} s; model: {}", a.steps, t.elapsed().as_secs_f64(), a.out.join("latest/generator.safetensors").display());
+    Ok(ExitCode::SUCCESS)
 }

@@ -26,6 +26,9 @@ pub struct MeshConfig {
     pub depth_jump: f32,
     /// Adaptive mode: largest relative depth deviation from the per-pixel surface.
     pub tolerance: f32,
+    /// Adaptive mode: disparity noise (px) the mesh need not follow; deviations below it never
+    /// add vertices. 0 for exact data.
+    pub noise_px: f32,
     /// Adaptive mode: spacing of the initial vertex lattice, pixels.
     pub lattice: usize,
     pub max_depth: f32,
@@ -36,6 +39,7 @@ impl Default for MeshConfig {
         MeshConfig {
             depth_jump: 0.05,
             tolerance: 0.005,
+            noise_px: 0.25,
             lattice: 32,
             max_depth: 80.0,
         }
@@ -182,15 +186,23 @@ pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, c
         return (Mesh::default(), stats);
     };
     let pix = |p: Point2<f64>| p.y as usize * w + p.x as usize;
-    // Refinement rounds: each bad triangle gets its worst pixel as a new vertex.
+    // Refinement rounds: each bad triangle gets its worst pixel as a new vertex. A triangle
+    // found good stays good while it exists, so only new triangles are scanned again.
+    let mut good = std::collections::HashSet::new();
     for _ in 0..64 {
         let mut inserts = Vec::new();
         for face in tri.inner_faces() {
-            let t = face.positions().map(pix);
-            let scan = scan_triangle(&s, w, t, cfg.tolerance);
-            if let Some(p) = scan.worst {
-                if !is_vertex[p] {
-                    inserts.push(p);
+            let mut t = face.positions().map(pix);
+            t.sort_unstable();
+            if good.contains(&t) {
+                continue;
+            }
+            let scan = scan_triangle(&s, w, t, cfg.tolerance, cfg.noise_px);
+            match scan.worst {
+                Some(p) if !is_vertex[p] => inserts.push(p),
+                Some(_) => {}
+                None => {
+                    good.insert(t);
                 }
             }
         }
@@ -220,7 +232,7 @@ pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, c
         if jump(z[0], z[1], len(0, 1), tau) || jump(z[1], z[2], len(1, 2), tau) || jump(z[0], z[2], len(0, 2), tau) {
             continue;
         }
-        let scan = scan_triangle(&s, w, t, f32::INFINITY);
+        let scan = scan_triangle(&s, w, t, f32::INFINITY, f32::INFINITY);
         if scan.invalid > 0 {
             continue;
         }
@@ -264,8 +276,9 @@ struct Scan {
 }
 
 /// Visits the pixels inside triangle `t` (pixel indices) and compares each pixel's depth with
-/// the affine interpolation of disparity from the corners.
-fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32) -> Scan {
+/// the affine interpolation of disparity from the corners. A pixel is bad when its relative
+/// depth deviation exceeds `tolerance` and its disparity deviation exceeds `noise_px`.
+fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px: f32) -> Scan {
     let p = t.map(|i| ((i % w) as f32, (i / w) as f32, s.d.data[i]));
     let det = (p[1].1 - p[2].1) * (p[0].0 - p[2].0) + (p[2].0 - p[1].0) * (p[0].1 - p[2].1);
     let mut scan = Scan::default();
@@ -300,7 +313,7 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32) -> Scan {
             scan.covered += 1;
             scan.dev_sum += dev as f64;
             scan.dev_max = scan.dev_max.max(dev);
-            if dev > worst_dev {
+            if dev > worst_dev && (d_interp - s.d.data[i]).abs() > noise_px {
                 worst_dev = dev;
                 scan.worst = Some(i);
             }
@@ -370,7 +383,7 @@ mod tests {
                 d.set(u, v, 45.0 - 0.03 * u as f32 + 0.01 * v as f32);
             }
         }
-        let c = MeshConfig { max_depth: 1000.0, ..MeshConfig::default() };
+        let c = MeshConfig { max_depth: 1000.0, noise_px: 0.0, ..MeshConfig::default() };
         let grid = grid_mesh(&d, &cam(), None, &c);
         let (adaptive, stats) = adaptive_mesh(&d, &cam(), None, &c);
         assert!(

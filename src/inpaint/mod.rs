@@ -4,6 +4,7 @@
 //! neither data nor unknowns.
 
 pub mod classical;
+pub mod gan;
 
 use std::sync::Arc;
 
@@ -18,13 +19,14 @@ pub trait Inpainter: Send + Sync {
     fn inpaint(&self, disparity: &Disparity, hole: &Mask) -> Result<Disparity>;
 }
 
-/// Parses `classical:harmonic`, `classical:row` (and `gan:PATH` once a model exists).
+/// Parses `gan:PATH`, `classical:harmonic` or `classical:row`.
 pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
     match spec.split_once(':') {
         Some(("classical", "harmonic")) => Ok(Arc::new(classical::Harmonic::default())),
         Some(("classical", "row")) => Ok(Arc::new(classical::RowBackground)),
+        Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(std::path::Path::new(path))?)),
         _ => Err(Error::Invalid(format!(
-            "unknown inpainter {spec:?}: expected classical:harmonic or classical:row"
+            "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic or classical:row"
         ))),
     }
 }

@@ -1,0 +1,138 @@
+//! Crops for the network: resizing with invalid pixels, normalisation to [−1, 1], holes.
+//! Shared by training and inference so both see the same kind of input.
+
+use crate::disparity::{Disparity, Mask};
+
+/// Resizes a `w0`×`h0` window at (`x0`, `y0`) of `d` to `n`×`m` with bilinear weights over
+/// valid pixels only (an output pixel with no valid source stays 0 = invalid).
+pub fn resize_valid(d: &Disparity, x0: usize, y0: usize, w0: usize, h0: usize, n: usize, m: usize) -> Vec<f32> {
+    let mut out = vec![0f32; n * m];
+    let (sx, sy) = (w0 as f32 / n as f32, h0 as f32 / m as f32);
+    for j in 0..m {
+        let fy = ((j as f32 + 0.5) * sy - 0.5).clamp(0.0, (h0 - 1) as f32);
+        let (ya, ty) = (fy.floor() as usize, fy.fract());
+        let yb = (ya + 1).min(h0 - 1);
+        for i in 0..n {
+            let fx = ((i as f32 + 0.5) * sx - 0.5).clamp(0.0, (w0 - 1) as f32);
+            let (xa, tx) = (fx.floor() as usize, fx.fract());
+            let xb = (xa + 1).min(w0 - 1);
+            let mut acc = 0f32;
+            let mut wsum = 0f32;
+            for (x, y, wt) in [(xa, ya, (1.0 - tx) * (1.0 - ty)), (xb, ya, tx * (1.0 - ty)), (xa, yb, (1.0 - tx) * ty), (xb, yb, tx * ty)] {
+                let v = d.get(x0 + x, y0 + y);
+                if v > 0.0 && wt > 0.0 {
+                    acc += v * wt;
+                    wsum += wt;
+                }
+            }
+            if wsum > 1e-6 {
+                out[j * n + i] = acc / wsum;
+            }
+        }
+    }
+    out
+}
+
+/// Resizes a mask window: an output pixel is set when any source pixel in its footprint is.
+pub fn resize_mask(mask: &Mask, x0: usize, y0: usize, w0: usize, h0: usize, n: usize, m: usize) -> Vec<f32> {
+    let mut out = vec![0f32; n * m];
+    for j in 0..m {
+        let ya = j * h0 / m;
+        let yb = ((j + 1) * h0).div_ceil(m).min(h0).max(ya + 1);
+        for i in 0..n {
+            let xa = i * w0 / n;
+            let xb = ((i + 1) * w0).div_ceil(n).min(w0).max(xa + 1);
+            let hit = (ya..yb).any(|y| (xa..xb).any(|x| mask.get(x0 + x, y0 + y) != 0));
+            out[j * n + i] = hit as u8 as f32;
+        }
+    }
+    out
+}
+
+/// Affine map of a crop's disparity to [−1, 1], from its valid known pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Normaliser {
+    pub mid: f32,
+    pub half: f32,
+}
+
+impl Normaliser {
+    /// From the values of valid (> 0) pixels outside the hole; None when fewer than
+    /// `min_valid` such pixels exist. The range gets a margin for hidden values beyond it.
+    pub fn fit(values: &[f32], hole: &[f32], min_valid: usize) -> Option<Self> {
+        let mut lo = f32::MAX;
+        let mut hi = f32::MIN;
+        let mut n = 0;
+        for (v, h) in values.iter().zip(hole) {
+            if *v > 0.0 && *h == 0.0 {
+                lo = lo.min(*v);
+                hi = hi.max(*v);
+                n += 1;
+            }
+        }
+        (n >= min_valid).then(|| Normaliser { mid: 0.5 * (lo + hi), half: (0.5 * (hi - lo) * 1.25).max(1.0) })
+    }
+    #[inline]
+    pub fn forward(&self, d: f32) -> f32 {
+        ((d - self.mid) / self.half).clamp(-1.0, 1.0)
+    }
+    #[inline]
+    pub fn inverse(&self, x: f32) -> f32 {
+        x * self.half + self.mid
+    }
+}
+
+/// Bilinear resize of a dense `n`×`m` grid to `w`×`h`.
+pub fn resize_dense(src: &[f32], n: usize, m: usize, w: usize, h: usize) -> Vec<f32> {
+    let mut out = vec![0f32; w * h];
+    let (sx, sy) = (n as f32 / w as f32, m as f32 / h as f32);
+    for y in 0..h {
+        let fy = ((y as f32 + 0.5) * sy - 0.5).clamp(0.0, (m - 1) as f32);
+        let (ya, ty) = (fy.floor() as usize, fy.fract());
+        let yb = (ya + 1).min(m - 1);
+        for x in 0..w {
+            let fx = ((x as f32 + 0.5) * sx - 0.5).clamp(0.0, (n - 1) as f32);
+            let (xa, tx) = (fx.floor() as usize, fx.fract());
+            let xb = (xa + 1).min(n - 1);
+            out[y * w + x] = src[ya * n + xa] * (1.0 - tx) * (1.0 - ty)
+                + src[ya * n + xb] * tx * (1.0 - ty)
+                + src[yb * n + xa] * (1.0 - tx) * ty
+                + src[yb * n + xb] * tx * ty;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resizing_keeps_a_linear_ramp_and_ignores_invalid_pixels() {
+        let mut d = Disparity::new(64, 32);
+        for y in 0..32 {
+            for x in 0..64 {
+                d.set(x, y, 10.0 + x as f32 * 0.5);
+            }
+        }
+        d.set(10, 10, 0.0);
+        let r = resize_valid(&d, 0, 0, 64, 32, 32, 16);
+        for i in 1..31 {
+            let want = 10.0 + (2 * i) as f32 * 0.5 + 0.25;
+            // The output pixel next to the invalid one averages its three valid neighbours.
+            let tol = if i == 5 { 0.1 } else { 1e-3 };
+            assert!((r[5 * 32 + i] - want).abs() < tol, "{} vs {want}", r[5 * 32 + i]);
+        }
+        assert!(r.iter().all(|v| *v > 0.0));
+    }
+
+    #[test]
+    fn normaliser_maps_the_context_into_the_unit_range() {
+        let vals = [5.0, 10.0, 0.0, 15.0];
+        let hole = [0.0, 0.0, 0.0, 1.0];
+        let n = Normaliser::fit(&vals, &hole, 2).unwrap();
+        assert_eq!(n.mid, 7.5);
+        assert!((n.forward(5.0) + 0.8).abs() < 1e-6);
+        assert!((n.inverse(n.forward(9.0)) - 9.0).abs() < 1e-5);
+    }
+}

@@ -1,0 +1,167 @@
+//! im2col (`Unfold`) and col2im (`Fold`) as candle custom ops, each the other's adjoint, so
+//! their backward passes are each other and second-order gradients (the gradient penalty)
+//! work. Written as plain loops: one allocation per call, cache-friendly, parallel over
+//! (batch, channel). Convolutions become one matrix product on top (see `layers::Conv`).
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, WithDType};
+use rayon::prelude::*;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Geometry {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub dilation: usize,
+    pub pad: usize,
+}
+
+impl Geometry {
+    pub fn out_hw(&self) -> (usize, usize) {
+        let span = self.dilation * (self.k - 1) + 1;
+        ((self.h + 2 * self.pad - span) / self.stride + 1, (self.w + 2 * self.pad - span) / self.stride + 1)
+    }
+    /// Visits (column index within a channel block, image index within a channel plane) of
+    /// every in-bounds tap.
+    #[inline]
+    fn for_each(&self, mut f: impl FnMut(usize, usize)) {
+        let (ho, wo) = self.out_hw();
+        let kk = self.k * self.k;
+        for t in 0..kk {
+            let (ky, kx) = (t / self.k, t % self.k);
+            for oy in 0..ho {
+                let iy = (oy * self.stride + ky * self.dilation) as isize - self.pad as isize;
+                if iy < 0 || iy >= self.h as isize {
+                    continue;
+                }
+                for ox in 0..wo {
+                    let ix = (ox * self.stride + kx * self.dilation) as isize - self.pad as isize;
+                    if ix < 0 || ix >= self.w as isize {
+                        continue;
+                    }
+                    f((t * ho + oy) * wo + ox, iy as usize * self.w + ix as usize);
+                }
+            }
+        }
+    }
+}
+
+fn contiguous<'a, T: WithDType>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s[a..b]),
+        None => candle_core::bail!("im2col: input must be contiguous"),
+    }
+}
+
+/// [B, C, H, W] → [B, C·k·k, Ho·Wo].
+pub struct Unfold(pub Geometry);
+/// [B, C·k·k, Ho·Wo] → [B, C, H, W], summing overlapping taps.
+pub struct Fold(pub Geometry);
+
+fn unfold_impl<T: WithDType + Send + Sync>(g: &Geometry, x: &[T], b: usize) -> Vec<T> {
+    let (ho, wo) = g.out_hw();
+    let block = g.k * g.k * ho * wo;
+    let plane = g.h * g.w;
+    let mut out = vec![T::zero(); b * g.c * block];
+    out.par_chunks_mut(block).zip(x.par_chunks(plane)).for_each(|(o, xi)| g.for_each(|col, pix| o[col] = xi[pix]));
+    out
+}
+
+fn fold_impl<T: WithDType + Send + Sync>(g: &Geometry, cols: &[T], b: usize) -> Vec<T> {
+    let (ho, wo) = g.out_hw();
+    let block = g.k * g.k * ho * wo;
+    let plane = g.h * g.w;
+    let mut out = vec![T::zero(); b * g.c * plane];
+    out.par_chunks_mut(plane).zip(cols.par_chunks(block)).for_each(|(o, ci)| g.for_each(|col, pix| o[pix] += ci[col]));
+    out
+}
+
+impl CustomOp1 for Unfold {
+    fn name(&self) -> &'static str {
+        "unfold"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        let (b, c, h, w) = l.shape().dims4()?;
+        if (c, h, w) != (g.c, g.h, g.w) {
+            candle_core::bail!("unfold: input {:?} does not match {g:?}", l.shape());
+        }
+        let (ho, wo) = g.out_hw();
+        let shape = Shape::from((b, c * g.k * g.k, ho * wo));
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(unfold_impl(g, contiguous(v, l)?, b)),
+            CpuStorage::F64(v) => CpuStorage::F64(unfold_impl(g, contiguous(v, l)?, b)),
+            _ => candle_core::bail!("unfold: only f32 and f64"),
+        };
+        Ok((out, shape))
+    }
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1(Fold(self.0))?))
+    }
+}
+
+impl CustomOp1 for Fold {
+    fn name(&self) -> &'static str {
+        "fold"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        let (b, ck, p) = l.shape().dims3()?;
+        let (ho, wo) = g.out_hw();
+        if ck != g.c * g.k * g.k || p != ho * wo {
+            candle_core::bail!("fold: input {:?} does not match {g:?}", l.shape());
+        }
+        let shape = Shape::from((b, g.c, g.h, g.w));
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(fold_impl(g, contiguous(v, l)?, b)),
+            CpuStorage::F64(v) => CpuStorage::F64(fold_impl(g, contiguous(v, l)?, b)),
+            _ => candle_core::bail!("fold: only f32 and f64"),
+        };
+        Ok((out, shape))
+    }
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1(Unfold(self.0))?))
+    }
+}
+
+pub fn unfold(x: &Tensor, k: usize, stride: usize, dilation: usize, pad: usize) -> Result<Tensor> {
+    let (_, c, h, w) = x.dims4()?;
+    x.contiguous()?.apply_op1(Unfold(Geometry { c, h, w, k, stride, dilation, pad }))
+}
+
+/// col2im back to a `c`×`h`×`w` image (a transposed convolution's scatter).
+pub fn fold(cols: &Tensor, c: usize, h: usize, w: usize, k: usize, stride: usize, dilation: usize, pad: usize) -> Result<Tensor> {
+    cols.contiguous()?.apply_op1(Fold(Geometry { c, h, w, k, stride, dilation, pad }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn fold_is_the_adjoint_of_unfold() {
+        // <unfold(x), y> = <x, fold(y)> for random x, y.
+        let dev = Device::Cpu;
+        let g = Geometry { c: 3, h: 9, w: 11, k: 3, stride: 2, dilation: 1, pad: 1 };
+        let x = Tensor::randn(0f64, 1.0, (2, 3, 9, 11), &dev).unwrap();
+        let ux = x.apply_op1(Unfold(g)).unwrap();
+        let y = Tensor::randn(0f64, 1.0, ux.shape(), &dev).unwrap();
+        let lhs = (ux * &y).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        let rhs = (x * y.apply_op1(Fold(g)).unwrap()).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!((lhs - rhs).abs() < 1e-9 * lhs.abs().max(1.0), "{lhs} vs {rhs}");
+    }
+
+    #[test]
+    fn second_order_gradients_flow_through_unfold() {
+        // f(x) = Σ unfold(x)² ⇒ ∇f = 2·fold(unfold(x)); ‖∇f‖² is differentiable in x.
+        std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, 6, 6), &dev).unwrap()).unwrap();
+        let f = unfold(x.as_tensor(), 3, 1, 1, 1).unwrap().sqr().unwrap().sum_all().unwrap();
+        let g = f.backward().unwrap().get(x.as_tensor()).unwrap().clone();
+        let gg = g.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(gg.get(x.as_tensor()).is_some());
+    }
+}

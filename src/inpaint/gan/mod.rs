@@ -1,0 +1,246 @@
+//! The disparity GAN (DESIGN §5): DeepFill v1 / contextual attention with the paper's
+//! surface-normal additions, its training, and inference behind the [`Inpainter`] trait.
+
+pub mod adam;
+pub mod attention;
+pub mod critic;
+pub mod data;
+pub mod im2col;
+pub mod layers;
+pub mod model;
+pub mod normals;
+pub mod train;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+pub use model::{Config, Generator};
+
+use super::{check_inputs, Inpainter};
+use crate::disparity::{Disparity, Mask};
+use crate::error::{Error, Result};
+
+/// Metadata key of the model configuration in a weights file.
+pub const META_CONFIG: &str = "depthfill.config";
+pub const META_STEP: &str = "depthfill.step";
+
+/// Writes tensors as safetensors with the model configuration in the metadata.
+pub fn save_weights(path: &Path, tensors: &HashMap<String, Tensor>, cfg: &Config, step: usize) -> Result<()> {
+    let mut meta = HashMap::new();
+    meta.insert(META_CONFIG.to_string(), serde_json::to_string(cfg).expect("config serialises"));
+    meta.insert(META_STEP.to_string(), step.to_string());
+    let mut items: Vec<(&String, &Tensor)> = tensors.iter().collect();
+    items.sort_by(|a, b| a.0.cmp(b.0));
+    let tmp = path.with_extension("tmp");
+    safetensors::serialize_to_file(items, Some(meta), &tmp).map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Reads a weights file's configuration and training step from its metadata.
+pub fn read_config(path: &Path, bytes: &[u8]) -> Result<(Config, usize)> {
+    let bad = |m: String| Error::Model(format!("{}: {m}", path.display()));
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    let info = meta.metadata().as_ref().ok_or_else(|| bad("no depthfill metadata (was it written by `depthfill train`?)".into()))?;
+    let cfg = info.get(META_CONFIG).ok_or_else(|| bad(format!("metadata lacks {META_CONFIG}")))?;
+    let cfg: Config = serde_json::from_str(cfg).map_err(|e| bad(format!("bad {META_CONFIG}: {e}")))?;
+    if cfg.width < 2 || cfg.size < 16 || cfg.size % 16 != 0 {
+        return Err(bad(format!("implausible configuration {cfg:?}")));
+    }
+    let step = info.get(META_STEP).and_then(|s| s.parse().ok()).unwrap_or(0);
+    Ok((cfg, step))
+}
+
+/// Loads a generator; corrupt files and tensors of the wrong shape are clear errors.
+pub fn load_generator(path: &Path, device: &Device) -> Result<(Generator, usize)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let (cfg, step) = read_config(path, &bytes)?;
+    let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, device)
+        .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
+    let g = Generator::new(cfg, vb).map_err(|e| Error::Model(format!("{}: weights do not fit the {} model of width {}: {e}", path.display(), cfg.variant_name(), cfg.width)))?;
+    Ok((g, step))
+}
+
+/// GAN inpainting of whole frames: each connected hole region (dilated a few pixels) is cut
+/// out with context, normalised, resized to the network size, inpainted in batches, and
+/// pasted back into the hole only.
+pub struct GanInpainter {
+    path: PathBuf,
+    generator: Generator,
+    device: Device,
+    /// Pixels of dilation around each region.
+    pub dilate: usize,
+    /// Crop side = `context` × the region's larger side.
+    pub context: f32,
+    pub batch: usize,
+}
+
+impl GanInpainter {
+    pub fn load(path: &Path) -> Result<Self> {
+        let device = Device::Cpu;
+        let (generator, _) = load_generator(path, &device)?;
+        Ok(GanInpainter { path: path.to_path_buf(), generator, device, dilate: 3, context: 2.0, batch: 8 })
+    }
+
+    pub fn config(&self) -> &Config {
+        self.generator.config()
+    }
+
+    /// Runs the network on prepared crops: `x`, `mask` are B×N×N, returns the refined output.
+    pub fn run_batch(&self, x: &[f32], mask: &[f32], b: usize) -> Result<Vec<f32>> {
+        let n = self.config().size;
+        let xt = Tensor::from_slice(x, (b, 1, n, n), &self.device)?;
+        let mt = Tensor::from_slice(mask, (b, 1, n, n), &self.device)?;
+        let (_, fine) = self.generator.forward(&xt, &mt)?;
+        Ok(fine.flatten_all()?.to_vec1()?)
+    }
+}
+
+/// 8-connected components of `m`: (pixel indices, bbox x0, y0, x1, y1 exclusive).
+pub fn components(m: &Mask) -> Vec<(Vec<usize>, [usize; 4])> {
+    let (w, h) = (m.width, m.height);
+    let mut seen = vec![false; w * h];
+    let mut out = Vec::new();
+    for start in 0..w * h {
+        if m.data[start] == 0 || seen[start] {
+            continue;
+        }
+        let mut stack = vec![start];
+        seen[start] = true;
+        let mut px = Vec::new();
+        let mut bb = [usize::MAX, usize::MAX, 0, 0];
+        while let Some(p) = stack.pop() {
+            px.push(p);
+            let (x, y) = (p % w, p / w);
+            bb = [bb[0].min(x), bb[1].min(y), bb[2].max(x + 1), bb[3].max(y + 1)];
+            for dy in -1i64..=1 {
+                for dx in -1i64..=1 {
+                    let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+                    if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                        continue;
+                    }
+                    let q = ny as usize * w + nx as usize;
+                    if m.data[q] != 0 && !seen[q] {
+                        seen[q] = true;
+                        stack.push(q);
+                    }
+                }
+            }
+        }
+        out.push((px, bb));
+    }
+    out
+}
+
+/// Square dilation by `r` pixels.
+pub fn dilate(m: &Mask, r: usize) -> Mask {
+    let (w, h) = (m.width, m.height);
+    let mut rows = m.clone();
+    for y in 0..h {
+        for x in 0..w {
+            if (x.saturating_sub(r)..(x + r + 1).min(w)).any(|xx| m.data[y * w + xx] != 0) {
+                rows.data[y * w + x] = 255;
+            }
+        }
+    }
+    let mut out = rows.clone();
+    for y in 0..h {
+        for x in 0..w {
+            if (y.saturating_sub(r)..(y + r + 1).min(h)).any(|yy| rows.data[yy * w + x] != 0) {
+                out.data[y * w + x] = 255;
+            }
+        }
+    }
+    out
+}
+
+struct Region {
+    pixels: Vec<usize>,
+    x0: usize,
+    y0: usize,
+    cw: usize,
+    ch: usize,
+    norm: data::Normaliser,
+}
+
+impl Inpainter for GanInpainter {
+    fn name(&self) -> String {
+        format!("gan:{}", self.path.display())
+    }
+
+    fn inpaint(&self, d: &Disparity, hole: &Mask) -> Result<Disparity> {
+        check_inputs(d, hole)?;
+        let (w, h) = (d.width, d.height);
+        let n = self.config().size;
+        let grown = dilate(hole, self.dilate);
+        let mut known = d.clone();
+        for (v, m) in known.data.iter_mut().zip(&grown.data) {
+            if *m != 0 {
+                *v = 0.0;
+            }
+        }
+        let mut out = d.clone();
+        for (v, m) in out.data.iter_mut().zip(&hole.data) {
+            if *m != 0 {
+                *v = 0.0;
+            }
+        }
+        let mut regions = Vec::new();
+        let (mut xs, mut ms) = (Vec::new(), Vec::new());
+        let mut fallback = Mask::new(w, h);
+        for (pixels, bb) in components(&grown) {
+            let side = (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
+            let (cw, ch) = (side.min(w), side.min(h));
+            let cx = (bb[0] + bb[2]) / 2;
+            let cy = (bb[1] + bb[3]) / 2;
+            let x0 = cx.saturating_sub(cw / 2).min(w - cw);
+            let y0 = cy.saturating_sub(ch / 2).min(h - ch);
+            let x = data::resize_valid(&known, x0, y0, cw, ch, n, n);
+            let mut m = data::resize_mask(&grown, x0, y0, cw, ch, n, n);
+            for (mv, xv) in m.iter_mut().zip(&x) {
+                if *xv <= 0.0 {
+                    *mv = 1.0;
+                }
+            }
+            let Some(norm) = data::Normaliser::fit(&x, &m, n * n / 20) else {
+                // Too little valid context for the network: leave it to the harmonic fill.
+                for &p in &pixels {
+                    if hole.data[p] != 0 {
+                        fallback.data[p] = 255;
+                    }
+                }
+                continue;
+            };
+            xs.extend(x.iter().zip(&m).map(|(v, mv)| if *mv > 0.0 { 0.0 } else { norm.forward(*v) }));
+            ms.extend(m);
+            regions.push(Region { pixels, x0, y0, cw, ch, norm });
+        }
+        for (chunk_i, chunk) in regions.chunks(self.batch).enumerate() {
+            let b = chunk.len();
+            let off = chunk_i * self.batch * n * n;
+            let y = self.run_batch(&xs[off..off + b * n * n], &ms[off..off + b * n * n], b)?;
+            for (k, r) in chunk.iter().enumerate() {
+                let net = &y[k * n * n..(k + 1) * n * n];
+                let up = data::resize_dense(net, n, n, r.cw, r.ch);
+                for &p in &r.pixels {
+                    if hole.data[p] == 0 {
+                        continue;
+                    }
+                    let (px, py) = (p % w - r.x0, p / w - r.y0);
+                    out.data[p] = r.norm.inverse(up[py * r.cw + px]).max(0.0);
+                }
+            }
+        }
+        if fallback.count() > 0 {
+            let filled = super::classical::Harmonic::default().inpaint(&out, &fallback)?;
+            for (i, m) in fallback.data.iter().enumerate() {
+                if *m != 0 {
+                    out.data[i] = filled.data[i];
+                }
+            }
+        }
+        Ok(out)
+    }
+}
