@@ -24,7 +24,14 @@ pub struct StereoCamera {
 impl StereoCamera {
     /// Rejects cameras that cannot reproject (zero, negative or non-finite values).
     pub fn validate(&self) -> Result<()> {
-        let all = [self.fx, self.fy, self.cx, self.cy, self.baseline, self.doffs];
+        let all = [
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.baseline,
+            self.doffs,
+        ];
         if all.iter().any(|v| !v.is_finite()) {
             return Err(Error::Calib(format!("non-finite value in {self:?}")));
         }
@@ -167,7 +174,10 @@ pub fn parse_cityscapes_json(text: &str) -> Result<StereoCamera> {
 fn numbers(s: &str) -> Result<Vec<f64>> {
     s.split(|c: char| c.is_whitespace() || c == ',' || c == ';' || c == '[' || c == ']')
         .filter(|t| !t.is_empty())
-        .map(|t| t.parse::<f64>().map_err(|_| calib_err(format!("not a number: {t:?}"))))
+        .map(|t| {
+            t.parse::<f64>()
+                .map_err(|_| calib_err(format!("not a number: {t:?}")))
+        })
         .collect()
 }
 
@@ -194,7 +204,8 @@ pub fn parse_kitti(text: &str) -> Result<StereoCamera> {
 
 /// Middlebury 2014 `calib.txt`: cam0/cam1 intrinsics, doffs, baseline in millimetres.
 pub fn parse_middlebury(text: &str) -> Result<StereoCamera> {
-    let get = |key: &str| key_value(text, key, '=').ok_or_else(|| calib_err(format!("missing {key}")));
+    let get =
+        |key: &str| key_value(text, key, '=').ok_or_else(|| calib_err(format!("missing {key}")));
     let k = numbers(get("cam0")?)?;
     if k.len() != 9 {
         return Err(calib_err("cam0 must be a 3×3 matrix"));
@@ -267,7 +278,9 @@ mod tests {
     use super::*;
 
     fn sample(name: &str) -> std::path::PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("calib").join(name)
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("calib")
+            .join(name)
     }
 
     #[test]

@@ -102,7 +102,9 @@ impl Grid<u8> {
 
 pub fn check_size(width: usize, height: usize, what: &str) -> Result<()> {
     if width == 0 || height == 0 {
-        return Err(Error::Invalid(format!("{what}: empty image {width}×{height}")));
+        return Err(Error::Invalid(format!(
+            "{what}: empty image {width}×{height}"
+        )));
     }
     match width.checked_mul(height) {
         Some(n) if n <= MAX_PIXELS => Ok(()),
@@ -178,8 +180,11 @@ pub fn read_pfm(path: &Path) -> Result<Disparity> {
     let scale: f32 = tokens[3].parse().map_err(|_| bad("scale"))?;
     check_size(width, height, &path.display().to_string())?;
     let mut raw = vec![0u8; width * height * channels * 4];
-    r.read_exact(&mut raw)
-        .map_err(|_| bad(&format!("data shorter than {width}×{height}×{channels} floats")))?;
+    r.read_exact(&mut raw).map_err(|_| {
+        bad(&format!(
+            "data shorter than {width}×{height}×{channels} floats"
+        ))
+    })?;
     let mut out = Disparity::new(width, height);
     for y in 0..height {
         let src_row = height - 1 - y;
@@ -230,7 +235,10 @@ pub fn read_png_disparity(path: &Path, scale: PngScale) -> Result<Disparity> {
         other => {
             return Err(Error::format(
                 path,
-                format!("disparity PNG must be 8- or 16-bit grey, found {:?}", other.color()),
+                format!(
+                    "disparity PNG must be 8- or 16-bit grey, found {:?}",
+                    other.color()
+                ),
             ))
         }
     };
@@ -239,9 +247,11 @@ pub fn read_png_disparity(path: &Path, scale: PngScale) -> Result<Disparity> {
 
 pub fn write_png_disparity(path: &Path, d: &Disparity, scale: PngScale) -> Result<()> {
     let raw: Vec<u16> = d.data.iter().map(|&v| scale.encode(v)).collect();
-    let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(d.width as u32, d.height as u32, raw)
-        .expect("buffer matches size");
-    img.save(path).map_err(|e| Error::format(path, e.to_string()))
+    let img =
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(d.width as u32, d.height as u32, raw)
+            .expect("buffer matches size");
+    img.save(path)
+        .map_err(|e| Error::format(path, e.to_string()))
 }
 
 /// Reads disparity by extension: `.pfm`, or `.png` with `scale` for 16-bit files.
@@ -249,7 +259,10 @@ pub fn read_disparity(path: &Path, scale: PngScale) -> Result<Disparity> {
     match ext(path).as_deref() {
         Some("pfm") => read_pfm(path),
         Some("png") => read_png_disparity(path, scale),
-        _ => Err(Error::format(path, "unknown disparity format: expected .pfm or .png")),
+        _ => Err(Error::format(
+            path,
+            "unknown disparity format: expected .pfm or .png",
+        )),
     }
 }
 
@@ -257,7 +270,10 @@ pub fn write_disparity(path: &Path, d: &Disparity, scale: PngScale) -> Result<()
     match ext(path).as_deref() {
         Some("pfm") => write_pfm(path, d),
         Some("png") => write_png_disparity(path, d, scale),
-        _ => Err(Error::format(path, "unknown output format: expected .pfm or .png")),
+        _ => Err(Error::format(
+            path,
+            "unknown output format: expected .pfm or .png",
+        )),
     }
 }
 
@@ -272,8 +288,16 @@ pub fn read_mask(path: &Path, labels: &[u16]) -> Result<Mask> {
         .map_err(|e| Error::format(path, e.to_string()))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let pick = |v: u16| -> u8 {
-        let hit = if labels.is_empty() { v != 0 } else { labels.contains(&v) };
-        if hit { 255 } else { 0 }
+        let hit = if labels.is_empty() {
+            v != 0
+        } else {
+            labels.contains(&v)
+        };
+        if hit {
+            255
+        } else {
+            0
+        }
     };
     let data: Vec<u8> = match img {
         image::DynamicImage::ImageLuma16(g) => g.into_raw().into_iter().map(pick).collect(),
@@ -290,11 +314,13 @@ pub fn read_mask(path: &Path, labels: &[u16]) -> Result<Mask> {
 pub fn write_mask_png(path: &Path, m: &Mask) -> Result<()> {
     let img = image::GrayImage::from_raw(m.width as u32, m.height as u32, m.data.clone())
         .expect("buffer matches size");
-    img.save(path).map_err(|e| Error::format(path, e.to_string()))
+    img.save(path)
+        .map_err(|e| Error::format(path, e.to_string()))
 }
 
 fn ext(path: &Path) -> Option<String> {
-    path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase())
+    path.extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
 }
 
 #[cfg(test)]

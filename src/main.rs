@@ -268,7 +268,10 @@ fn parse_duration_ns(s: &str) -> Result<u64, String> {
     } else {
         (s, 1e9)
     };
-    let v: f64 = num.trim().parse().map_err(|_| format!("not a duration: {s:?} (e.g. 5ms)"))?;
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("not a duration: {s:?} (e.g. 5ms)"))?;
     if !(v >= 0.0 && v.is_finite()) {
         return Err(format!("duration must be non-negative: {s:?}"));
     }
@@ -278,7 +281,11 @@ fn parse_duration_ns(s: &str) -> Result<u64, String> {
 fn main() -> ExitCode {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("depthfill=info,warn"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
     let cli = Cli::parse();
     match dispatch(cli) {
         Ok(code) => code,
@@ -301,7 +308,9 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
 
 fn load_calib(p: &Option<PathBuf>) -> Result<Option<StereoCamera>> {
     p.as_ref()
-        .map(|p| StereoCamera::load(p).with_context(|| format!("loading calibration {}", p.display())))
+        .map(|p| {
+            StereoCamera::load(p).with_context(|| format!("loading calibration {}", p.display()))
+        })
         .transpose()
 }
 
@@ -329,7 +338,11 @@ fn cmd_run(a: RunArgs) -> Result<ExitCode> {
     let opts = RunOptions {
         input: a.log.clone(),
         assembler: AssemblerConfig {
-            topics: TopicFlags { disparity: a.disparity_topic, mask: a.mask_topic, camera_info: a.camera_info_topic },
+            topics: TopicFlags {
+                disparity: a.disparity_topic,
+                mask: a.mask_topic,
+                camera_info: a.camera_info_topic,
+            },
             stamp_tolerance_ns: a.stamp_tolerance,
             calib: load_calib(&a.common.calib)?,
             png_scale: a.common.png_scale,
@@ -338,7 +351,10 @@ fn cmd_run(a: RunArgs) -> Result<ExitCode> {
         inpainter: inpaint::from_spec(&a.common.inpainter)?,
         fill_invalid: a.common.fill_invalid,
         mesh: a.mesh,
-        mesh_config: MeshConfig { max_depth: a.common.max_depth, ..MeshConfig::default() },
+        mesh_config: MeshConfig {
+            max_depth: a.common.max_depth,
+            ..MeshConfig::default()
+        },
         rerun: rerun.clone(),
         out_mcap: a.out.clone(),
         out_prefix: a.out_prefix,
@@ -350,7 +366,8 @@ fn cmd_run(a: RunArgs) -> Result<ExitCode> {
     let summary = pipeline::run(opts).with_context(|| format!("processing {}", a.log.display()))?;
     report(&summary);
     if let Some(p) = &a.summary_json {
-        std::fs::write(p, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&summary)?)
+            .with_context(|| format!("writing {}", p.display()))?;
     }
     if let Some(RerunTarget::File(p)) = &rerun {
         eprintln!("rerun recording: {}", p.display());
@@ -423,13 +440,25 @@ fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
         frame_id: String::new(),
         disparity: d,
         mask: Some(mask),
-        camera: cam.unwrap_or(StereoCamera { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, baseline: 1.0, doffs: 0.0 }),
+        camera: cam.unwrap_or(StereoCamera {
+            fx: 1.0,
+            fy: 1.0,
+            cx: 0.0,
+            cy: 0.0,
+            baseline: 1.0,
+            doffs: 0.0,
+        }),
     };
     let hole = pipeline::hole_mask(&frame, a.common.fill_invalid).expect("mask given");
     let t = std::time::Instant::now();
     let filled = inpainter.inpaint(&frame.disparity, &hole)?;
     let secs = t.elapsed().as_secs_f64();
-    let unfilled = hole.data.iter().zip(&filled.data).filter(|(h, v)| **h != 0 && **v <= 0.0).count();
+    let unfilled = hole
+        .data
+        .iter()
+        .zip(&filled.data)
+        .filter(|(h, v)| **h != 0 && **v <= 0.0)
+        .count();
     disparity::write_disparity(&a.out, &filled, a.common.png_scale)?;
     eprintln!(
         "{}: filled {} of {} hole pixels in {:.3} s with {} → {}",
@@ -449,7 +478,12 @@ fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
         }
         let cloud = geometry::reproject(&filled, &cam, Some(&filled_px), a.common.max_depth);
         depthfill::sinks::ply::write_cloud(ply, &cloud)?;
-        eprintln!("{}: {} points ({} filled)", ply.display(), cloud.len(), cloud.filled_count());
+        eprintln!(
+            "{}: {} points ({} filled)",
+            ply.display(),
+            cloud.len(),
+            cloud.filled_count()
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -460,8 +494,10 @@ fn frame_bar(n: usize, what: &str) -> indicatif::ProgressBar {
         return indicatif::ProgressBar::hidden();
     }
     indicatif::ProgressBar::new(n as u64).with_style(
-        indicatif::ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} frames  {{per_sec}}  ETA {{eta}}"))
-            .expect("valid template"),
+        indicatif::ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} frames  {{per_sec}}  ETA {{eta}}"
+        ))
+        .expect("valid template"),
     )
 }
 
@@ -482,7 +518,14 @@ fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
         let bar = frame_bar(a.frames, "synth");
         synth::write_mcap(p, &seq, |i| bar.set_position(i as u64))?;
         bar.finish_and_clear();
-        eprintln!("{}: {} frames {}×{} (scene seed {})", p.display(), a.frames, a.width, a.height, seq.cfg.seed);
+        eprintln!(
+            "{}: {} frames {}×{} (scene seed {})",
+            p.display(),
+            a.frames,
+            a.width,
+            a.height,
+            seq.cfg.seed
+        );
     }
     if let Some(d) = &a.dataset {
         let bar = frame_bar(a.frames, "dataset");
@@ -508,7 +551,13 @@ fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     let bar = frame_bar(a.frames, "synth");
     synth::write_mcap(&input, &seq, |i| bar.set_position(i as u64))?;
     bar.finish_and_clear();
-    eprintln!("synthesised {} ({} frames {}×{})", input.display(), a.frames, a.width, a.height);
+    eprintln!(
+        "synthesised {} ({} frames {}×{})",
+        input.display(),
+        a.frames,
+        a.width,
+        a.height
+    );
     cmd_run(RunArgs::parse_from_args(&input, &a))
 }
 
@@ -533,14 +582,23 @@ impl RunArgs {
 fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
     use depthfill::inpaint::gan::train::{self, Source, TrainConfig};
     use depthfill::inpaint::gan::Config;
-    let model = Config::variant(&a.variant, a.width, a.size)
-        .with_context(|| format!("unknown variant {:?}: expected ca, ca-vl, sa-vl or full", a.variant))?;
+    let model = Config::variant(&a.variant, a.width, a.size).with_context(|| {
+        format!(
+            "unknown variant {:?}: expected ca, ca-vl, sa-vl or full",
+            a.variant
+        )
+    })?;
     if a.size % 16 != 0 || a.width < 2 {
         bail!("--size must be a multiple of 16 and --width at least 2");
     }
     let source = match &a.data {
         Some(d) => Source::Folder(d.clone()),
-        None => Source::Synth { scenes: a.synth_scenes, width: a.synth_width, height: a.synth_width / 2, split: depthfill::synth::Split::Train },
+        None => Source::Synth {
+            scenes: a.synth_scenes,
+            width: a.synth_width,
+            height: a.synth_width / 2,
+            split: depthfill::synth::Split::Train,
+        },
     };
     let mut cfg = TrainConfig::new(model, source, a.out.clone());
     cfg.steps = a.steps;
@@ -556,10 +614,23 @@ fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
         bar.set_position(step as u64);
         bar.set_message(format!("l1 {:.4} vl {:.4} d {:.4}", l.l1, l.vl, l.d));
         if step % 50 == 0 && bar.is_hidden() {
-            tracing::info!("step {step}: l1 {:.4} (hole {:.4}) vl {:.4} adv {:.4} d {:.4} gp {:.4}", l.l1, l.l1_hole, l.vl, l.adv, l.d, l.gp);
+            tracing::info!(
+                "step {step}: l1 {:.4} (hole {:.4}) vl {:.4} adv {:.4} d {:.4} gp {:.4}",
+                l.l1,
+                l.l1_hole,
+                l.vl,
+                l.adv,
+                l.d,
+                l.gp
+            );
         }
     })?;
     bar.finish_and_clear();
-    eprintln!("trained to step {} in {:.0} s; model: {}", a.steps, t.elapsed().as_secs_f64(), a.out.join("latest/generator.safetensors").display());
+    eprintln!(
+        "trained to step {} in {:.0} s; model: {}",
+        a.steps,
+        t.elapsed().as_secs_f64(),
+        a.out.join("latest/generator.safetensors").display()
+    );
     Ok(ExitCode::SUCCESS)
 }

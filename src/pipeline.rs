@@ -106,7 +106,10 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         outputs.push(("rerun", Box::new(sinks::rerun::RerunSink::new(t)?)));
     }
     if let Some(p) = &opts.out_mcap {
-        outputs.push(("mcap", Box::new(sinks::mcap::McapSink::create(p, &opts.out_prefix)?)));
+        outputs.push((
+            "mcap",
+            Box::new(sinks::mcap::McapSink::create(p, &opts.out_prefix)?),
+        ));
     }
     if let Some(d) = &opts.ply_dir {
         outputs.push(("ply", Box::new(sinks::ply::PlySink::new(d)?)));
@@ -150,7 +153,8 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                 let t = Instant::now();
                 for (name, s) in outputs.iter_mut() {
                     if let Err(e) = s.write(&p) {
-                        sink_error.get_or_insert_with(|| Error::Invalid(format!("{name} output: {e}")));
+                        sink_error
+                            .get_or_insert_with(|| Error::Invalid(format!("{name} output: {e}")));
                     }
                 }
                 sink_seconds += t.elapsed().as_secs_f64();
@@ -172,9 +176,15 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let reader_report = reader_thread.join().map_err(|_| Error::Invalid("reader thread panicked".into()))?;
-    let (inpaint_s, filled, unmasked) = inpaint_thread.join().map_err(|_| Error::Invalid("inpaint thread panicked".into()))?;
-    let geo_s = geo_thread.join().map_err(|_| Error::Invalid("geometry thread panicked".into()))?;
+    let reader_report = reader_thread
+        .join()
+        .map_err(|_| Error::Invalid("reader thread panicked".into()))?;
+    let (inpaint_s, filled, unmasked) = inpaint_thread
+        .join()
+        .map_err(|_| Error::Invalid("inpaint thread panicked".into()))?;
+    let geo_s = geo_thread
+        .join()
+        .map_err(|_| Error::Invalid("geometry thread panicked".into()))?;
     for (name, s) in outputs.iter_mut() {
         let t = Instant::now();
         if let Err(e) = s.finish() {
@@ -193,7 +203,9 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     summary.seconds.insert("inpaint".into(), inpaint_s);
     summary.seconds.insert("geometry".into(), geo_s);
     summary.seconds.insert("sinks".into(), sink_seconds);
-    summary.seconds.insert("wall".into(), wall.elapsed().as_secs_f64());
+    summary
+        .seconds
+        .insert("wall".into(), wall.elapsed().as_secs_f64());
     Ok(summary)
 }
 
@@ -203,11 +215,14 @@ fn progress_bar(enabled: bool, total: Option<u64>) -> indicatif::ProgressBar {
     }
     let bar = match total {
         Some(n) => indicatif::ProgressBar::new(n).with_style(
-            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}")
-                .expect("valid template"),
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}",
+            )
+            .expect("valid template"),
         ),
         None => indicatif::ProgressBar::new_spinner().with_style(
-            indicatif::ProgressStyle::with_template("{spinner} {pos} frames  {per_sec}").expect("valid template"),
+            indicatif::ProgressStyle::with_template("{spinner} {pos} frames  {per_sec}")
+                .expect("valid template"),
         ),
     };
     bar
@@ -221,29 +236,34 @@ fn read_stage(
     max_frames: Option<u64>,
     path: PathBuf,
 ) -> ReaderReport {
-    let mut report = ReaderReport { seconds: 0.0, log_error: None, interrupted: false };
+    let mut report = ReaderReport {
+        seconds: 0.0,
+        log_error: None,
+        interrupted: false,
+    };
     let mut sent = 0u64;
     let mut t = Instant::now();
-    let mut forward = |assembler: &mut Assembler, report: &mut ReaderReport, t: &mut Instant| -> bool {
-        while let Some(ev) = assembler.pop() {
-            report.seconds += t.elapsed().as_secs_f64();
-            let item = match ev {
-                Event::Frame(f) => {
-                    sent += 1;
-                    Item::Ok(f)
+    let mut forward =
+        |assembler: &mut Assembler, report: &mut ReaderReport, t: &mut Instant| -> bool {
+            while let Some(ev) = assembler.pop() {
+                report.seconds += t.elapsed().as_secs_f64();
+                let item = match ev {
+                    Event::Frame(f) => {
+                        sent += 1;
+                        Item::Ok(f)
+                    }
+                    Event::Skipped { reason, error } => Item::Skipped { reason, error },
+                };
+                if tx.send(item).is_err() {
+                    return false;
                 }
-                Event::Skipped { reason, error } => Item::Skipped { reason, error },
-            };
-            if tx.send(item).is_err() {
-                return false;
+                *t = Instant::now();
+                if max_frames.is_some_and(|m| sent >= m) {
+                    return false;
+                }
             }
-            *t = Instant::now();
-            if max_frames.is_some_and(|m| sent >= m) {
-                return false;
-            }
-        }
-        true
-    };
+            true
+        };
     let messages = match reader.messages() {
         Ok(m) => m,
         Err(e) => {
@@ -260,7 +280,10 @@ fn read_stage(
         match msg {
             Ok(m) => assembler.push(&m),
             Err(e) => {
-                let e = Error::Mcap { path: path.clone(), source: e };
+                let e = Error::Mcap {
+                    path: path.clone(),
+                    source: e,
+                };
                 tracing::warn!("{e}; keeping the frames read so far");
                 report.log_error = Some(e.to_string());
                 break;
@@ -326,7 +349,11 @@ fn inpaint_stage(
                                 *m = 0;
                             }
                         }
-                        FilledFrame { frame, filled, filled_px }
+                        FilledFrame {
+                            frame,
+                            filled,
+                            filled_px,
+                        }
                     }),
                 };
                 seconds += t.elapsed().as_secs_f64();
@@ -337,7 +364,10 @@ fn inpaint_stage(
                         }
                         Item::Ok((f, hole.is_some()))
                     }
-                    Err(e) => Item::Skipped { reason: "inpainting failed", error: e },
+                    Err(e) => Item::Skipped {
+                        reason: "inpainting failed",
+                        error: e,
+                    },
                 }
             }
         };
@@ -348,7 +378,12 @@ fn inpaint_stage(
     (seconds, filled_frames, unmasked)
 }
 
-fn geometry_stage(rx: Receiver<Item<(FilledFrame, bool)>>, tx: Sender<Item<Processed>>, mode: MeshMode, cfg: MeshConfig) -> f64 {
+fn geometry_stage(
+    rx: Receiver<Item<(FilledFrame, bool)>>,
+    tx: Sender<Item<Processed>>,
+    mode: MeshMode,
+    cfg: MeshConfig,
+) -> f64 {
     let mut seconds = 0.0;
     for item in rx.iter() {
         let out = match item {
@@ -356,20 +391,40 @@ fn geometry_stage(rx: Receiver<Item<(FilledFrame, bool)>>, tx: Sender<Item<Proce
             Item::Ok((filled, _)) => {
                 let t = Instant::now();
                 let cam = filled.frame.camera;
-                let cloud = geometry::reproject(&filled.filled, &cam, Some(&filled.filled_px), cfg.max_depth);
+                let cloud = geometry::reproject(
+                    &filled.filled,
+                    &cam,
+                    Some(&filled.filled_px),
+                    cfg.max_depth,
+                );
                 let (mesh, mesh_stats) = match mode {
                     MeshMode::None => (None, None),
                     MeshMode::Grid => {
-                        let m = geometry::mesh::grid_mesh(&filled.filled, &cam, Some(&filled.filled_px), &cfg);
+                        let m = geometry::mesh::grid_mesh(
+                            &filled.filled,
+                            &cam,
+                            Some(&filled.filled_px),
+                            &cfg,
+                        );
                         (Some(m), None)
                     }
                     MeshMode::Adaptive => {
-                        let (m, s) = geometry::mesh::adaptive_mesh(&filled.filled, &cam, Some(&filled.filled_px), &cfg);
+                        let (m, s) = geometry::mesh::adaptive_mesh(
+                            &filled.filled,
+                            &cam,
+                            Some(&filled.filled_px),
+                            &cfg,
+                        );
                         (Some(m), Some(s))
                     }
                 };
                 seconds += t.elapsed().as_secs_f64();
-                Item::Ok(Processed { filled, cloud, mesh, mesh_stats })
+                Item::Ok(Processed {
+                    filled,
+                    cloud,
+                    mesh,
+                    mesh_stats,
+                })
             }
         };
         if tx.send(out).is_err() {

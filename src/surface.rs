@@ -28,7 +28,10 @@ pub fn normals_rgb(n: &[[f32; 3]], valid: impl Fn(usize) -> bool) -> Vec<u8> {
     let mut out = Vec::with_capacity(n.len() * 3);
     for (i, v) in n.iter().enumerate() {
         if valid(i) {
-            out.extend(v.iter().map(|c| ((c * 0.5 + 0.5) * 255.0).round().clamp(0.0, 255.0) as u8));
+            out.extend(
+                v.iter()
+                    .map(|c| ((c * 0.5 + 0.5) * 255.0).round().clamp(0.0, 255.0) as u8),
+            );
         } else {
             out.extend([0, 0, 0]);
         }
@@ -43,7 +46,9 @@ mod tests {
     #[test]
     fn a_plane_has_one_normal_everywhere() {
         let (w, h) = (16, 12);
-        let d: Vec<f32> = (0..w * h).map(|i| 3.0 + 0.5 * (i % w) as f32 - 0.25 * (i / w) as f32).collect();
+        let d: Vec<f32> = (0..w * h)
+            .map(|i| 3.0 + 0.5 * (i % w) as f32 - 0.25 * (i / w) as f32)
+            .collect();
         let n = normals(&d, w, h);
         let len = (0.25f32 + 0.0625 + 1.0).sqrt();
         let want = [-0.5 / len, 0.25 / len, 1.0 / len];
@@ -76,7 +81,10 @@ mod tests {
             let want = [px / r, py / r, z / r];
             let got = n[y * w + x];
             for k in 0..3 {
-                assert!((got[k] - want[k]).abs() < 2e-3, "at ({x},{y}) {got:?} vs {want:?}");
+                assert!(
+                    (got[k] - want[k]).abs() < 2e-3,
+                    "at ({x},{y}) {got:?} vs {want:?}"
+                );
             }
         }
     }

@@ -99,9 +99,19 @@ fn lift(cam: &StereoCamera, u: usize, v: usize, z: f32) -> [f32; 3] {
 
 /// Two triangles per pixel quad; quads with an invalid corner lose the triangles that use
 /// it, and triangles across a discontinuity are dropped.
-pub fn grid_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, cfg: &MeshConfig) -> Mesh {
+pub fn grid_mesh(
+    d: &Disparity,
+    cam: &StereoCamera,
+    filled: Option<&Mask>,
+    cfg: &MeshConfig,
+) -> Mesh {
     let (w, h) = (d.width, d.height);
-    let s = Surface { d, fb: (cam.fx * cam.baseline) as f32, doffs: cam.doffs as f32, max_depth: cfg.max_depth };
+    let s = Surface {
+        d,
+        fb: (cam.fx * cam.baseline) as f32,
+        doffs: cam.doffs as f32,
+        max_depth: cfg.max_depth,
+    };
     let mut index = vec![u32::MAX; w * h];
     let mut depth = vec![0f32; w * h];
     let mut mesh = Mesh::default();
@@ -112,7 +122,8 @@ pub fn grid_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, cfg: 
                 index[i] = mesh.vertices.len() as u32;
                 depth[i] = z;
                 mesh.vertices.push(lift(cam, u, v, z));
-                mesh.filled.push(filled.map_or(0, |m| (m.data[i] != 0) as u8));
+                mesh.filled
+                    .push(filled.map_or(0, |m| (m.data[i] != 0) as u8));
             }
         }
     }
@@ -127,7 +138,12 @@ pub fn grid_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, cfg: 
     };
     for v in 0..h.saturating_sub(1) {
         for u in 0..w.saturating_sub(1) {
-            let (a, b, c, e) = (v * w + u, v * w + u + 1, (v + 1) * w + u, (v + 1) * w + u + 1);
+            let (a, b, c, e) = (
+                v * w + u,
+                v * w + u + 1,
+                (v + 1) * w + u,
+                (v + 1) * w + u + 1,
+            );
             // Split along a–e; winding counter-clockwise as seen from the camera (y down).
             if ok(a, c, e) {
                 mesh.triangles.push([index[a], index[c], index[e]]);
@@ -141,9 +157,19 @@ pub fn grid_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, cfg: 
 }
 
 /// Greedy-insertion adaptive mesh; returns the mesh and its deviation from the pixel surface.
-pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, cfg: &MeshConfig) -> (Mesh, MeshStats) {
+pub fn adaptive_mesh(
+    d: &Disparity,
+    cam: &StereoCamera,
+    filled: Option<&Mask>,
+    cfg: &MeshConfig,
+) -> (Mesh, MeshStats) {
     let (w, h) = (d.width, d.height);
-    let s = Surface { d, fb: (cam.fx * cam.baseline) as f32, doffs: cam.doffs as f32, max_depth: cfg.max_depth };
+    let s = Surface {
+        d,
+        fb: (cam.fx * cam.baseline) as f32,
+        doffs: cam.doffs as f32,
+        max_depth: cfg.max_depth,
+    };
     let valid: Vec<bool> = (0..w * h).map(|i| s.depth(i).is_some()).collect();
     let tau = cfg.depth_jump;
     // Seeds: a coarse lattice, the image border every lattice step, and every valid pixel on
@@ -213,7 +239,10 @@ pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, c
         }
         for p in inserts {
             is_vertex[p] = true;
-            if tri.insert(Point2::new((p % w) as f64, (p / w) as f64)).is_err() {
+            if tri
+                .insert(Point2::new((p % w) as f64, (p / w) as f64))
+                .is_err()
+            {
                 continue;
             }
         }
@@ -226,10 +255,18 @@ pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, c
         let t = face.positions().map(pix);
         let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
         let len = |a: usize, b: usize| {
-            let (ua, va, ub, vb) = ((t[a] % w) as f32, (t[a] / w) as f32, (t[b] % w) as f32, (t[b] / w) as f32);
+            let (ua, va, ub, vb) = (
+                (t[a] % w) as f32,
+                (t[a] / w) as f32,
+                (t[b] % w) as f32,
+                (t[b] / w) as f32,
+            );
             ((ua - ub).powi(2) + (va - vb).powi(2)).sqrt()
         };
-        if jump(z[0], z[1], len(0, 1), tau) || jump(z[1], z[2], len(1, 2), tau) || jump(z[0], z[2], len(0, 2), tau) {
+        if jump(z[0], z[1], len(0, 1), tau)
+            || jump(z[1], z[2], len(1, 2), tau)
+            || jump(z[0], z[2], len(0, 2), tau)
+        {
             continue;
         }
         let scan = scan_triangle(&s, w, t, f32::INFINITY, f32::INFINITY);
@@ -244,7 +281,8 @@ pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, c
             if index[t[k]] == u32::MAX {
                 index[t[k]] = mesh.vertices.len() as u32;
                 mesh.vertices.push(lift(cam, t[k] % w, t[k] / w, z[k]));
-                mesh.filled.push(filled.map_or(0, |m| (m.data[t[k]] != 0) as u8));
+                mesh.filled
+                    .push(filled.map_or(0, |m| (m.data[t[k]] != 0) as u8));
             }
             ids[k] = index[t[k]];
         }
@@ -260,7 +298,11 @@ pub fn adaptive_mesh(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, c
     stats.triangles = mesh.triangles.len();
     stats.vertices = mesh.vertices.len();
     stats.max_deviation = dev_max;
-    stats.mean_deviation = if dev_n > 0 { (dev_sum / dev_n as f64) as f32 } else { 0.0 };
+    stats.mean_deviation = if dev_n > 0 {
+        (dev_sum / dev_n as f64) as f32
+    } else {
+        0.0
+    };
     (mesh, stats)
 }
 
@@ -285,8 +327,14 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
     if det.abs() < 1e-9 {
         return scan;
     }
-    let (x0, x1) = (p.iter().map(|q| q.0).fold(f32::MAX, f32::min), p.iter().map(|q| q.0).fold(f32::MIN, f32::max));
-    let (y0, y1) = (p.iter().map(|q| q.1).fold(f32::MAX, f32::min), p.iter().map(|q| q.1).fold(f32::MIN, f32::max));
+    let (x0, x1) = (
+        p.iter().map(|q| q.0).fold(f32::MAX, f32::min),
+        p.iter().map(|q| q.0).fold(f32::MIN, f32::max),
+    );
+    let (y0, y1) = (
+        p.iter().map(|q| q.1).fold(f32::MAX, f32::min),
+        p.iter().map(|q| q.1).fold(f32::MIN, f32::max),
+    );
     let mut worst_dev = tolerance;
     let mut mixed_candidate = None;
     for y in y0 as usize..=y1 as usize {
@@ -333,7 +381,14 @@ mod tests {
     use super::*;
 
     fn cam() -> StereoCamera {
-        StereoCamera { fx: 600.0, fy: 600.0, cx: 159.5, cy: 119.5, baseline: 0.25, doffs: 0.0 }
+        StereoCamera {
+            fx: 600.0,
+            fy: 600.0,
+            cx: 159.5,
+            cy: 119.5,
+            baseline: 0.25,
+            doffs: 0.0,
+        }
     }
 
     /// A slanted plane in disparity: d = a + b·u + c·v.
@@ -366,10 +421,17 @@ mod tests {
             }
         }
         let m = grid_mesh(&d, &cam(), None, &MeshConfig::default());
-        assert_eq!(m.triangles.len(), 2 * (w - 2) * (h - 1), "one column of quads lost");
+        assert_eq!(
+            m.triangles.len(),
+            2 * (w - 2) * (h - 1),
+            "one column of quads lost"
+        );
         for t in &m.triangles {
             let zs = t.map(|i| m.vertices[i as usize][2]);
-            assert!(zs.iter().all(|z| (z - zs[0]).abs() < 1e-3), "a face spans the step: {zs:?}");
+            assert!(
+                zs.iter().all(|z| (z - zs[0]).abs() < 1e-3),
+                "a face spans the step: {zs:?}"
+            );
         }
     }
 
@@ -383,7 +445,11 @@ mod tests {
                 d.set(u, v, 45.0 - 0.03 * u as f32 + 0.01 * v as f32);
             }
         }
-        let c = MeshConfig { max_depth: 1000.0, noise_px: 0.0, ..MeshConfig::default() };
+        let c = MeshConfig {
+            max_depth: 1000.0,
+            noise_px: 0.0,
+            ..MeshConfig::default()
+        };
         let grid = grid_mesh(&d, &cam(), None, &c);
         let (adaptive, stats) = adaptive_mesh(&d, &cam(), None, &c);
         assert!(
@@ -396,7 +462,10 @@ mod tests {
         // No face of the adaptive mesh spans the step.
         for t in &adaptive.triangles {
             let zs = t.map(|i| adaptive.vertices[i as usize][2]);
-            let (lo, hi) = (zs.iter().cloned().fold(f32::MAX, f32::min), zs.iter().cloned().fold(0f32, f32::max));
+            let (lo, hi) = (
+                zs.iter().cloned().fold(f32::MAX, f32::min),
+                zs.iter().cloned().fold(0f32, f32::max),
+            );
             assert!(hi / lo < 1.5, "face spans the step: {zs:?}");
         }
     }

@@ -27,11 +27,18 @@ impl Cloud {
 }
 
 /// Reprojects every valid pixel with depth ≤ `max_depth` (metres).
-pub fn reproject(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, max_depth: f32) -> Cloud {
+pub fn reproject(
+    d: &Disparity,
+    cam: &StereoCamera,
+    filled: Option<&Mask>,
+    max_depth: f32,
+) -> Cloud {
     let (w, h) = (d.width, d.height);
     let fb = (cam.fx * cam.baseline) as f32;
     let doffs = cam.doffs as f32;
-    let ax: Vec<f32> = (0..w).map(|u| ((u as f64 - cam.cx) / cam.fx) as f32).collect();
+    let ax: Vec<f32> = (0..w)
+        .map(|u| ((u as f64 - cam.cx) / cam.fx) as f32)
+        .collect();
     let mut cloud = Cloud::default();
     let n = d.valid_count();
     cloud.points.reserve(n);
@@ -51,7 +58,9 @@ pub fn reproject(d: &Disparity, cam: &StereoCamera, filled: Option<&Mask>, max_d
             }
             let i = v * w + u;
             cloud.points.push([ax[u] * z, by * z, z]);
-            cloud.filled.push(filled.map_or(0, |m| (m.data[i] != 0) as u8));
+            cloud
+                .filled
+                .push(filled.map_or(0, |m| (m.data[i] != 0) as u8));
             cloud.pixels.push(i as u32);
         }
     }
@@ -64,7 +73,14 @@ mod tests {
 
     #[test]
     fn a_fronto_parallel_plane_lands_at_its_depth() {
-        let cam = StereoCamera { fx: 500.0, fy: 500.0, cx: 31.5, cy: 23.5, baseline: 0.2, doffs: 0.0 };
+        let cam = StereoCamera {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 31.5,
+            cy: 23.5,
+            baseline: 0.2,
+            doffs: 0.0,
+        };
         let z = 5.0;
         let d = Disparity::filled(64, 48, cam.disparity(z) as f32);
         let c = reproject(&d, &cam, None, 100.0);
@@ -80,7 +96,14 @@ mod tests {
     #[test]
     fn a_ground_plane_matches_the_closed_form_with_doffs() {
         // Points on Y = hgt (camera hgt metres above a flat road): Z = fy·hgt / (v − cy).
-        let cam = StereoCamera { fx: 700.0, fy: 700.0, cx: 40.0, cy: 10.0, baseline: 0.3, doffs: 2.5 };
+        let cam = StereoCamera {
+            fx: 700.0,
+            fy: 700.0,
+            cx: 40.0,
+            cy: 10.0,
+            baseline: 0.3,
+            doffs: 2.5,
+        };
         let hgt = 1.5;
         let (w, h) = (80, 60);
         let mut d = Disparity::new(w, h);
@@ -100,7 +123,14 @@ mod tests {
 
     #[test]
     fn invalid_and_far_points_are_dropped_and_filled_flags_kept() {
-        let cam = StereoCamera { fx: 100.0, fy: 100.0, cx: 1.0, cy: 0.0, baseline: 1.0, doffs: 0.0 };
+        let cam = StereoCamera {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 1.0,
+            cy: 0.0,
+            baseline: 1.0,
+            doffs: 0.0,
+        };
         let d = Disparity::from_vec(4, 1, vec![0.0, 1.0, 50.0, 100.0]).unwrap();
         let filled = Mask::from_vec(4, 1, vec![0, 0, 0, 255]).unwrap();
         let c = reproject(&d, &cam, Some(&filled), 10.0);

@@ -249,7 +249,12 @@ mod tests {
             }
         }
         let out = Harmonic::default().inpaint(&input, &hole).unwrap();
-        let worst = out.data.iter().zip(&d.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let worst = out
+            .data
+            .iter()
+            .zip(&d.data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
         assert!(worst < 1e-3, "max error {worst}");
     }
 
@@ -280,7 +285,11 @@ mod tests {
         let hole = rect_hole(20, 20, 5, 5, 15, 15);
         for inp in [&Harmonic::default() as &dyn Inpainter, &RowBackground] {
             let out = inp.inpaint(&d, &hole).unwrap();
-            assert!(out.data.iter().all(|v| (v - 7.5).abs() < 1e-4), "{}", inp.name());
+            assert!(
+                out.data.iter().all(|v| (v - 7.5).abs() < 1e-4),
+                "{}",
+                inp.name()
+            );
         }
     }
 }

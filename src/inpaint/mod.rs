@@ -24,7 +24,9 @@ pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
     match spec.split_once(':') {
         Some(("classical", "harmonic")) => Ok(Arc::new(classical::Harmonic::default())),
         Some(("classical", "row")) => Ok(Arc::new(classical::RowBackground)),
-        Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(std::path::Path::new(path))?)),
+        Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(std::path::Path::new(
+            path,
+        ))?)),
         _ => Err(Error::Invalid(format!(
             "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic or classical:row"
         ))),

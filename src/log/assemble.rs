@@ -91,7 +91,10 @@ fn mask_score(c: &ChannelInfo) -> u8 {
     let t = c.topic.to_ascii_lowercase();
     if t.contains("mask") {
         2
-    } else if ["instance", "label", "seg", "obstacle"].iter().any(|k| t.contains(k)) {
+    } else if ["instance", "label", "seg", "obstacle"]
+        .iter()
+        .any(|k| t.contains(k))
+    {
         1
     } else {
         0
@@ -170,10 +173,22 @@ impl Assembler {
         let mut mask_topic = cfg.topics.mask.clone();
         if let Some(chs) = channels {
             let exists = |t: &str| chs.iter().any(|c| c.topic == t);
-            let list = || chs.iter().map(|c| format!("{} ({})", c.topic, c.schema_name)).collect::<Vec<_>>().join(", ");
-            for t in disparity_topic.iter().chain(mask_topic.iter()).chain(cfg.topics.camera_info.iter()) {
+            let list = || {
+                chs.iter()
+                    .map(|c| format!("{} ({})", c.topic, c.schema_name))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            for t in disparity_topic
+                .iter()
+                .chain(mask_topic.iter())
+                .chain(cfg.topics.camera_info.iter())
+            {
                 if !exists(t) {
-                    return Err(Error::Invalid(format!("topic {t} is not in the log; it has: {}", list())));
+                    return Err(Error::Invalid(format!(
+                        "topic {t} is not in the log; it has: {}",
+                        list()
+                    )));
                 }
             }
             if disparity_topic.is_none() {
@@ -191,7 +206,9 @@ impl Assembler {
             tracing::info!(
                 "topics: disparity {}, mask {}",
                 disparity_topic.as_deref().unwrap_or("-"),
-                mask_topic.as_deref().unwrap_or("(none: frames pass through unfilled)")
+                mask_topic
+                    .as_deref()
+                    .unwrap_or("(none: frames pass through unfilled)")
             );
         }
         Ok(Assembler {
@@ -221,7 +238,11 @@ impl Assembler {
         let info = ChannelInfo {
             id: channel.id,
             topic: channel.topic.clone(),
-            schema_name: channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+            schema_name: channel
+                .schema
+                .as_ref()
+                .map(|s| s.name.clone())
+                .unwrap_or_default(),
             message_encoding: channel.message_encoding.clone(),
             message_count: None,
         };
@@ -231,7 +252,8 @@ impl Assembler {
         } else if Some(t) == self.mask_topic.as_deref() {
             Some(Role::Mask)
         } else if is_camera_schema(&info.schema_name)
-            && (self.cfg.topics.camera_info.is_empty() || self.cfg.topics.camera_info.iter().any(|c| c == t))
+            && (self.cfg.topics.camera_info.is_empty()
+                || self.cfg.topics.camera_info.iter().any(|c| c == t))
         {
             Some(Role::CameraInfo)
         } else if self.discovered && self.disparity_topic.is_none() && disparity_score(&info) > 0 {
@@ -251,10 +273,17 @@ impl Assembler {
 
     /// Takes one message from the log; frames become available through [`Self::pop`].
     pub fn push(&mut self, msg: &mcap::Message) {
-        let Some(role) = self.role_of(&msg.channel) else { return };
+        let Some(role) = self.role_of(&msg.channel) else {
+            return;
+        };
         let topic = msg.channel.topic.as_str();
         let encoding = msg.channel.message_encoding.as_str();
-        let schema = msg.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+        let schema = msg
+            .channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.as_str())
+            .unwrap_or("");
         let result = match role {
             Role::Disparity => self.on_disparity(msg, topic, encoding, schema),
             Role::Mask => self.on_mask(msg, topic, encoding, schema),
@@ -275,8 +304,19 @@ impl Assembler {
         self.out.pop_front()
     }
 
-    fn on_disparity(&mut self, msg: &mcap::Message, topic: &str, encoding: &str, schema: &str) -> Result<(), (&'static str, Error)> {
-        let fail = |stamp: u64, m: String| ("undecodable disparity message", Error::message(topic, stamp, m));
+    fn on_disparity(
+        &mut self,
+        msg: &mcap::Message,
+        topic: &str,
+        encoding: &str,
+        schema: &str,
+    ) -> Result<(), (&'static str, Error)> {
+        let fail = |stamp: u64, m: String| {
+            (
+                "undecodable disparity message",
+                Error::message(topic, stamp, m),
+            )
+        };
         let (stamp, frame_id, disparity, f_t) = match (encoding, schema) {
             ("cdr", ros2::DISPARITY_NAME) => {
                 let m: ros2::DisparityImage = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
@@ -299,16 +339,35 @@ impl Assembler {
             _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!(
                 "schema {schema:?} with encoding {encoding:?} is not a disparity image (expected stereo_msgs/msg/DisparityImage or sensor_msgs/msg/Image in cdr, foxglove.RawImage in protobuf)"))))
         };
-        let mut p = Pending { log_time: msg.log_time, stamp, topic: topic.to_string(), frame_id, disparity, f_t, mask: None };
-        if let Some(i) = closest(self.masks.iter().map(|m| m.0), stamp, self.cfg.stamp_tolerance_ns) {
+        let mut p = Pending {
+            log_time: msg.log_time,
+            stamp,
+            topic: topic.to_string(),
+            frame_id,
+            disparity,
+            f_t,
+            mask: None,
+        };
+        if let Some(i) = closest(
+            self.masks.iter().map(|m| m.0),
+            stamp,
+            self.cfg.stamp_tolerance_ns,
+        ) {
             p.mask = self.masks.remove(i);
         }
         self.pending.push_back(p);
         Ok(())
     }
 
-    fn on_mask(&mut self, msg: &mcap::Message, topic: &str, encoding: &str, schema: &str) -> Result<(), (&'static str, Error)> {
-        let fail = |stamp: u64, m: String| ("undecodable mask message", Error::message(topic, stamp, m));
+    fn on_mask(
+        &mut self,
+        msg: &mcap::Message,
+        topic: &str,
+        encoding: &str,
+        schema: &str,
+    ) -> Result<(), (&'static str, Error)> {
+        let fail =
+            |stamp: u64, m: String| ("undecodable mask message", Error::message(topic, stamp, m));
         let labels = &self.cfg.mask_labels;
         let (stamp, mask) = match (encoding, schema) {
             ("cdr", ros2::IMAGE_NAME) => {
@@ -325,7 +384,11 @@ impl Assembler {
                 "schema {schema:?} with encoding {encoding:?} is not a mask image (expected sensor_msgs/msg/Image or foxglove.RawImage)"))))
         };
         self.max_mask_stamp = Some(self.max_mask_stamp.map_or(stamp, |s| s.max(stamp)));
-        let waiting = self.pending.iter().enumerate().filter(|(_, p)| p.mask.is_none());
+        let waiting = self
+            .pending
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p.mask.is_none());
         let idx: Vec<(usize, u64)> = waiting.map(|(i, p)| (i, p.stamp)).collect();
         if let Some(j) = closest(idx.iter().map(|x| x.1), stamp, self.cfg.stamp_tolerance_ns) {
             self.pending[idx[j].0].mask = Some((stamp, mask));
@@ -338,19 +401,51 @@ impl Assembler {
         Ok(())
     }
 
-    fn on_camera(&mut self, msg: &mcap::Message, topic: &str, encoding: &str, schema: &str) -> Result<(), (&'static str, Error)> {
-        let fail = |m: String| ("undecodable camera info", Error::message(topic, msg.log_time, m));
+    fn on_camera(
+        &mut self,
+        msg: &mcap::Message,
+        topic: &str,
+        encoding: &str,
+        schema: &str,
+    ) -> Result<(), (&'static str, Error)> {
+        let fail = |m: String| {
+            (
+                "undecodable camera info",
+                Error::message(topic, msg.log_time, m),
+            )
+        };
         let rec = match (encoding, schema) {
             ("cdr", ros2::CAMERA_INFO_NAME) => {
                 let m: ros2::CameraInfo = ros2::decode(&msg.data).map_err(fail)?;
-                CameraRecord { p: m.p, width: m.width, height: m.height }
+                CameraRecord {
+                    p: m.p,
+                    width: m.width,
+                    height: m.height,
+                }
             }
             ("protobuf", foxglove::CAMERA_CALIBRATION_NAME) => {
-                let m = foxglove::CameraCalibration::decode(msg.data.as_ref()).map_err(|e| fail(format!("protobuf: {e}")))?;
-                let p: [f64; 12] = m.p.as_slice().try_into().map_err(|_| fail(format!("P has {} values, expected 12", m.p.len())))?;
-                CameraRecord { p, width: m.width, height: m.height }
+                let m = foxglove::CameraCalibration::decode(msg.data.as_ref())
+                    .map_err(|e| fail(format!("protobuf: {e}")))?;
+                let p: [f64; 12] =
+                    m.p.as_slice()
+                        .try_into()
+                        .map_err(|_| fail(format!("P has {} values, expected 12", m.p.len())))?;
+                CameraRecord {
+                    p,
+                    width: m.width,
+                    height: m.height,
+                }
             }
-            _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!("schema {schema:?} / {encoding:?} is not camera info")))),
+            _ => {
+                return Err((
+                    "wrong schema",
+                    Error::message(
+                        topic,
+                        msg.log_time,
+                        format!("schema {schema:?} / {encoding:?} is not camera info"),
+                    ),
+                ))
+            }
         };
         if rec.p.iter().any(|v| !v.is_finite()) {
             return Err(fail("non-finite projection matrix".into()));
@@ -425,10 +520,14 @@ impl Assembler {
             if !m.same_size(&p.disparity) {
                 return Event::Skipped {
                     reason: "mask size differs from disparity",
-                    error: Error::message(&p.topic, p.stamp, format!(
-                        "mask is {}×{}, disparity is {}×{}",
-                        m.width, m.height, p.disparity.width, p.disparity.height
-                    )),
+                    error: Error::message(
+                        &p.topic,
+                        p.stamp,
+                        format!(
+                            "mask is {}×{}, disparity is {}×{}",
+                            m.width, m.height, p.disparity.width, p.disparity.height
+                        ),
+                    ),
                 };
             }
         }
@@ -458,12 +557,26 @@ fn closest(stamps: impl Iterator<Item = u64>, target: u64, tol: u64) -> Option<u
 }
 
 fn ros_image<'a>(m: &'a ros2::Image<'a>) -> RawImageRef<'a> {
-    RawImageRef { width: m.width, height: m.height, encoding: &m.encoding, big_endian: m.is_bigendian != 0, step: m.step, data: m.data }
+    RawImageRef {
+        width: m.width,
+        height: m.height,
+        encoding: &m.encoding,
+        big_endian: m.is_bigendian != 0,
+        step: m.step,
+        data: m.data,
+    }
 }
 
 fn fox_image(m: &foxglove::RawImage) -> RawImageRef<'_> {
     // Foxglove RawImage has no byte-order field: its data is little-endian.
-    RawImageRef { width: m.width, height: m.height, encoding: &m.encoding, big_endian: false, step: m.step, data: &m.data }
+    RawImageRef {
+        width: m.width,
+        height: m.height,
+        encoding: &m.encoding,
+        big_endian: false,
+        step: m.step,
+        data: &m.data,
+    }
 }
 
 #[cfg(test)]
@@ -471,7 +584,13 @@ mod tests {
     use super::*;
 
     fn ch(id: u16, topic: &str, schema: &str) -> ChannelInfo {
-        ChannelInfo { id, topic: topic.into(), schema_name: schema.into(), message_encoding: "cdr".into(), message_count: None }
+        ChannelInfo {
+            id,
+            topic: topic.into(),
+            schema_name: schema.into(),
+            message_encoding: "cdr".into(),
+            message_count: None,
+        }
     }
 
     #[test]
@@ -490,9 +609,20 @@ mod tests {
 
     #[test]
     fn ambiguous_disparity_topics_list_the_candidates() {
-        let chs = [ch(1, "/a/disparity", ros2::DISPARITY_NAME), ch(2, "/b/disparity", ros2::DISPARITY_NAME)];
-        let e = Assembler::new(AssemblerConfig::default(), Some(&chs)).err().unwrap().to_string();
-        assert!(e.contains("/a/disparity") && e.contains("/b/disparity") && e.contains("--disparity-topic"), "{e}");
+        let chs = [
+            ch(1, "/a/disparity", ros2::DISPARITY_NAME),
+            ch(2, "/b/disparity", ros2::DISPARITY_NAME),
+        ];
+        let e = Assembler::new(AssemblerConfig::default(), Some(&chs))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("/a/disparity")
+                && e.contains("/b/disparity")
+                && e.contains("--disparity-topic"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -63,14 +63,26 @@ impl RawImageRef<'_> {
             match enc.as_str() {
                 "32fc1" => out.extend(row.chunks_exact(4).map(|b| {
                     let b = [b[0], b[1], b[2], b[3]];
-                    if be { f32::from_be_bytes(b) } else { f32::from_le_bytes(b) }
+                    if be {
+                        f32::from_be_bytes(b)
+                    } else {
+                        f32::from_le_bytes(b)
+                    }
                 })),
                 "64fc1" => out.extend(row.chunks_exact(8).map(|b| {
                     let b: [u8; 8] = b.try_into().expect("8 bytes");
-                    (if be { f64::from_be_bytes(b) } else { f64::from_le_bytes(b) }) as f32
+                    (if be {
+                        f64::from_be_bytes(b)
+                    } else {
+                        f64::from_le_bytes(b)
+                    }) as f32
                 })),
                 "16uc1" | "mono16" => out.extend(row.chunks_exact(2).map(|b| {
-                    let p = if be { u16::from_be_bytes([b[0], b[1]]) } else { u16::from_le_bytes([b[0], b[1]]) };
+                    let p = if be {
+                        u16::from_be_bytes([b[0], b[1]])
+                    } else {
+                        u16::from_le_bytes([b[0], b[1]])
+                    };
                     png_scale.decode(p)
                 })),
                 _ => return Err(format!("{:?} is not a disparity encoding", self.encoding)),
@@ -88,17 +100,34 @@ impl RawImageRef<'_> {
         let (w, h) = (self.width as usize, self.height as usize);
         let mut out = Vec::with_capacity(w * h);
         let pick = |v: u16| -> u8 {
-            let hit = if labels.is_empty() { v != 0 } else { labels.contains(&v) };
-            if hit { 255 } else { 0 }
+            let hit = if labels.is_empty() {
+                v != 0
+            } else {
+                labels.contains(&v)
+            };
+            if hit {
+                255
+            } else {
+                0
+            }
         };
         for row in self.rows() {
             let row = &row[..w * bpp];
             match bpp {
                 1 => out.extend(row.iter().map(|&v| pick(v as u16))),
                 2 => out.extend(row.chunks_exact(2).map(|b| {
-                    pick(if self.big_endian { u16::from_be_bytes([b[0], b[1]]) } else { u16::from_le_bytes([b[0], b[1]]) })
+                    pick(if self.big_endian {
+                        u16::from_be_bytes([b[0], b[1]])
+                    } else {
+                        u16::from_le_bytes([b[0], b[1]])
+                    })
                 })),
-                _ => return Err(format!("{:?} is not a mask encoding (mono8, 8UC1, 16UC1)", self.encoding)),
+                _ => {
+                    return Err(format!(
+                        "{:?} is not a mask encoding (mono8, 8UC1, 16UC1)",
+                        self.encoding
+                    ))
+                }
             }
         }
         Mask::from_vec(w, h, out).map_err(|e| e.to_string())
@@ -109,8 +138,22 @@ impl RawImageRef<'_> {
 mod tests {
     use super::*;
 
-    fn img<'a>(enc: &'a str, w: u32, h: u32, step: u32, be: bool, data: &'a [u8]) -> RawImageRef<'a> {
-        RawImageRef { width: w, height: h, encoding: enc, big_endian: be, step, data }
+    fn img<'a>(
+        enc: &'a str,
+        w: u32,
+        h: u32,
+        step: u32,
+        be: bool,
+        data: &'a [u8],
+    ) -> RawImageRef<'a> {
+        RawImageRef {
+            width: w,
+            height: h,
+            encoding: enc,
+            big_endian: be,
+            step,
+            data,
+        }
     }
 
     #[test]
@@ -123,33 +166,51 @@ mod tests {
             }
             data.extend_from_slice(&[9, 9, 9, 9]);
         }
-        let d = img("32FC1", 2, 2, 12, true, &data).to_disparity(PngScale::Kitti).unwrap();
+        let d = img("32FC1", 2, 2, 12, true, &data)
+            .to_disparity(PngScale::Kitti)
+            .unwrap();
         assert_eq!(d.data, vec![1.5, 2.0, 0.0, 4.0]);
     }
 
     #[test]
     fn sixteen_bit_disparity_uses_the_scale() {
-        let data: Vec<u8> = [256u16, 0, 512, 1].iter().flat_map(|p| p.to_le_bytes()).collect();
-        let d = img("16UC1", 4, 1, 8, false, &data).to_disparity(PngScale::Kitti).unwrap();
+        let data: Vec<u8> = [256u16, 0, 512, 1]
+            .iter()
+            .flat_map(|p| p.to_le_bytes())
+            .collect();
+        let d = img("16UC1", 4, 1, 8, false, &data)
+            .to_disparity(PngScale::Kitti)
+            .unwrap();
         assert_eq!(d.data, vec![1.0, 0.0, 2.0, 1.0 / 256.0]);
     }
 
     #[test]
     fn bad_layouts_are_reported() {
         let data = [0u8; 8];
-        let e = img("32FC1", 4, 1, 8, false, &data).to_disparity(PngScale::Kitti).unwrap_err();
+        let e = img("32FC1", 4, 1, 8, false, &data)
+            .to_disparity(PngScale::Kitti)
+            .unwrap_err();
         assert!(e.contains("step 8 is smaller"), "{e}");
-        let e = img("32FC1", 2, 2, 8, false, &data).to_disparity(PngScale::Kitti).unwrap_err();
+        let e = img("32FC1", 2, 2, 8, false, &data)
+            .to_disparity(PngScale::Kitti)
+            .unwrap_err();
         assert!(e.contains("data length 8"), "{e}");
-        let e = img("rgb8", 2, 1, 6, false, &data[..6]).to_disparity(PngScale::Kitti).unwrap_err();
+        let e = img("rgb8", 2, 1, 6, false, &data[..6])
+            .to_disparity(PngScale::Kitti)
+            .unwrap_err();
         assert!(e.contains("unsupported image encoding"), "{e}");
-        let e = img("32FC1", 20000, 20000, 80000, false, &data).to_disparity(PngScale::Kitti).unwrap_err();
+        let e = img("32FC1", 20000, 20000, 80000, false, &data)
+            .to_disparity(PngScale::Kitti)
+            .unwrap_err();
         assert!(e.contains("exceeds the limit"), "{e}");
     }
 
     #[test]
     fn instance_ids_select_labels() {
-        let data: Vec<u8> = [0u16, 7, 9, 7].iter().flat_map(|p| p.to_le_bytes()).collect();
+        let data: Vec<u8> = [0u16, 7, 9, 7]
+            .iter()
+            .flat_map(|p| p.to_le_bytes())
+            .collect();
         let m = img("16UC1", 4, 1, 8, false, &data).to_mask(&[7]).unwrap();
         assert_eq!(m.data, vec![0, 255, 0, 255]);
         let m = img("16UC1", 4, 1, 8, false, &data).to_mask(&[]).unwrap();

@@ -63,7 +63,11 @@ impl LogReader {
             .map(|c| ChannelInfo {
                 id: c.id,
                 topic: c.topic.clone(),
-                schema_name: c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                schema_name: c
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
                 message_encoding: c.message_encoding.clone(),
                 message_count: counts.and_then(|m| m.get(&c.id).copied()),
             })

@@ -110,7 +110,10 @@ pub struct PointCloud2<'a> {
 /// Decodes a CDR payload (4-byte encapsulation header, then the body), either byte order.
 pub fn decode<'a, T: Deserialize<'a>>(data: &'a [u8]) -> Result<T, String> {
     if data.len() < 4 {
-        return Err(format!("CDR payload of {} bytes has no encapsulation header", data.len()));
+        return Err(format!(
+            "CDR payload of {} bytes has no encapsulation header",
+            data.len()
+        ));
     }
     let body = &data[4..];
     let r = match data[1] {
@@ -128,7 +131,8 @@ pub fn encode<T: Serialize>(v: &T) -> Vec<u8> {
     out
 }
 
-const SEP: &str = "================================================================================\n";
+const SEP: &str =
+    "================================================================================\n";
 
 const HEADER_DEPS: &str = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
 const TIME_DEF: &str = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
@@ -208,7 +212,10 @@ mod tests {
         let data = [1u8, 2, 3, 4, 5, 6];
         let img = Image {
             header: Header {
-                stamp: Time { sec: 12, nanosec: 34 },
+                stamp: Time {
+                    sec: 12,
+                    nanosec: 34,
+                },
                 frame_id: "cam".into(),
             },
             height: 2,

@@ -27,7 +27,10 @@ impl McapSink {
     /// Topics are `<prefix>/points`, `<prefix>/disparity`, `<prefix>/camera_info`.
     pub fn create(path: &Path, prefix: &str) -> Result<Self> {
         let file = File::create(path).map_err(|e| Error::io(path, e))?;
-        let merr = |source| Error::Mcap { path: path.to_path_buf(), source };
+        let merr = |source| Error::Mcap {
+            path: path.to_path_buf(),
+            source,
+        };
         let mut w = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("ros2")
@@ -36,23 +39,48 @@ impl McapSink {
             .map_err(merr)?;
         let meta = BTreeMap::new();
         let mut channel = |name: &str, schema: String, topic: &str| -> Result<u16> {
-            let sid = w.add_schema(name, "ros2msg", schema.as_bytes()).map_err(merr)?;
-            w.add_channel(sid, &format!("{prefix}/{topic}"), "cdr", &meta).map_err(merr)
+            let sid = w
+                .add_schema(name, "ros2msg", schema.as_bytes())
+                .map_err(merr)?;
+            w.add_channel(sid, &format!("{prefix}/{topic}"), "cdr", &meta)
+                .map_err(merr)
         };
         let points = channel(ros2::POINTCLOUD2_NAME, ros2::pointcloud2_schema(), "points")?;
         let disparity = channel(ros2::DISPARITY_NAME, ros2::disparity_schema(), "disparity")?;
-        let camera_info = channel(ros2::CAMERA_INFO_NAME, ros2::camera_info_schema(), "camera_info")?;
-        Ok(McapSink { path: path.to_path_buf(), writer: Some(w), points, disparity, camera_info, sequence: 0 })
+        let camera_info = channel(
+            ros2::CAMERA_INFO_NAME,
+            ros2::camera_info_schema(),
+            "camera_info",
+        )?;
+        Ok(McapSink {
+            path: path.to_path_buf(),
+            writer: Some(w),
+            points,
+            disparity,
+            camera_info,
+            sequence: 0,
+        })
     }
 
     fn put(&mut self, channel: u16, log_time: u64, data: &[u8]) -> Result<()> {
-        let w = self.writer.as_mut().ok_or_else(|| Error::Invalid("MCAP output already finished".into()))?;
+        let w = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| Error::Invalid("MCAP output already finished".into()))?;
         self.sequence += 1;
         w.write_to_known_channel(
-            &mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time, publish_time: log_time },
+            &mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: self.sequence,
+                log_time,
+                publish_time: log_time,
+            },
             data,
         )
-        .map_err(|source| Error::Mcap { path: self.path.clone(), source })
+        .map_err(|source| Error::Mcap {
+            path: self.path.clone(),
+            source,
+        })
     }
 }
 
@@ -71,8 +99,16 @@ pub fn point_cloud_bytes(p: &Processed) -> Vec<u8> {
 impl Sink for McapSink {
     fn write(&mut self, p: &Processed) -> Result<()> {
         let f = &p.filled.frame;
-        let header = Header { stamp: Time::from_nanos(f.stamp), frame_id: f.frame_id.clone() };
-        let field = |name: &str, offset: u32, datatype: u8| ros2::PointField { name: name.into(), offset, datatype, count: 1 };
+        let header = Header {
+            stamp: Time::from_nanos(f.stamp),
+            frame_id: f.frame_id.clone(),
+        };
+        let field = |name: &str, offset: u32, datatype: u8| ros2::PointField {
+            name: name.into(),
+            offset,
+            datatype,
+            count: 1,
+        };
         let data = point_cloud_bytes(p);
         let cloud = ros2::PointCloud2 {
             header: header.clone(),
@@ -108,7 +144,13 @@ impl Sink for McapSink {
             },
             f: f.camera.fx as f32,
             t: f.camera.baseline as f32,
-            valid_window: ros2::RegionOfInterest { x_offset: 0, y_offset: 0, height: d.height as u32, width: d.width as u32, do_rectify: false },
+            valid_window: ros2::RegionOfInterest {
+                x_offset: 0,
+                y_offset: 0,
+                height: d.height as u32,
+                width: d.width as u32,
+                do_rectify: false,
+            },
             min_disparity: lo,
             max_disparity: hi,
             delta_d: 1.0 / 256.0,
@@ -120,7 +162,10 @@ impl Sink for McapSink {
 
     fn finish(&mut self) -> Result<()> {
         if let Some(mut w) = self.writer.take() {
-            w.finish().map_err(|source| Error::Mcap { path: self.path.clone(), source })?;
+            w.finish().map_err(|source| Error::Mcap {
+                path: self.path.clone(),
+                source,
+            })?;
         }
         Ok(())
     }

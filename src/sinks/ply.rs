@@ -67,7 +67,9 @@ pub struct PlySink {
 impl PlySink {
     pub fn new(dir: &Path) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        Ok(PlySink { dir: dir.to_path_buf() })
+        Ok(PlySink {
+            dir: dir.to_path_buf(),
+        })
     }
 }
 

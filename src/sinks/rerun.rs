@@ -34,6 +34,7 @@ pub struct RerunSink {
     rec: RecordingStream,
 }
 
+const NORMALS_VIEW_GAIN: f32 = 8.0;
 const FILLED_COLOR: [u8; 3] = [255, 140, 0];
 const MEASURED_COLOR: [u8; 3] = [90, 160, 230];
 
@@ -52,25 +53,46 @@ impl RerunSink {
             RerunTarget::Spawn => b.spawn().map_err(rerr)?,
             RerunTarget::Connect(url) => b.connect_grpc_opts(url.clone()).map_err(rerr)?,
         };
-        rec.log_static("world", &rerun::ViewCoordinates::RDF()).map_err(rerr)?;
+        rec.log_static("world", &rerun::ViewCoordinates::RDF())
+            .map_err(rerr)?;
         rec.log_static(
             "world/camera/mask",
-            &rerun::AnnotationContext::new([(1, "obstacle", rerun::Rgba32::from_rgb(230, 40, 40))]),
+            &rerun::AnnotationContext::new([
+                (
+                    0,
+                    "background",
+                    rerun::Rgba32::from_unmultiplied_rgba(0, 0, 0, 0),
+                ),
+                (1, "obstacle", rerun::Rgba32::from_rgb(230, 40, 40)),
+            ]),
         )
         .map_err(rerr)?;
         Ok(RerunSink { rec })
     }
 
     fn depth_image(d: &Disparity, cam: &StereoCamera) -> rerun::DepthImage {
-        let bytes: Vec<u8> = d.data.iter().flat_map(|&v| cam.depth(v).unwrap_or(0.0).to_le_bytes()).collect();
-        rerun::DepthImage::from_data_type_and_bytes(bytes, [d.width as u32, d.height as u32], rerun::ChannelDatatype::F32)
-            .with_meter(1.0)
-            .with_colormap(rerun::components::Colormap::Turbo)
+        let bytes: Vec<u8> = d
+            .data
+            .iter()
+            .flat_map(|&v| cam.depth(v).unwrap_or(0.0).to_le_bytes())
+            .collect();
+        rerun::DepthImage::from_data_type_and_bytes(
+            bytes,
+            [d.width as u32, d.height as u32],
+            rerun::ChannelDatatype::F32,
+        )
+        .with_meter(1.0)
+        .with_colormap(rerun::components::Colormap::Turbo)
     }
 }
 
 fn check_writable(p: &Path) -> Result<()> {
-    std::fs::OpenOptions::new().create(true).write(true).truncate(true).open(p).map_err(|e| Error::io(p, e))?;
+    std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .truncate(true)
+        .open(p)
+        .map_err(|e| Error::io(p, e))?;
     Ok(())
 }
 
@@ -78,16 +100,25 @@ impl Sink for RerunSink {
     fn write(&mut self, p: &Processed) -> Result<()> {
         let f = &p.filled.frame;
         let rec = &self.rec;
-        rec.set_time("log_time", rerun::TimeCell::from_timestamp_nanos_since_epoch(f.log_time as i64));
-        rec.set_time("stamp", rerun::TimeCell::from_timestamp_nanos_since_epoch(f.stamp as i64));
+        rec.set_time(
+            "log_time",
+            rerun::TimeCell::from_timestamp_nanos_since_epoch(f.log_time as i64),
+        );
+        rec.set_time(
+            "stamp",
+            rerun::TimeCell::from_timestamp_nanos_since_epoch(f.stamp as i64),
+        );
         rec.set_time_sequence("frame", f.index as i64);
         let (w, h) = (f.disparity.width, f.disparity.height);
         let cam = &f.camera;
         rec.log(
             "world/camera",
-            &rerun::Pinhole::from_focal_length_and_resolution([cam.fx as f32, cam.fy as f32], [w as f32, h as f32])
-                .with_principal_point([cam.cx as f32, cam.cy as f32])
-                .with_image_plane_distance(2.0),
+            &rerun::Pinhole::from_focal_length_and_resolution(
+                [cam.fx as f32, cam.fy as f32],
+                [w as f32, h as f32],
+            )
+            .with_principal_point([cam.cx as f32, cam.cy as f32])
+            .with_image_plane_distance(2.0),
         )
         .map_err(rerr)?;
         // The input as the inpainter saw it: obstacle pixels removed.
@@ -101,32 +132,74 @@ impl Sink for RerunSink {
             let seg: Vec<u8> = m.data.iter().map(|&v| (v != 0) as u8).collect();
             rec.log(
                 "world/camera/mask",
-                &rerun::SegmentationImage::new(seg, rerun::datatypes::ImageFormat::segmentation([w as u32, h as u32], rerun::ChannelDatatype::U8))
-                    .with_opacity(0.5),
+                &rerun::SegmentationImage::new(
+                    seg,
+                    rerun::datatypes::ImageFormat::segmentation(
+                        [w as u32, h as u32],
+                        rerun::ChannelDatatype::U8,
+                    ),
+                )
+                .with_opacity(0.8),
             )
             .map_err(rerr)?;
         }
-        rec.log("world/camera/depth/input", &Self::depth_image(&input, cam)).map_err(rerr)?;
-        rec.log("world/camera/depth/filled", &Self::depth_image(&p.filled.filled, cam)).map_err(rerr)?;
+        rec.log("world/camera/depth/input", &Self::depth_image(&input, cam))
+            .map_err(rerr)?;
+        rec.log(
+            "world/camera/depth/filled",
+            &Self::depth_image(&p.filled.filled, cam),
+        )
+        .map_err(rerr)?;
         let d = &p.filled.filled;
-        let n = crate::surface::normals(&d.data, w, h);
+        // Disparity slopes are a fraction of a pixel per pixel; scale them so the picture shows
+        // surface orientation rather than a flat colour.
+        let scaled: Vec<f32> = d.data.iter().map(|v| v * NORMALS_VIEW_GAIN).collect();
+        let n = crate::surface::normals(&scaled, w, h);
         let rgb = crate::surface::normals_rgb(&n, |i| d.data[i] > 0.0);
-        rec.log("world/camera/normals", &rerun::Image::from_rgb24(rgb, [w as u32, h as u32])).map_err(rerr)?;
+        rec.log(
+            "world/camera/normals",
+            &rerun::Image::from_rgb24(rgb, [w as u32, h as u32]),
+        )
+        .map_err(rerr)?;
 
         let (mut measured, mut filled) = (Vec::new(), Vec::new());
         for (pt, fl) in p.cloud.points.iter().zip(&p.cloud.filled) {
-            if *fl != 0 { filled.push(*pt) } else { measured.push(*pt) }
+            if *fl != 0 {
+                filled.push(*pt)
+            } else {
+                measured.push(*pt)
+            }
         }
-        rec.log("world/points/measured", &rerun::Points3D::new(measured).with_colors([MEASURED_COLOR]).with_radii([-1.5f32]))
-            .map_err(rerr)?;
-        rec.log("world/points/filled", &rerun::Points3D::new(filled).with_colors([FILLED_COLOR]).with_radii([-2.0f32]))
-            .map_err(rerr)?;
+        rec.log(
+            "world/points/measured",
+            &rerun::Points3D::new(measured)
+                .with_colors([MEASURED_COLOR])
+                .with_radii([-1.5f32]),
+        )
+        .map_err(rerr)?;
+        rec.log(
+            "world/points/filled",
+            &rerun::Points3D::new(filled)
+                .with_colors([FILLED_COLOR])
+                .with_radii([-2.0f32]),
+        )
+        .map_err(rerr)?;
         if let Some(m) = &p.mesh {
-            let colors = m.filled.iter().map(|&fl| if fl != 0 { FILLED_COLOR } else { [180, 180, 180] });
+            let colors = m.filled.iter().map(|&fl| {
+                if fl != 0 {
+                    FILLED_COLOR
+                } else {
+                    [180, 180, 180]
+                }
+            });
             rec.log(
                 "world/mesh",
                 &rerun::Mesh3D::new(m.vertices.iter().copied())
-                    .with_triangle_indices(m.triangles.iter().map(|t| rerun::datatypes::UVec3D::from(*t)))
+                    .with_triangle_indices(
+                        m.triangles
+                            .iter()
+                            .map(|t| rerun::datatypes::UVec3D::from(*t)),
+                    )
                     .with_vertex_colors(colors.map(|c| rerun::Rgba32::from_rgb(c[0], c[1], c[2]))),
             )
             .map_err(rerr)?;

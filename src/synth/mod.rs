@@ -60,7 +60,17 @@ pub struct SynthConfig {
 
 impl Default for SynthConfig {
     fn default() -> Self {
-        SynthConfig { width: 1024, height: 512, frames: 30, seed: 0, fps: 10.0, speed: 8.0, noise_sigma: 0.08, speckle: 0.002, max_range: 150.0 }
+        SynthConfig {
+            width: 1024,
+            height: 512,
+            frames: 30,
+            seed: 0,
+            fps: 10.0,
+            speed: 8.0,
+            noise_sigma: 0.08,
+            speckle: 0.002,
+            max_range: 150.0,
+        }
     }
 }
 
@@ -91,7 +101,9 @@ impl Sequence {
     pub fn new(cfg: SynthConfig) -> Result<Self> {
         disparity::check_size(cfg.width, cfg.height, "synth")?;
         if !(cfg.fps > 0.0) || !(cfg.speed >= 0.0) {
-            return Err(Error::Invalid("synth: fps must be positive and speed non-negative".into()));
+            return Err(Error::Invalid(
+                "synth: fps must be positive and speed non-negative".into(),
+            ));
         }
         let length = cfg.frames as f32 * cfg.speed / cfg.fps + 60.0;
         let scene = scene::generate(cfg.seed, length);
@@ -102,7 +114,14 @@ impl Sequence {
     pub fn pose(&self, i: usize) -> render::Pose {
         let t = i as f32 / self.cfg.fps;
         let s = &self.scene;
-        render::Pose { origin: [s.camera_x, s.ground.road_y(s.camera_x) + s.camera_height, t * self.cfg.speed], pitch: s.camera_pitch }
+        render::Pose {
+            origin: [
+                s.camera_x,
+                s.ground.road_y(s.camera_x) + s.camera_height,
+                t * self.cfg.speed,
+            ],
+            pitch: s.camera_pitch,
+        }
     }
 
     pub fn frame(&self, i: usize) -> SynthFrame {
@@ -110,25 +129,62 @@ impl Sequence {
         let t = i as f32 / self.cfg.fps;
         let r = render::render(&self.scene, &self.camera, self.pose(i), t, w, h);
         let to_disp = |z: f32| -> f32 {
-            if z.is_finite() && z <= self.cfg.max_range { self.camera.disparity(z as f64) as f32 } else { 0.0 }
+            if z.is_finite() && z <= self.cfg.max_range {
+                self.camera.disparity(z as f64) as f32
+            } else {
+                0.0
+            }
         };
         let mut input: Vec<f32> = r.depth.iter().map(|&z| to_disp(z)).collect();
         let gt: Vec<f32> = r.depth_static.iter().map(|&z| to_disp(z)).collect();
         let mut rng = render::frame_rng(self.cfg.seed, i as u64);
-        render::stereo_effects(&mut input, w, self.cfg.noise_sigma, self.cfg.speckle, &mut rng);
-        let mask: Vec<u8> = r.obstacle.iter().map(|&o| if o > 0 { 255 } else { 0 }).collect();
+        render::stereo_effects(
+            &mut input,
+            w,
+            self.cfg.noise_sigma,
+            self.cfg.speckle,
+            &mut rng,
+        );
+        let mask: Vec<u8> = r
+            .obstacle
+            .iter()
+            .map(|&o| if o > 0 { 255 } else { 0 })
+            .collect();
         let instances: Vec<u16> = r
             .obstacle
             .iter()
-            .map(|&o| if o == 0 { 0 } else { let ob = &self.scene.objects[o as usize - 1]; ob.class * 1000 + ob.instance % 1000 })
+            .map(|&o| {
+                if o == 0 {
+                    0
+                } else {
+                    let ob = &self.scene.objects[o as usize - 1];
+                    ob.class * 1000 + ob.instance % 1000
+                }
+            })
             .collect();
         SynthFrame {
             index: i,
             stamp_ns: START_NS + (i as f64 * 1e9 / self.cfg.fps as f64).round() as u64,
-            disparity: Grid { width: w, height: h, data: input },
-            ground_truth: Grid { width: w, height: h, data: gt },
-            mask: Grid { width: w, height: h, data: mask },
-            instances: Grid { width: w, height: h, data: instances },
+            disparity: Grid {
+                width: w,
+                height: h,
+                data: input,
+            },
+            ground_truth: Grid {
+                width: w,
+                height: h,
+                data: gt,
+            },
+            mask: Grid {
+                width: w,
+                height: h,
+                data: mask,
+            },
+            instances: Grid {
+                width: w,
+                height: h,
+                data: instances,
+            },
             camera: self.camera,
         }
     }
@@ -145,7 +201,10 @@ pub const TOPIC_RIGHT_INFO: &str = "/stereo/right/camera_info";
 /// Writes a ROS 2 MCAP log of the sequence (frames rendered in parallel batches).
 pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) -> Result<()> {
     let file = File::create(path).map_err(|e| Error::io(path, e))?;
-    let merr = |source| Error::Mcap { path: path.to_path_buf(), source };
+    let merr = |source| Error::Mcap {
+        path: path.to_path_buf(),
+        source,
+    };
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .profile("ros2")
@@ -153,41 +212,114 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
         .create(BufWriter::new(file))
         .map_err(merr)?;
     let meta = BTreeMap::new();
-    let img = w.add_schema(ros2::IMAGE_NAME, "ros2msg", ros2::image_schema().as_bytes()).map_err(merr)?;
-    let dsp = w.add_schema(ros2::DISPARITY_NAME, "ros2msg", ros2::disparity_schema().as_bytes()).map_err(merr)?;
-    let inf = w.add_schema(ros2::CAMERA_INFO_NAME, "ros2msg", ros2::camera_info_schema().as_bytes()).map_err(merr)?;
-    let ch_disp = w.add_channel(dsp, TOPIC_DISPARITY, "cdr", &meta).map_err(merr)?;
+    let img = w
+        .add_schema(ros2::IMAGE_NAME, "ros2msg", ros2::image_schema().as_bytes())
+        .map_err(merr)?;
+    let dsp = w
+        .add_schema(
+            ros2::DISPARITY_NAME,
+            "ros2msg",
+            ros2::disparity_schema().as_bytes(),
+        )
+        .map_err(merr)?;
+    let inf = w
+        .add_schema(
+            ros2::CAMERA_INFO_NAME,
+            "ros2msg",
+            ros2::camera_info_schema().as_bytes(),
+        )
+        .map_err(merr)?;
+    let ch_disp = w
+        .add_channel(dsp, TOPIC_DISPARITY, "cdr", &meta)
+        .map_err(merr)?;
     let ch_mask = w.add_channel(img, TOPIC_MASK, "cdr", &meta).map_err(merr)?;
-    let ch_inst = w.add_channel(img, TOPIC_INSTANCES, "cdr", &meta).map_err(merr)?;
-    let ch_gt = w.add_channel(img, TOPIC_GROUND_TRUTH, "cdr", &meta).map_err(merr)?;
-    let ch_left = w.add_channel(inf, TOPIC_LEFT_INFO, "cdr", &meta).map_err(merr)?;
-    let ch_right = w.add_channel(inf, TOPIC_RIGHT_INFO, "cdr", &meta).map_err(merr)?;
+    let ch_inst = w
+        .add_channel(img, TOPIC_INSTANCES, "cdr", &meta)
+        .map_err(merr)?;
+    let ch_gt = w
+        .add_channel(img, TOPIC_GROUND_TRUTH, "cdr", &meta)
+        .map_err(merr)?;
+    let ch_left = w
+        .add_channel(inf, TOPIC_LEFT_INFO, "cdr", &meta)
+        .map_err(merr)?;
+    let ch_right = w
+        .add_channel(inf, TOPIC_RIGHT_INFO, "cdr", &meta)
+        .map_err(merr)?;
     let mut seqno = 0u32;
     for i in 0..seq.cfg.frames {
         let f = seq.frame(i);
-        let header = Header { stamp: Time::from_nanos(f.stamp_ns), frame_id: "stereo_left_optical".into() };
+        let header = Header {
+            stamp: Time::from_nanos(f.stamp_ns),
+            frame_id: "stereo_left_optical".into(),
+        };
         let (wd, ht) = (f.disparity.width as u32, f.disparity.height as u32);
-        let f32_bytes = |d: &Disparity| -> Vec<u8> { d.data.iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let f32_bytes =
+            |d: &Disparity| -> Vec<u8> { d.data.iter().flat_map(|v| v.to_le_bytes()).collect() };
         let image = |enc: &str, step: u32, data: &'_ [u8]| -> Vec<u8> {
-            ros2::encode(&ros2::Image { header: header.clone(), height: ht, width: wd, encoding: enc.into(), is_bigendian: 0, step, data })
+            ros2::encode(&ros2::Image {
+                header: header.clone(),
+                height: ht,
+                width: wd,
+                encoding: enc.into(),
+                is_bigendian: 0,
+                step,
+                data,
+            })
         };
         let disp_bytes = f32_bytes(&f.disparity);
         let (lo, hi) = f.disparity.valid_range().unwrap_or((0.0, 0.0));
         let disp_msg = ros2::encode(&ros2::DisparityImage {
             header: header.clone(),
-            image: ros2::Image { header: header.clone(), height: ht, width: wd, encoding: "32FC1".into(), is_bigendian: 0, step: wd * 4, data: &disp_bytes },
+            image: ros2::Image {
+                header: header.clone(),
+                height: ht,
+                width: wd,
+                encoding: "32FC1".into(),
+                is_bigendian: 0,
+                step: wd * 4,
+                data: &disp_bytes,
+            },
             f: f.camera.fx as f32,
             t: f.camera.baseline as f32,
-            valid_window: ros2::RegionOfInterest { x_offset: 0, y_offset: 0, height: ht, width: wd, do_rectify: false },
+            valid_window: ros2::RegionOfInterest {
+                x_offset: 0,
+                y_offset: 0,
+                height: ht,
+                width: wd,
+                do_rectify: false,
+            },
             min_disparity: lo,
             max_disparity: hi,
             delta_d: 1.0 / 256.0,
         });
-        let inst_bytes: Vec<u8> = f.instances.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let inst_bytes: Vec<u8> = f
+            .instances
+            .data
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let gt_bytes = f32_bytes(&f.ground_truth);
         let msgs: [(u16, Vec<u8>); 6] = [
-            (ch_left, ros2::encode(&ros2::camera_info_for(&f.camera, wd as usize, ht as usize, header.clone(), false))),
-            (ch_right, ros2::encode(&ros2::camera_info_for(&f.camera, wd as usize, ht as usize, header.clone(), true))),
+            (
+                ch_left,
+                ros2::encode(&ros2::camera_info_for(
+                    &f.camera,
+                    wd as usize,
+                    ht as usize,
+                    header.clone(),
+                    false,
+                )),
+            ),
+            (
+                ch_right,
+                ros2::encode(&ros2::camera_info_for(
+                    &f.camera,
+                    wd as usize,
+                    ht as usize,
+                    header.clone(),
+                    true,
+                )),
+            ),
             (ch_disp, disp_msg),
             (ch_mask, image("mono8", wd, &f.mask.data)),
             (ch_inst, image("16UC1", wd * 2, &inst_bytes)),
@@ -196,7 +328,12 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
         for (ch, data) in msgs {
             seqno += 1;
             w.write_to_known_channel(
-                &mcap::records::MessageHeader { channel_id: ch, sequence: seqno, log_time: f.stamp_ns, publish_time: f.stamp_ns },
+                &mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: seqno,
+                    log_time: f.stamp_ns,
+                    publish_time: f.stamp_ns,
+                },
                 &data,
             )
             .map_err(merr)?;
@@ -219,7 +356,12 @@ pub fn camera_json(cam: &StereoCamera) -> String {
 /// Writes a Cityscapes-style dataset folder: `DIR/<split>/{disparity,ground_truth}/*.png`
 /// (16-bit, Cityscapes scale), `mask/*.png` (8-bit), `instances/*.png` (16-bit ids),
 /// `camera/*.json`.
-pub fn write_dataset(dir: &Path, split: Split, seq: &Sequence, mut progress: impl FnMut(usize)) -> Result<()> {
+pub fn write_dataset(
+    dir: &Path,
+    split: Split,
+    seq: &Sequence,
+    mut progress: impl FnMut(usize),
+) -> Result<()> {
     let root = dir.join(split.name());
     for sub in ["disparity", "ground_truth", "mask", "instances", "camera"] {
         let p = root.join(sub);
@@ -228,14 +370,26 @@ pub fn write_dataset(dir: &Path, split: Split, seq: &Sequence, mut progress: imp
     for i in 0..seq.cfg.frames {
         let f = seq.frame(i);
         let name = format!("seed{:07}_{:06}", seq.cfg.seed, i);
-        disparity::write_png_disparity(&root.join("disparity").join(format!("{name}.png")), &f.disparity, PngScale::Cityscapes)?;
-        disparity::write_png_disparity(&root.join("ground_truth").join(format!("{name}.png")), &f.ground_truth, PngScale::Cityscapes)?;
+        disparity::write_png_disparity(
+            &root.join("disparity").join(format!("{name}.png")),
+            &f.disparity,
+            PngScale::Cityscapes,
+        )?;
+        disparity::write_png_disparity(
+            &root.join("ground_truth").join(format!("{name}.png")),
+            &f.ground_truth,
+            PngScale::Cityscapes,
+        )?;
         disparity::write_mask_png(&root.join("mask").join(format!("{name}.png")), &f.mask)?;
         let p = root.join("instances").join(format!("{name}.png"));
-        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(f.instances.width as u32, f.instances.height as u32, f.instances.data.clone())
-            .expect("size matches")
-            .save(&p)
-            .map_err(|e| Error::format(&p, e.to_string()))?;
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(
+            f.instances.width as u32,
+            f.instances.height as u32,
+            f.instances.data.clone(),
+        )
+        .expect("size matches")
+        .save(&p)
+        .map_err(|e| Error::format(&p, e.to_string()))?;
         let p = root.join("camera").join(format!("{name}.json"));
         std::fs::write(&p, camera_json(&f.camera)).map_err(|e| Error::io(&p, e))?;
         progress(i + 1);
@@ -248,7 +402,13 @@ mod tests {
     use super::*;
 
     fn small(seed: u64) -> SynthConfig {
-        SynthConfig { width: 256, height: 128, frames: 3, seed, ..SynthConfig::default() }
+        SynthConfig {
+            width: 256,
+            height: 128,
+            frames: 3,
+            seed,
+            ..SynthConfig::default()
+        }
     }
 
     #[test]
@@ -277,12 +437,20 @@ mod tests {
 
     #[test]
     fn an_obstacle_at_known_distance_has_disparity_fb_over_z() {
-        let mut seq = Sequence::new(SynthConfig { noise_sigma: 0.08, speckle: 0.0, ..small(2) }).unwrap();
+        let mut seq = Sequence::new(SynthConfig {
+            noise_sigma: 0.08,
+            speckle: 0.0,
+            ..small(2)
+        })
+        .unwrap();
         seq.scene.objects.clear();
         let z = 12.0f32;
         let o = seq.pose(0).origin;
         seq.scene.objects.push(scene::Object {
-            parts: vec![scene::Shape::Box { min: [o[0] - 1.0, 0.0, z + o[2]], max: [o[0] + 1.0, 3.0, z + o[2] + 2.0] }],
+            parts: vec![scene::Shape::Box {
+                min: [o[0] - 1.0, 0.0, z + o[2]],
+                max: [o[0] + 1.0, 3.0, z + o[2] + 2.0],
+            }],
             class: scene::CAR,
             instance: 1,
             velocity: [0.0; 3],
@@ -293,12 +461,20 @@ mod tests {
         let (cu, cv) = (128, 64 + 5);
         let got = f.disparity.get(cu, cv);
         assert!(f.mask.get(cu, cv) != 0);
-        assert!((got - want).abs() <= 3.0 * 0.08 + 1.0 / 256.0, "{got} vs {want}");
+        assert!(
+            (got - want).abs() <= 3.0 * 0.08 + 1.0 / 256.0,
+            "{got} vs {want}"
+        );
     }
 
     #[test]
     fn ground_truth_has_no_obstacles_and_the_mask_marks_what_changed() {
-        let seq = Sequence::new(SynthConfig { width: 512, height: 256, ..small(3) }).unwrap();
+        let seq = Sequence::new(SynthConfig {
+            width: 512,
+            height: 256,
+            ..small(3)
+        })
+        .unwrap();
         let f = seq.frame(1);
         assert!(f.mask.count() > 0, "default density puts obstacles in view");
         let tol = 3.0 * seq.cfg.noise_sigma + 1.0 / 256.0 + 1e-4;
@@ -320,7 +496,10 @@ mod tests {
             }
         }
         // Only contact points (feet, tyres on the road) can match their background.
-        assert!(in_mask_differs as f64 >= 0.97 * in_mask as f64, "{in_mask_differs} of {in_mask}");
+        assert!(
+            in_mask_differs as f64 >= 0.97 * in_mask as f64,
+            "{in_mask_differs} of {in_mask}"
+        );
     }
 
     #[test]
@@ -328,7 +507,18 @@ mod tests {
         let a = Sequence::new(small(7)).unwrap().frame(2);
         let b = Sequence::new(small(7)).unwrap().frame(2);
         let c = Sequence::new(small(8)).unwrap().frame(2);
-        assert_eq!(a.disparity.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), b.disparity.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            a.disparity
+                .data
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>(),
+            b.disparity
+                .data
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        );
         assert_eq!(a.mask, b.mask);
         assert_ne!(a.disparity, c.disparity);
     }
@@ -338,11 +528,17 @@ mod tests {
         // Background 10 px, a foreground bar 30 px at columns 50..60: the right camera cannot
         // see the 20 px of background just left of the bar.
         let w = 100;
-        let mut row: Vec<f32> = (0..w).map(|u| if (50..60).contains(&u) { 30.0 } else { 10.0 }).collect();
+        let mut row: Vec<f32> = (0..w)
+            .map(|u| if (50..60).contains(&u) { 30.0 } else { 10.0 })
+            .collect();
         let mut rng = render::frame_rng(0, 0);
         render::stereo_effects(&mut row, w, 0.0, 0.0, &mut rng);
         assert!(row[..10].iter().all(|d| *d == 0.0), "left border band");
-        assert!(row[31..50].iter().all(|d| *d == 0.0), "occlusion band {:?}", &row[28..50]);
+        assert!(
+            row[31..50].iter().all(|d| *d == 0.0),
+            "occlusion band {:?}",
+            &row[28..50]
+        );
         assert!(row[15..29].iter().all(|d| *d == 10.0));
         assert!(row[50..60].iter().all(|d| *d == 30.0));
     }

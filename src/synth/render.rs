@@ -25,7 +25,11 @@ impl Pose {
     /// World point → camera optical frame (x right, y down, z forward).
     fn to_camera(&self, p: V3) -> V3 {
         let (s, c) = self.pitch.sin_cos();
-        let r = [p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.origin[2]];
+        let r = [
+            p[0] - self.origin[0],
+            p[1] - self.origin[1],
+            p[2] - self.origin[2],
+        ];
         let y = r[1] * c + r[2] * s;
         let z = -r[1] * s + r[2] * c;
         [r[0], -y, z]
@@ -81,8 +85,15 @@ fn at(o: V3, d: V3, t: f32) -> V3 {
 
 fn hit_shape(s: &Shape, o: V3, d: V3) -> Option<f32> {
     match s {
-        Shape::Box { min, max } => slab(o, d, *min, *max).and_then(|(t0, _, _)| (t0 > EPS).then_some(t0)),
-        Shape::Facade { min, max, face_x, recesses } => {
+        Shape::Box { min, max } => {
+            slab(o, d, *min, *max).and_then(|(t0, _, _)| (t0 > EPS).then_some(t0))
+        }
+        Shape::Facade {
+            min,
+            max,
+            face_x,
+            recesses,
+        } => {
             let (t0, _, axis) = slab(o, d, *min, *max)?;
             if t0 <= EPS {
                 return None;
@@ -92,7 +103,11 @@ fn hit_shape(s: &Shape, o: V3, d: V3) -> Option<f32> {
                 for r in recesses {
                     if p[2] >= r[0] && p[2] <= r[1] && p[1] >= r[2] && p[1] <= r[3] {
                         // Inside the cavity: the ray ends where it leaves the cavity box.
-                        let (x0, x1) = if (*face_x - min[0]).abs() < 1e-3 { (*face_x - 0.01, face_x + r[4]) } else { (face_x - r[4], *face_x + 0.01) };
+                        let (x0, x1) = if (*face_x - min[0]).abs() < 1e-3 {
+                            (*face_x - 0.01, face_x + r[4])
+                        } else {
+                            (face_x - r[4], *face_x + 0.01)
+                        };
                         return slab(o, d, [x0, r[2], r[0]], [x1, r[3], r[1]]).map(|(_, t1, _)| t1);
                     }
                 }
@@ -123,7 +138,11 @@ fn hit_shape(s: &Shape, o: V3, d: V3) -> Option<f32> {
             None
         }
         Shape::Ellipsoid { c, r } => {
-            let oc = [(o[0] - c[0]) / r[0], (o[1] - c[1]) / r[1], (o[2] - c[2]) / r[2]];
+            let oc = [
+                (o[0] - c[0]) / r[0],
+                (o[1] - c[1]) / r[1],
+                (o[2] - c[2]) / r[2],
+            ];
             let dd = [d[0] / r[0], d[1] / r[1], d[2] / r[2]];
             let a = dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2];
             let b = oc[0] * dd[0] + oc[1] * dd[1] + oc[2] * dd[2];
@@ -133,7 +152,9 @@ fn hit_shape(s: &Shape, o: V3, d: V3) -> Option<f32> {
                 return None;
             }
             let sq = disc.sqrt();
-            [(-b - sq) / a, (-b + sq) / a].into_iter().find(|t| *t > EPS)
+            [(-b - sq) / a, (-b + sq) / a]
+                .into_iter()
+                .find(|t| *t > EPS)
         }
     }
 }
@@ -147,10 +168,19 @@ fn hit_ground(g: &Ground, o: V3, d: V3) -> Option<f32> {
     let qb = d[1] + 2.0 * c * ox * d[0];
     let qc = oy + c * ox * ox;
     let roots: [f32; 2] = if qa.abs() < 1e-9 {
-        if qb.abs() < 1e-12 { [f32::NAN; 2] } else { [-qc / qb, f32::NAN] }
+        if qb.abs() < 1e-12 {
+            [f32::NAN; 2]
+        } else {
+            [-qc / qb, f32::NAN]
+        }
     } else {
         let disc = qb * qb - 4.0 * qa * qc;
-        if disc < 0.0 { [f32::NAN; 2] } else { let s = disc.sqrt(); [(-qb - s) / (2.0 * qa), (-qb + s) / (2.0 * qa)] }
+        if disc < 0.0 {
+            [f32::NAN; 2]
+        } else {
+            let s = disc.sqrt();
+            [(-qb - s) / (2.0 * qa), (-qb + s) / (2.0 * qa)]
+        }
     };
     for t in roots {
         if t > EPS && t < best && (o[0] + t * d[0]).abs() <= g.half {
@@ -179,7 +209,14 @@ fn hit_ground(g: &Ground, o: V3, d: V3) -> Option<f32> {
 }
 
 /// Renders depth with and without obstacles at time `time` (seconds; moving objects advance).
-pub fn render(scene: &Scene, cam: &StereoCamera, pose: Pose, time: f32, width: usize, height: usize) -> Raster {
+pub fn render(
+    scene: &Scene,
+    cam: &StereoCamera,
+    pose: Pose,
+    time: f32,
+    width: usize,
+    height: usize,
+) -> Raster {
     // Visible objects with their screen rows/columns (conservative) and time offset.
     struct Vis<'a> {
         idx: usize,
@@ -193,7 +230,11 @@ pub fn render(scene: &Scene, cam: &StereoCamera, pose: Pose, time: f32, width: u
     }
     let mut vis = Vec::new();
     for (idx, obj) in scene.objects.iter().enumerate() {
-        let offset = [obj.velocity[0] * time, obj.velocity[1] * time, obj.velocity[2] * time];
+        let offset = [
+            obj.velocity[0] * time,
+            obj.velocity[1] * time,
+            obj.velocity[2] * time,
+        ];
         let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
         for p in &obj.parts {
             let (a, b) = p.bounds();
@@ -227,17 +268,33 @@ pub fn render(scene: &Scene, cam: &StereoCamera, pose: Pose, time: f32, width: u
             (0, width, 0, height)
         } else {
             let clip = |x: f32, n: usize| (x.max(0.0) as usize).min(n);
-            (clip(umin - 1.0, width), clip(umax + 2.0, width), clip(vmin - 1.0, height), clip(vmax + 2.0, height))
+            (
+                clip(umin - 1.0, width),
+                clip(umax + 2.0, width),
+                clip(vmin - 1.0, height),
+                clip(vmax + 2.0, height),
+            )
         };
         if u0 >= u1 || v0 >= v1 {
             continue;
         }
-        vis.push(Vis { idx, parts: &obj.parts, obstacle: obj.is_obstacle(), offset, u0, u1, v0, v1 });
+        vis.push(Vis {
+            idx,
+            parts: &obj.parts,
+            obstacle: obj.is_obstacle(),
+            offset,
+            u0,
+            u1,
+            v0,
+            v1,
+        });
     }
     let mut depth = vec![f32::INFINITY; width * height];
     let mut depth_static = vec![f32::INFINITY; width * height];
     let mut obstacle = vec![0u32; width * height];
-    let ax: Vec<f32> = (0..width).map(|u| ((u as f64 - cam.cx) / cam.fx) as f32).collect();
+    let ax: Vec<f32> = (0..width)
+        .map(|u| ((u as f64 - cam.cx) / cam.fx) as f32)
+        .collect();
     depth
         .par_chunks_mut(width)
         .zip(depth_static.par_chunks_mut(width))
@@ -252,7 +309,11 @@ pub fn render(scene: &Scene, cam: &StereoCamera, pose: Pose, time: f32, width: u
                 }
             }
             for o in vis.iter().filter(|o| v >= o.v0 && v < o.v1) {
-                let origin = [pose.origin[0] - o.offset[0], pose.origin[1] - o.offset[1], pose.origin[2] - o.offset[2]];
+                let origin = [
+                    pose.origin[0] - o.offset[0],
+                    pose.origin[1] - o.offset[1],
+                    pose.origin[2] - o.offset[2],
+                ];
                 for u in o.u0..o.u1 {
                     let d = pose.dir(ax[u], b);
                     let mut best = f32::INFINITY;
@@ -271,13 +332,25 @@ pub fn render(scene: &Scene, cam: &StereoCamera, pose: Pose, time: f32, width: u
                 }
             }
         });
-    Raster { width, height, depth, depth_static, obstacle }
+    Raster {
+        width,
+        height,
+        depth,
+        depth_static,
+        obstacle,
+    }
 }
 
 /// Stereo-matcher artefacts on a clean disparity row: pixels the right camera cannot see
 /// (left-occlusion bands and the left border) become invalid, then truncated Gaussian
 /// sub-pixel noise, sparse speckle holes and 1/256 px quantisation.
-pub fn stereo_effects(disp: &mut [f32], width: usize, sigma: f32, speckle: f64, rng: &mut ChaCha8Rng) {
+pub fn stereo_effects(
+    disp: &mut [f32],
+    width: usize,
+    sigma: f32,
+    speckle: f64,
+    rng: &mut ChaCha8Rng,
+) {
     for row in disp.chunks_mut(width) {
         // Occluded in the right view: some pixel further right maps to the same or a smaller
         // right-image column (and so is closer).
@@ -314,5 +387,7 @@ pub fn stereo_effects(disp: &mut [f32], width: usize, sigma: f32, speckle: f64, 
 
 /// Per-row RNG streams derived from (seed, frame), so rayon scheduling cannot change output.
 pub fn frame_rng(seed: u64, frame: u64) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ frame.wrapping_add(0x1234_5678))
+    ChaCha8Rng::seed_from_u64(
+        seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ frame.wrapping_add(0x1234_5678),
+    )
 }

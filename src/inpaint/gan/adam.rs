@@ -19,9 +19,24 @@ pub struct Adam {
 impl Adam {
     pub fn new(mut vars: Vec<(String, Var)>, lr: f64, beta1: f64, beta2: f64) -> Result<Self> {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let m = vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<Result<Vec<_>>>()?;
-        let v = vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<Result<Vec<_>>>()?;
-        Ok(Adam { vars, m, v, step: 0, lr, beta1, beta2, eps: 1e-8 })
+        let m = vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().zeros_like())
+            .collect::<Result<Vec<_>>>()?;
+        let v = vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().zeros_like())
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Adam {
+            vars,
+            m,
+            v,
+            step: 0,
+            lr,
+            beta1,
+            beta2,
+            eps: 1e-8,
+        })
     }
 
     pub fn apply(&mut self, grads: &GradStore) -> Result<()> {
@@ -30,7 +45,9 @@ impl Adam {
         let (b1, b2) = (self.beta1, self.beta2);
         let lr_t = self.lr * (1.0 - b2.powi(t)).sqrt() / (1.0 - b1.powi(t));
         for (k, (_, var)) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
             let g = g.detach();
             let m = ((&self.m[k] * b1)? + (&g * (1.0 - b1))?)?;
             let v = ((&self.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
@@ -59,7 +76,10 @@ impl Adam {
 
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>, step: usize) -> Result<()> {
         for (k, (name, var)) in self.vars.iter().enumerate() {
-            if let (Some(m), Some(v)) = (state.get(&format!("m.{name}")), state.get(&format!("v.{name}"))) {
+            if let (Some(m), Some(v)) = (
+                state.get(&format!("m.{name}")),
+                state.get(&format!("v.{name}")),
+            ) {
                 if m.dims() == var.dims() && v.dims() == var.dims() {
                     self.m[k] = m.clone();
                     self.v[k] = v.clone();

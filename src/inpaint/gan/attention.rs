@@ -31,7 +31,10 @@ fn fuse(s: &Tensor) -> Result<Tensor> {
 
 /// Swaps row-major and column-major order of both axes of a [h·w, h·w] matrix.
 fn transpose_order(s: &Tensor, h: usize, w: usize) -> Result<Tensor> {
-    s.reshape((h, w, h, w))?.permute((1, 0, 3, 2))?.contiguous()?.reshape((h * w, h * w))
+    s.reshape((h, w, h, w))?
+        .permute((1, 0, 3, 2))?
+        .contiguous()?
+        .reshape((h * w, h * w))
 }
 
 /// Attention of every down-sampled foreground location over the background patches:
@@ -46,7 +49,7 @@ pub fn attention_matrix(matching: &Tensor, mask: &Tensor) -> Result<(Tensor, usi
     let norm = u.sqr()?.sum_keepdim(0)?.sqrt()?.clamp(1e-4, f64::MAX)?; // [1, L]
     let patches = u.broadcast_div(&norm)?.t()?; // [L, C·9]
     let scores = patches.matmul(&u)?.t()?; // [P (fg), L (bg)]
-    // A background patch is usable when its 3×3 window holds no hole pixel.
+                                           // A background patch is usable when its 3×3 window holds no hole pixel.
     let touched = unfold(&m, 3, 1, 1, 1)?.squeeze(0)?.sum_keepdim(0)?; // [1, L]
     let valid = touched.le(1e-6)?.to_dtype(DType::F32)?;
     let s = scores.broadcast_mul(&valid)?;
@@ -97,7 +100,8 @@ mod tests {
         for ch in 0..c {
             for y in 0..8 {
                 for x in 0..8 {
-                    data[ch * n * n + (20 + y) * n + 18 + x] = data[ch * n * n + (4 + y) * n + 4 + x];
+                    data[ch * n * n + (20 + y) * n + 18 + x] =
+                        data[ch * n * n + (4 + y) * n + 4 + x];
                 }
             }
         }
@@ -113,7 +117,9 @@ mod tests {
         let a: Vec<Vec<f32>> = a.to_vec2().unwrap();
         // Down-sampled foreground (12, 11) holds full-res (24, 22) = copy of (8, 8) → (4, 4).
         let fg = 12 * w2 + 11;
-        let best = (0..h2 * w2).max_by(|&i, &j| a[fg][i].total_cmp(&a[fg][j])).unwrap();
+        let best = (0..h2 * w2)
+            .max_by(|&i, &j| a[fg][i].total_cmp(&a[fg][j]))
+            .unwrap();
         assert_eq!((best / w2, best % w2), (4, 4));
     }
 
@@ -124,10 +130,32 @@ mod tests {
         let cols = Tensor::randn(0f32, 1.0, (c * 16, h2 * w2), &dev).unwrap();
         let ours = fold4(&cols, c, h2, w2).unwrap();
         // As a transposed convolution: input [1, P, h2, w2] one-hot per location, kernels = patches.
-        let kernels = cols.reshape((c, 16, h2 * w2)).unwrap().permute((2, 0, 1)).unwrap().reshape((h2 * w2, c, 4, 4)).unwrap().contiguous().unwrap();
-        let eye = Tensor::eye(h2 * w2, DType::F32, &dev).unwrap().reshape((1, h2 * w2, h2, w2)).unwrap();
-        let want = eye.conv_transpose2d(&kernels, 1, 0, 2, 1).unwrap().squeeze(0).unwrap();
-        let diff = (ours - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let kernels = cols
+            .reshape((c, 16, h2 * w2))
+            .unwrap()
+            .permute((2, 0, 1))
+            .unwrap()
+            .reshape((h2 * w2, c, 4, 4))
+            .unwrap()
+            .contiguous()
+            .unwrap();
+        let eye = Tensor::eye(h2 * w2, DType::F32, &dev)
+            .unwrap()
+            .reshape((1, h2 * w2, h2, w2))
+            .unwrap();
+        let want = eye
+            .conv_transpose2d(&kernels, 1, 0, 2, 1)
+            .unwrap()
+            .squeeze(0)
+            .unwrap();
+        let diff = (ours - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-4, "{diff}");
     }
 
@@ -141,10 +169,14 @@ mod tests {
                 m[y * 24 + xx] = 1.0;
             }
         }
-        let mask = Tensor::from_vec(m, (1, 1, 16, 24), &dev).unwrap().repeat((2, 1, 1, 1)).unwrap();
+        let mask = Tensor::from_vec(m, (1, 1, 16, 24), &dev)
+            .unwrap()
+            .repeat((2, 1, 1, 1))
+            .unwrap();
         let y = contextual_attention(&x, &x, &mask).unwrap();
         assert_eq!(y.dims4().unwrap(), (2, 4, 16, 24));
-        let (a, _, w2) = attention_matrix(&x.narrow(0, 0, 1).unwrap(), &mask.narrow(0, 0, 1).unwrap()).unwrap();
+        let (a, _, w2) =
+            attention_matrix(&x.narrow(0, 0, 1).unwrap(), &mask.narrow(0, 0, 1).unwrap()).unwrap();
         let a: Vec<Vec<f32>> = a.to_vec2().unwrap();
         let hole_patch = 3 * w2 + 5; // down-sampled (3, 5) is inside the hole
         assert!(a.iter().all(|row| row[hole_patch] == 0.0));

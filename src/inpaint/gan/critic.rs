@@ -24,12 +24,20 @@ impl Critic {
             .collect::<Result<Vec<_>>>()?;
         let side = size / 16;
         let linear = candle_nn::linear(4 * width * side * side, 1, vb.pp("linear"))?;
-        Ok(Critic { convs, linear, surface })
+        Ok(Critic {
+            convs,
+            linear,
+            surface,
+        })
     }
 
     /// Scores [B] for images [B, 1, size, size].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut y = if self.surface { Tensor::cat(&[x, &normals(x, NORMAL_GAIN)?], 1)? } else { x.clone() };
+        let mut y = if self.surface {
+            Tensor::cat(&[x, &normals(x, NORMAL_GAIN)?], 1)?
+        } else {
+            x.clone()
+        };
         for c in &self.convs {
             y = candle_nn::ops::leaky_relu(&c.forward(&y)?, 0.2)?;
         }

@@ -5,7 +5,15 @@ use crate::disparity::{Disparity, Mask};
 
 /// Resizes a `w0`×`h0` window at (`x0`, `y0`) of `d` to `n`×`m` with bilinear weights over
 /// valid pixels only (an output pixel with no valid source stays 0 = invalid).
-pub fn resize_valid(d: &Disparity, x0: usize, y0: usize, w0: usize, h0: usize, n: usize, m: usize) -> Vec<f32> {
+pub fn resize_valid(
+    d: &Disparity,
+    x0: usize,
+    y0: usize,
+    w0: usize,
+    h0: usize,
+    n: usize,
+    m: usize,
+) -> Vec<f32> {
     let mut out = vec![0f32; n * m];
     let (sx, sy) = (w0 as f32 / n as f32, h0 as f32 / m as f32);
     for j in 0..m {
@@ -18,7 +26,12 @@ pub fn resize_valid(d: &Disparity, x0: usize, y0: usize, w0: usize, h0: usize, n
             let xb = (xa + 1).min(w0 - 1);
             let mut acc = 0f32;
             let mut wsum = 0f32;
-            for (x, y, wt) in [(xa, ya, (1.0 - tx) * (1.0 - ty)), (xb, ya, tx * (1.0 - ty)), (xa, yb, (1.0 - tx) * ty), (xb, yb, tx * ty)] {
+            for (x, y, wt) in [
+                (xa, ya, (1.0 - tx) * (1.0 - ty)),
+                (xb, ya, tx * (1.0 - ty)),
+                (xa, yb, (1.0 - tx) * ty),
+                (xb, yb, tx * ty),
+            ] {
                 let v = d.get(x0 + x, y0 + y);
                 if v > 0.0 && wt > 0.0 {
                     acc += v * wt;
@@ -34,7 +47,15 @@ pub fn resize_valid(d: &Disparity, x0: usize, y0: usize, w0: usize, h0: usize, n
 }
 
 /// Resizes a mask window: an output pixel is set when any source pixel in its footprint is.
-pub fn resize_mask(mask: &Mask, x0: usize, y0: usize, w0: usize, h0: usize, n: usize, m: usize) -> Vec<f32> {
+pub fn resize_mask(
+    mask: &Mask,
+    x0: usize,
+    y0: usize,
+    w0: usize,
+    h0: usize,
+    n: usize,
+    m: usize,
+) -> Vec<f32> {
     let mut out = vec![0f32; n * m];
     for j in 0..m {
         let ya = j * h0 / m;
@@ -70,7 +91,10 @@ impl Normaliser {
                 n += 1;
             }
         }
-        (n >= min_valid).then(|| Normaliser { mid: 0.5 * (lo + hi), half: (0.5 * (hi - lo) * 1.25).max(1.0) })
+        (n >= min_valid).then(|| Normaliser {
+            mid: 0.5 * (lo + hi),
+            half: (0.5 * (hi - lo) * 1.25).max(1.0),
+        })
     }
     #[inline]
     pub fn forward(&self, d: f32) -> f32 {
@@ -121,7 +145,11 @@ mod tests {
             let want = 10.0 + (2 * i) as f32 * 0.5 + 0.25;
             // The output pixel next to the invalid one averages its three valid neighbours.
             let tol = if i == 5 { 0.1 } else { 1e-3 };
-            assert!((r[5 * 32 + i] - want).abs() < tol, "{} vs {want}", r[5 * 32 + i]);
+            assert!(
+                (r[5 * 32 + i] - want).abs() < tol,
+                "{} vs {want}",
+                r[5 * 32 + i]
+            );
         }
         assert!(r.iter().all(|v| *v > 0.0));
     }

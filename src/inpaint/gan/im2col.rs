@@ -20,7 +20,10 @@ pub struct Geometry {
 impl Geometry {
     pub fn out_hw(&self) -> (usize, usize) {
         let span = self.dilation * (self.k - 1) + 1;
-        ((self.h + 2 * self.pad - span) / self.stride + 1, (self.w + 2 * self.pad - span) / self.stride + 1)
+        (
+            (self.h + 2 * self.pad - span) / self.stride + 1,
+            (self.w + 2 * self.pad - span) / self.stride + 1,
+        )
     }
     /// Visits (column index within a channel block, image index within a channel plane) of
     /// every in-bounds tap.
@@ -64,7 +67,9 @@ fn unfold_impl<T: WithDType + Send + Sync>(g: &Geometry, x: &[T], b: usize) -> V
     let block = g.k * g.k * ho * wo;
     let plane = g.h * g.w;
     let mut out = vec![T::zero(); b * g.c * block];
-    out.par_chunks_mut(block).zip(x.par_chunks(plane)).for_each(|(o, xi)| g.for_each(|col, pix| o[col] = xi[pix]));
+    out.par_chunks_mut(block)
+        .zip(x.par_chunks(plane))
+        .for_each(|(o, xi)| g.for_each(|col, pix| o[col] = xi[pix]));
     out
 }
 
@@ -73,7 +78,9 @@ fn fold_impl<T: WithDType + Send + Sync>(g: &Geometry, cols: &[T], b: usize) -> 
     let block = g.k * g.k * ho * wo;
     let plane = g.h * g.w;
     let mut out = vec![T::zero(); b * g.c * plane];
-    out.par_chunks_mut(plane).zip(cols.par_chunks(block)).for_each(|(o, ci)| g.for_each(|col, pix| o[pix] += ci[col]));
+    out.par_chunks_mut(plane)
+        .zip(cols.par_chunks(block))
+        .for_each(|(o, ci)| g.for_each(|col, pix| o[pix] += ci[col]));
     out
 }
 
@@ -127,12 +134,37 @@ impl CustomOp1 for Fold {
 
 pub fn unfold(x: &Tensor, k: usize, stride: usize, dilation: usize, pad: usize) -> Result<Tensor> {
     let (_, c, h, w) = x.dims4()?;
-    x.contiguous()?.apply_op1(Unfold(Geometry { c, h, w, k, stride, dilation, pad }))
+    x.contiguous()?.apply_op1(Unfold(Geometry {
+        c,
+        h,
+        w,
+        k,
+        stride,
+        dilation,
+        pad,
+    }))
 }
 
 /// col2im back to a `c`×`h`×`w` image (a transposed convolution's scatter).
-pub fn fold(cols: &Tensor, c: usize, h: usize, w: usize, k: usize, stride: usize, dilation: usize, pad: usize) -> Result<Tensor> {
-    cols.contiguous()?.apply_op1(Fold(Geometry { c, h, w, k, stride, dilation, pad }))
+pub fn fold(
+    cols: &Tensor,
+    c: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    dilation: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    cols.contiguous()?.apply_op1(Fold(Geometry {
+        c,
+        h,
+        w,
+        k,
+        stride,
+        dilation,
+        pad,
+    }))
 }
 
 #[cfg(test)]
@@ -144,13 +176,34 @@ mod tests {
     fn fold_is_the_adjoint_of_unfold() {
         // <unfold(x), y> = <x, fold(y)> for random x, y.
         let dev = Device::Cpu;
-        let g = Geometry { c: 3, h: 9, w: 11, k: 3, stride: 2, dilation: 1, pad: 1 };
+        let g = Geometry {
+            c: 3,
+            h: 9,
+            w: 11,
+            k: 3,
+            stride: 2,
+            dilation: 1,
+            pad: 1,
+        };
         let x = Tensor::randn(0f64, 1.0, (2, 3, 9, 11), &dev).unwrap();
         let ux = x.apply_op1(Unfold(g)).unwrap();
         let y = Tensor::randn(0f64, 1.0, ux.shape(), &dev).unwrap();
-        let lhs = (ux * &y).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
-        let rhs = (x * y.apply_op1(Fold(g)).unwrap()).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
-        assert!((lhs - rhs).abs() < 1e-9 * lhs.abs().max(1.0), "{lhs} vs {rhs}");
+        let lhs = (ux * &y)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        let rhs = (x * y.apply_op1(Fold(g)).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        assert!(
+            (lhs - rhs).abs() < 1e-9 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
     }
 
     #[test]
@@ -159,7 +212,12 @@ mod tests {
         std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
         let dev = Device::Cpu;
         let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, 6, 6), &dev).unwrap()).unwrap();
-        let f = unfold(x.as_tensor(), 3, 1, 1, 1).unwrap().sqr().unwrap().sum_all().unwrap();
+        let f = unfold(x.as_tensor(), 3, 1, 1, 1)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let g = f.backward().unwrap().get(x.as_tensor()).unwrap().clone();
         let gg = g.sqr().unwrap().sum_all().unwrap().backward().unwrap();
         assert!(gg.get(x.as_tensor()).is_some());

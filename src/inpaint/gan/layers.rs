@@ -18,19 +18,46 @@ pub struct Conv {
 pub use super::im2col::unfold;
 
 impl Conv {
-    pub fn new(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize, dilation: usize) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        dilation: usize,
+    ) -> Result<Self> {
         // candle-nn's initialisation (Kaiming-uniform-like bounds).
         let bound = 1.0 / ((cin * k * k) as f64).sqrt();
-        let weight = vb.get_with_hints((cout, cin, k, k), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
-        let bias = vb.get_with_hints(cout, "bias", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
-        Ok(Conv { weight, bias, k, stride, dilation })
+        let weight = vb.get_with_hints(
+            (cout, cin, k, k),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
+        let bias = vb.get_with_hints(
+            cout,
+            "bias",
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        Ok(Conv {
+            weight,
+            bias,
+            k,
+            stride,
+            dilation,
+        })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, _, h, w) = x.dims4()?;
         let (cout, cin, k, _) = self.weight.dims4()?;
         let pad = self.dilation * (k - 1) / 2;
         let cols = unfold(x, self.k, self.stride, self.dilation, pad)?;
-        let (ho, wo) = ((h + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1, (w + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1);
+        let (ho, wo) = (
+            (h + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1,
+            (w + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1,
+        );
         let wm = self.weight.reshape((1, cout, cin * k * k))?;
         let y = wm.broadcast_matmul(&cols)?.reshape((b, cout, ho, wo))?;
         y.broadcast_add(&self.bias.reshape((1, cout, 1, 1))?)
@@ -51,7 +78,10 @@ pub fn up2(x: &Tensor) -> Result<Tensor> {
 /// differentiable; candle's down-sampling interpolate has no backward).
 pub fn down2(x: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
-    x.reshape((b, c, h / 2, 2, w / 2, 2))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((b, c, h / 2, w / 2))
+    x.reshape((b, c, h / 2, 2, w / 2, 2))?
+        .narrow(3, 0, 1)?
+        .narrow(5, 0, 1)?
+        .reshape((b, c, h / 2, w / 2))
 }
 
 /// ×2 down-sampling by the maximum of each 2×2 block (for masks: any hole pixel counts).
@@ -71,7 +101,16 @@ mod tests {
         let vm = candle_nn::VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 24), &dev).unwrap();
-        for (i, (k, s, d)) in [(3usize, 1usize, 1usize), (3, 2, 1), (5, 2, 1), (3, 1, 4), (5, 1, 1)].into_iter().enumerate() {
+        for (i, (k, s, d)) in [
+            (3usize, 1usize, 1usize),
+            (3, 2, 1),
+            (5, 2, 1),
+            (3, 1, 4),
+            (5, 1, 1),
+        ]
+        .into_iter()
+        .enumerate()
+        {
             let conv = Conv::new(vb.pp(format!("c{i}")), 3, 4, k, s, d).unwrap();
             let ours = conv.forward(&x).unwrap();
             let want = x
@@ -80,7 +119,14 @@ mod tests {
                 .broadcast_add(&conv.bias.reshape((1, 4, 1, 1)).unwrap())
                 .unwrap();
             assert_eq!(ours.dims(), want.dims());
-            let diff = (ours - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let diff = (ours - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(diff < 1e-4, "k {k} s {s} d {d}: {diff}");
         }
     }

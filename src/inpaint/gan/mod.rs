@@ -28,28 +28,46 @@ pub const META_CONFIG: &str = "depthfill.config";
 pub const META_STEP: &str = "depthfill.step";
 
 /// Writes tensors as safetensors with the model configuration in the metadata.
-pub fn save_weights(path: &Path, tensors: &HashMap<String, Tensor>, cfg: &Config, step: usize) -> Result<()> {
+pub fn save_weights(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    cfg: &Config,
+    step: usize,
+) -> Result<()> {
     let mut meta = HashMap::new();
-    meta.insert(META_CONFIG.to_string(), serde_json::to_string(cfg).expect("config serialises"));
+    meta.insert(
+        META_CONFIG.to_string(),
+        serde_json::to_string(cfg).expect("config serialises"),
+    );
     meta.insert(META_STEP.to_string(), step.to_string());
     let mut items: Vec<(&String, &Tensor)> = tensors.iter().collect();
     items.sort_by(|a, b| a.0.cmp(b.0));
     let tmp = path.with_extension("tmp");
-    safetensors::serialize_to_file(items, Some(meta), &tmp).map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
+    safetensors::serialize_to_file(items, Some(meta), &tmp)
+        .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
 /// Reads a weights file's configuration and training step from its metadata.
 pub fn read_config(path: &Path, bytes: &[u8]) -> Result<(Config, usize)> {
     let bad = |m: String| Error::Model(format!("{}: {m}", path.display()));
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
-    let info = meta.metadata().as_ref().ok_or_else(|| bad("no depthfill metadata (was it written by `depthfill train`?)".into()))?;
-    let cfg = info.get(META_CONFIG).ok_or_else(|| bad(format!("metadata lacks {META_CONFIG}")))?;
-    let cfg: Config = serde_json::from_str(cfg).map_err(|e| bad(format!("bad {META_CONFIG}: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    let info = meta.metadata().as_ref().ok_or_else(|| {
+        bad("no depthfill metadata (was it written by `depthfill train`?)".into())
+    })?;
+    let cfg = info
+        .get(META_CONFIG)
+        .ok_or_else(|| bad(format!("metadata lacks {META_CONFIG}")))?;
+    let cfg: Config =
+        serde_json::from_str(cfg).map_err(|e| bad(format!("bad {META_CONFIG}: {e}")))?;
     if cfg.width < 2 || cfg.size < 16 || cfg.size % 16 != 0 {
         return Err(bad(format!("implausible configuration {cfg:?}")));
     }
-    let step = info.get(META_STEP).and_then(|s| s.parse().ok()).unwrap_or(0);
+    let step = info
+        .get(META_STEP)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
     Ok((cfg, step))
 }
 
@@ -59,7 +77,14 @@ pub fn load_generator(path: &Path, device: &Device) -> Result<(Generator, usize)
     let (cfg, step) = read_config(path, &bytes)?;
     let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, device)
         .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
-    let g = Generator::new(cfg, vb).map_err(|e| Error::Model(format!("{}: weights do not fit the {} model of width {}: {e}", path.display(), cfg.variant_name(), cfg.width)))?;
+    let g = Generator::new(cfg, vb).map_err(|e| {
+        Error::Model(format!(
+            "{}: weights do not fit the {} model of width {}: {e}",
+            path.display(),
+            cfg.variant_name(),
+            cfg.width
+        ))
+    })?;
     Ok((g, step))
 }
 
@@ -81,7 +106,14 @@ impl GanInpainter {
     pub fn load(path: &Path) -> Result<Self> {
         let device = Device::Cpu;
         let (generator, _) = load_generator(path, &device)?;
-        Ok(GanInpainter { path: path.to_path_buf(), generator, device, dilate: 3, context: 2.0, batch: 8 })
+        Ok(GanInpainter {
+            path: path.to_path_buf(),
+            generator,
+            device,
+            dilate: 3,
+            context: 2.0,
+            batch: 8,
+        })
     }
 
     pub fn config(&self) -> &Config {
@@ -114,7 +146,12 @@ pub fn components(m: &Mask) -> Vec<(Vec<usize>, [usize; 4])> {
         while let Some(p) = stack.pop() {
             px.push(p);
             let (x, y) = (p % w, p / w);
-            bb = [bb[0].min(x), bb[1].min(y), bb[2].max(x + 1), bb[3].max(y + 1)];
+            bb = [
+                bb[0].min(x),
+                bb[1].min(y),
+                bb[2].max(x + 1),
+                bb[3].max(y + 1),
+            ];
             for dy in -1i64..=1 {
                 for dx in -1i64..=1 {
                     let (nx, ny) = (x as i64 + dx, y as i64 + dy);
@@ -191,7 +228,8 @@ impl Inpainter for GanInpainter {
         let (mut xs, mut ms) = (Vec::new(), Vec::new());
         let mut fallback = Mask::new(w, h);
         for (pixels, bb) in components(&grown) {
-            let side = (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
+            let side =
+                (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
             let (cw, ch) = (side.min(w), side.min(h));
             let cx = (bb[0] + bb[2]) / 2;
             let cy = (bb[1] + bb[3]) / 2;
@@ -213,9 +251,20 @@ impl Inpainter for GanInpainter {
                 }
                 continue;
             };
-            xs.extend(x.iter().zip(&m).map(|(v, mv)| if *mv > 0.0 { 0.0 } else { norm.forward(*v) }));
+            xs.extend(
+                x.iter()
+                    .zip(&m)
+                    .map(|(v, mv)| if *mv > 0.0 { 0.0 } else { norm.forward(*v) }),
+            );
             ms.extend(m);
-            regions.push(Region { pixels, x0, y0, cw, ch, norm });
+            regions.push(Region {
+                pixels,
+                x0,
+                y0,
+                cw,
+                ch,
+                norm,
+            });
         }
         for (chunk_i, chunk) in regions.chunks(self.batch).enumerate() {
             let b = chunk.len();

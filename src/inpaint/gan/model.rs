@@ -34,7 +34,13 @@ impl Config {
             "full" => (true, true, true),
             _ => return None,
         };
-        Some(Config { width, sa, sd, vl, size })
+        Some(Config {
+            width,
+            sa,
+            sd,
+            vl,
+            size,
+        })
     }
     pub fn variant_name(&self) -> &'static str {
         match (self.sa, self.sd, self.vl) {
@@ -46,7 +52,11 @@ impl Config {
         }
     }
     fn input_channels(&self) -> usize {
-        if self.sa { 6 } else { 3 }
+        if self.sa {
+            6
+        } else {
+            3
+        }
     }
 }
 
@@ -120,9 +130,19 @@ impl Generator {
         )?;
         let attn_enc = build(
             r.pp("attn_enc"),
-            &[(inp, c, 5, 1, 1), (c, c, 3, 2, 1), (c, 2 * c, 3, 1, 1), (2 * c, 4 * c, 3, 2, 1), (4 * c, 4 * c, 3, 1, 1), (4 * c, 4 * c, 3, 1, 1)],
+            &[
+                (inp, c, 5, 1, 1),
+                (c, c, 3, 2, 1),
+                (c, 2 * c, 3, 1, 1),
+                (2 * c, 4 * c, 3, 2, 1),
+                (4 * c, 4 * c, 3, 1, 1),
+                (4 * c, 4 * c, 3, 1, 1),
+            ],
         )?;
-        let attn_dec = build(r.pp("attn_dec"), &[(4 * c, 4 * c, 3, 1, 1), (4 * c, 4 * c, 3, 1, 1)])?;
+        let attn_dec = build(
+            r.pp("attn_dec"),
+            &[(4 * c, 4 * c, 3, 1, 1), (4 * c, 4 * c, 3, 1, 1)],
+        )?;
         let merge = build(
             r.pp("merge"),
             &[
@@ -135,7 +155,16 @@ impl Generator {
                 (h, 1, 3, 1, 1),
             ],
         )?;
-        Ok(Generator { cfg, coarse: Coarse { convs: coarse }, refine: Refine { hallu, attn_enc, attn_dec, merge } })
+        Ok(Generator {
+            cfg,
+            coarse: Coarse { convs: coarse },
+            refine: Refine {
+                hallu,
+                attn_enc,
+                attn_dec,
+                merge,
+            },
+        })
     }
 
     pub fn config(&self) -> &Config {

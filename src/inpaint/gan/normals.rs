@@ -28,14 +28,19 @@ mod tests {
     #[test]
     fn matches_the_slice_implementation() {
         let (w, h) = (13usize, 9usize);
-        let d: Vec<f32> = (0..w * h).map(|i| ((i % w) as f32 * 0.7).sin() * 3.0 + (i / w) as f32 * 0.4).collect();
+        let d: Vec<f32> = (0..w * h)
+            .map(|i| ((i % w) as f32 * 0.7).sin() * 3.0 + (i / w) as f32 * 0.4)
+            .collect();
         let want = crate::surface::normals(&d, w, h);
         let t = Tensor::from_slice(&d, (1, 1, h, w), &Device::Cpu).unwrap();
         let got = normals(&t, 1.0).unwrap().squeeze(0).unwrap();
         let got: Vec<Vec<Vec<f32>>> = got.to_vec3().unwrap();
         for i in 0..w * h {
             for k in 0..3 {
-                assert!((got[k][i / w][i % w] - want[i][k]).abs() < 1e-5, "pixel {i} comp {k}");
+                assert!(
+                    (got[k][i / w][i % w] - want[i][k]).abs() < 1e-5,
+                    "pixel {i} comp {k}"
+                );
             }
         }
     }

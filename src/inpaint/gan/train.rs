@@ -26,7 +26,12 @@ use crate::synth::{Sequence, Split, SynthConfig};
 #[derive(Clone, Debug)]
 pub enum Source {
     /// Rendered on the fly from `scenes` synth scenes of the given split.
-    Synth { scenes: usize, width: usize, height: usize, split: Split },
+    Synth {
+        scenes: usize,
+        width: usize,
+        height: usize,
+        split: Split,
+    },
     /// A folder: a synth dataset split (`disparity/`, `ground_truth/`, `mask/`), a folder of
     /// Cityscapes 16-bit disparity PNGs, or Middlebury PFMs (random holes on real data).
     Folder(PathBuf),
@@ -84,13 +89,28 @@ pub struct Sample {
 
 pub fn load_samples(source: &Source, limit: usize) -> Result<Vec<Sample>> {
     match source {
-        Source::Synth { scenes, width, height, split } => {
+        Source::Synth {
+            scenes,
+            width,
+            height,
+            split,
+        } => {
             let mut out = Vec::new();
             for k in 0..*scenes {
-                let seq = Sequence::new(SynthConfig { width: *width, height: *height, frames: 40, seed: split.seed_offset() + k as u64, ..SynthConfig::default() })?;
+                let seq = Sequence::new(SynthConfig {
+                    width: *width,
+                    height: *height,
+                    frames: 40,
+                    seed: split.seed_offset() + k as u64,
+                    ..SynthConfig::default()
+                })?;
                 for i in [0, 13, 26, 39] {
                     let f = seq.frame(i);
-                    out.push(Sample { input: f.disparity, target: f.ground_truth, obstacle: Some(f.mask) });
+                    out.push(Sample {
+                        input: f.disparity,
+                        target: f.ground_truth,
+                        obstacle: Some(f.mask),
+                    });
                 }
             }
             Ok(out)
@@ -111,18 +131,36 @@ pub fn load_samples(source: &Source, limit: usize) -> Result<Vec<Sample>> {
                 for p in list(&dir.join("disparity"), "png")?.into_iter().take(limit) {
                     let name = p.file_name().expect("file");
                     let input = disparity::read_png_disparity(&p, PngScale::Cityscapes)?;
-                    let target = disparity::read_png_disparity(&dir.join("ground_truth").join(name), PngScale::Cityscapes)?;
+                    let target = disparity::read_png_disparity(
+                        &dir.join("ground_truth").join(name),
+                        PngScale::Cityscapes,
+                    )?;
                     let obstacle = disparity::read_mask(&dir.join("mask").join(name), &[]).ok();
-                    out.push(Sample { input, target, obstacle });
+                    out.push(Sample {
+                        input,
+                        target,
+                        obstacle,
+                    });
                 }
             } else {
-                for p in list(dir, "pfm")?.into_iter().chain(list(dir, "png")?).take(limit) {
+                for p in list(dir, "pfm")?
+                    .into_iter()
+                    .chain(list(dir, "png")?)
+                    .take(limit)
+                {
                     let d = disparity::read_disparity(&p, PngScale::Cityscapes)?;
-                    out.push(Sample { input: d.clone(), target: d, obstacle: None });
+                    out.push(Sample {
+                        input: d.clone(),
+                        target: d,
+                        obstacle: None,
+                    });
                 }
             }
             if out.is_empty() {
-                return Err(Error::Invalid(format!("{}: no training images found", dir.display())));
+                return Err(Error::Invalid(format!(
+                    "{}: no training images found",
+                    dir.display()
+                )));
             }
             Ok(out)
         }
@@ -150,7 +188,10 @@ fn stroke_hole(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
         for _ in 0..rng.random_range(3..8) {
             let a: f32 = rng.random_range(0.0..std::f32::consts::TAU);
             let len = rng.random_range(n as f32 / 10.0..n as f32 / 3.0);
-            let (nx, ny) = ((x + a.cos() * len).clamp(0.0, n as f32 - 1.0), (y + a.sin() * len).clamp(0.0, n as f32 - 1.0));
+            let (nx, ny) = (
+                (x + a.cos() * len).clamp(0.0, n as f32 - 1.0),
+                (y + a.sin() * len).clamp(0.0, n as f32 - 1.0),
+            );
             let steps = len as usize + 1;
             for s in 0..=steps {
                 let t = s as f32 / steps as f32;
@@ -182,14 +223,31 @@ fn discount(hole: &[f32], n: usize, gamma: f32) -> Vec<f32> {
     }
     while let Some(p) = queue.pop_front() {
         let (x, y) = (p % n, p / n);
-        for q in [(x > 0).then(|| p - 1), (x + 1 < n).then(|| p + 1), (y > 0).then(|| p - n), (y + 1 < n).then(|| p + n)].into_iter().flatten() {
+        for q in [
+            (x > 0).then(|| p - 1),
+            (x + 1 < n).then(|| p + 1),
+            (y > 0).then(|| p - n),
+            (y + 1 < n).then(|| p + n),
+        ]
+        .into_iter()
+        .flatten()
+        {
             if dist[q] == u32::MAX {
                 dist[q] = dist[p] + 1;
                 queue.push_back(q);
             }
         }
     }
-    hole.iter().zip(&dist).map(|(h, d)| if *h > 0.0 { gamma.powi((*d).min(1000) as i32) } else { 0.0 }).collect()
+    hole.iter()
+        .zip(&dist)
+        .map(|(h, d)| {
+            if *h > 0.0 {
+                gamma.powi((*d).min(1000) as i32)
+            } else {
+                0.0
+            }
+        })
+        .collect()
 }
 
 /// Draws an example: a crop (random scale) with an obstacle hole (true hidden ground truth),
@@ -207,7 +265,10 @@ pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f
         let side = rng.random_range((n / 2).min(max_side)..=max_side);
         let (x0, y0, hole_px) = if let Some(m) = obstacle {
             // Centre the crop near a random obstacle pixel.
-            let idx: Vec<usize> = (0..m.data.len()).step_by(7).filter(|&i| m.data[i] != 0).collect();
+            let idx: Vec<usize> = (0..m.data.len())
+                .step_by(7)
+                .filter(|&i| m.data[i] != 0)
+                .collect();
             if idx.is_empty() {
                 continue;
             }
@@ -222,7 +283,10 @@ pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f
             let x0 = rng.random_range(0..=w - side);
             let y0 = rng.random_range(0..=h - side);
             let hole = if kind % 2 == 0 {
-                let (hw, hh) = (rng.random_range(n / 8..n / 2), rng.random_range(n / 8..n / 2));
+                let (hw, hh) = (
+                    rng.random_range(n / 8..n / 2),
+                    rng.random_range(n / 8..n / 2),
+                );
                 let (hx, hy) = (rng.random_range(0..n - hw), rng.random_range(0..n - hh));
                 let mut m = vec![0f32; n * n];
                 for y in hy..hy + hh {
@@ -239,17 +303,46 @@ pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f
             continue;
         }
         let x = resize_valid(&s.input, x0, y0, side, side, n, n);
-        let behind = if obstacle.is_some() { resize_valid(&s.target, x0, y0, side, side, n, n) } else { x.clone() };
-        let mask: Vec<f32> = hole_px.iter().zip(&x).map(|(hm, v)| if *hm > 0.0 || *v <= 0.0 { 1.0 } else { 0.0 }).collect();
-        let Some(norm) = Normaliser::fit(&x, &mask, n * n / 4) else { continue };
-        let target_raw: Vec<f32> = hole_px.iter().zip(x.iter().zip(&behind)).map(|(hm, (a, b))| if *hm > 0.0 { *b } else { *a }).collect();
-        let hole: Vec<f32> = hole_px.iter().zip(&target_raw).map(|(hm, t)| if *hm > 0.0 && *t > 0.0 { 1.0 } else { 0.0 }).collect();
+        let behind = if obstacle.is_some() {
+            resize_valid(&s.target, x0, y0, side, side, n, n)
+        } else {
+            x.clone()
+        };
+        let mask: Vec<f32> = hole_px
+            .iter()
+            .zip(&x)
+            .map(|(hm, v)| if *hm > 0.0 || *v <= 0.0 { 1.0 } else { 0.0 })
+            .collect();
+        let Some(norm) = Normaliser::fit(&x, &mask, n * n / 4) else {
+            continue;
+        };
+        let target_raw: Vec<f32> = hole_px
+            .iter()
+            .zip(x.iter().zip(&behind))
+            .map(|(hm, (a, b))| if *hm > 0.0 { *b } else { *a })
+            .collect();
+        let hole: Vec<f32> = hole_px
+            .iter()
+            .zip(&target_raw)
+            .map(|(hm, t)| if *hm > 0.0 && *t > 0.0 { 1.0 } else { 0.0 })
+            .collect();
         if hole.iter().sum::<f32>() < (n * n / 100) as f32 {
             continue;
         }
-        let known: Vec<f32> = mask.iter().zip(&target_raw).map(|(m, t)| if *m == 0.0 && *t > 0.0 { 1.0 } else { 0.0 }).collect();
-        let target: Vec<f32> = target_raw.iter().map(|t| if *t > 0.0 { norm.forward(*t) } else { -1.0 }).collect();
-        let xn: Vec<f32> = x.iter().zip(&mask).map(|(v, m)| if *m > 0.0 { 0.0 } else { norm.forward(*v) }).collect();
+        let known: Vec<f32> = mask
+            .iter()
+            .zip(&target_raw)
+            .map(|(m, t)| if *m == 0.0 && *t > 0.0 { 1.0 } else { 0.0 })
+            .collect();
+        let target: Vec<f32> = target_raw
+            .iter()
+            .map(|t| if *t > 0.0 { norm.forward(*t) } else { -1.0 })
+            .collect();
+        let xn: Vec<f32> = x
+            .iter()
+            .zip(&mask)
+            .map(|(v, m)| if *m > 0.0 { 0.0 } else { norm.forward(*v) })
+            .collect();
         let disc = discount(&hole_px, n, gamma);
         let hole_w: Vec<f32> = hole.iter().zip(&disc).map(|(a, b)| a * b).collect();
         // Local critic box (n/2) centred on the hole.
@@ -264,7 +357,16 @@ pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f
         let l = n / 2;
         let lx = (sx / cnt).saturating_sub(l / 2).min(n - l);
         let ly = (sy / cnt).saturating_sub(l / 2).min(n - l);
-        return Example { x: xn, mask, target, hole_w, hole, known, local: (lx, ly), norm };
+        return Example {
+            x: xn,
+            mask,
+            target,
+            hole_w,
+            hole,
+            known,
+            local: (lx, ly),
+            norm,
+        };
     }
 }
 
@@ -312,10 +414,16 @@ fn masked_mean(v: &Tensor, w: &Tensor) -> candle_core::Result<Tensor> {
 
 /// The WGAN-GP gradient penalty of `critic` at `interp` (a leaf), restricted to `region`.
 /// Needs `CANDLE_GRAD_DO_NOT_DETACH=1` so the gradient stays differentiable.
-pub fn gradient_penalty(critic: &Critic, interp: &Var, region: &Tensor) -> candle_core::Result<Tensor> {
+pub fn gradient_penalty(
+    critic: &Critic,
+    interp: &Var,
+    region: &Tensor,
+) -> candle_core::Result<Tensor> {
     let score = critic.forward(interp.as_tensor())?.sum_all()?;
     let grads = score.backward()?;
-    let g = grads.get(interp.as_tensor()).ok_or_else(|| candle_core::Error::Msg("no gradient at the interpolates".into()))?;
+    let g = grads
+        .get(interp.as_tensor())
+        .ok_or_else(|| candle_core::Error::Msg("no gradient at the interpolates".into()))?;
     let norm = (g.mul(region)?.sqr()?.sum((1, 2, 3))? + 1e-8)?.sqrt()?;
     (norm - 1.0)?.sqr()?.mean_all()
 }
@@ -346,7 +454,12 @@ pub struct Trainer {
 }
 
 fn named(vm: &VarMap) -> Vec<(String, Var)> {
-    vm.data().lock().expect("var map lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect()
+    vm.data()
+        .lock()
+        .expect("var map lock")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect()
 }
 
 impl Trainer {
@@ -356,14 +469,28 @@ impl Trainer {
         let device = Device::Cpu;
         let gvars = VarMap::new();
         let dvars = VarMap::new();
-        let gen = Generator::new(cfg.model, VarBuilder::from_varmap(&gvars, DType::F32, &device))?;
+        let gen = Generator::new(
+            cfg.model,
+            VarBuilder::from_varmap(&gvars, DType::F32, &device),
+        )?;
         let dvb = VarBuilder::from_varmap(&dvars, DType::F32, &device);
         let n = cfg.model.size;
         let critic_g = Critic::new(dvb.pp("global"), cfg.model.width, n, cfg.model.sd)?;
         let critic_l = Critic::new(dvb.pp("local"), cfg.model.width, n / 2, cfg.model.sd)?;
         let opt_g = Adam::new(named(&gvars), cfg.lr, 0.5, 0.9)?;
         let opt_d = Adam::new(named(&dvars), cfg.lr, 0.5, 0.9)?;
-        Ok(Trainer { cfg, gen, critic_g, critic_l, gvars, dvars, opt_g, opt_d, step: 0, device })
+        Ok(Trainer {
+            cfg,
+            gen,
+            critic_g,
+            critic_l,
+            gvars,
+            dvars,
+            opt_g,
+            opt_d,
+            step: 0,
+            device,
+        })
     }
 
     fn feat(&self, x: &Tensor) -> candle_core::Result<Tensor> {
@@ -382,7 +509,10 @@ impl Trainer {
         // Critic step on detached fakes.
         {
             let fake_d = fake.detach();
-            let (rg, fg) = (self.critic_g.forward(&self.feat(&real)?)?, self.critic_g.forward(&self.feat(&fake_d)?)?);
+            let (rg, fg) = (
+                self.critic_g.forward(&self.feat(&real)?)?,
+                self.critic_g.forward(&self.feat(&fake_d)?)?,
+            );
             let (rl, fl) = (
                 self.critic_l.forward(&local_crops(&real, &b.local, l)?)?,
                 self.critic_l.forward(&local_crops(&fake_d, &b.local, l)?)?,
@@ -393,7 +523,8 @@ impl Trainer {
             let interp = (real.broadcast_mul(&eps)? + fake_d.broadcast_mul(&(1.0 - &eps)?)?)?;
             let ig = Var::from_tensor(&interp)?;
             let il = Var::from_tensor(&local_crops(&interp, &b.local, l)?)?;
-            let gp = (gradient_penalty(&self.critic_g, &ig, &b.hole)? + gradient_penalty(&self.critic_l, &il, &local_crops(&b.hole, &b.local, l)?)?)?;
+            let gp = (gradient_penalty(&self.critic_g, &ig, &b.hole)?
+                + gradient_penalty(&self.critic_l, &il, &local_crops(&b.hole, &b.local, l)?)?)?;
             let loss_d = (&wd + (&gp * self.cfg.gp_weight)?)?;
             self.opt_d.backward_step(&loss_d)?;
             losses.d = wd.to_scalar::<f32>()?;
@@ -407,12 +538,20 @@ impl Trainer {
             let diff = (out - &b.target)?.abs()?;
             l1 = ((l1 + masked_mean(&diff, &b.hole_w)?)? + masked_mean(&diff, &b.known)?)?;
             if self.cfg.model.vl {
-                let dn = (normals(out, NORMAL_GAIN)? - normals(&b.target, NORMAL_GAIN)?)?.abs()?.sum_keepdim(1)?;
+                let dn = (normals(out, NORMAL_GAIN)? - normals(&b.target, NORMAL_GAIN)?)?
+                    .abs()?
+                    .sum_keepdim(1)?;
                 vl = (vl + masked_mean(&dn, &b.hole)?)?;
             }
         }
-        let adv = (self.critic_g.forward(&self.feat(&fake)?)?.mean_all()? + self.critic_l.forward(&local_crops(&fake, &b.local, l)?)?.mean_all()?)?.neg()?;
-        let loss_g = (((&l1 * self.cfg.l1_weight)? + (&adv * self.cfg.gan_weight)?)? + (&vl * self.cfg.vl_weight)?)?;
+        let adv = (self.critic_g.forward(&self.feat(&fake)?)?.mean_all()?
+            + self
+                .critic_l
+                .forward(&local_crops(&fake, &b.local, l)?)?
+                .mean_all()?)?
+        .neg()?;
+        let loss_g = (((&l1 * self.cfg.l1_weight)? + (&adv * self.cfg.gan_weight)?)?
+            + (&vl * self.cfg.vl_weight)?)?;
         self.opt_g.backward_step(&loss_g)?;
         losses.g = loss_g.to_scalar::<f32>()?;
         losses.l1 = l1.to_scalar::<f32>()?;
@@ -423,7 +562,10 @@ impl Trainer {
     }
 
     fn tensors(vm: &VarMap) -> HashMap<String, Tensor> {
-        named(vm).into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect()
+        named(vm)
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().clone()))
+            .collect()
     }
 
     /// Writes `generator.safetensors` (the shippable model), the critics, both optimiser
@@ -431,32 +573,59 @@ impl Trainer {
     pub fn save_checkpoint(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         let m = &self.cfg.model;
-        save_weights(&dir.join("generator.safetensors"), &Self::tensors(&self.gvars), m, self.step)?;
-        save_weights(&dir.join("critics.safetensors"), &Self::tensors(&self.dvars), m, self.step)?;
-        save_weights(&dir.join("adam_g.safetensors"), &self.opt_g.state(), m, self.step)?;
-        save_weights(&dir.join("adam_d.safetensors"), &self.opt_d.state(), m, self.step)?;
+        save_weights(
+            &dir.join("generator.safetensors"),
+            &Self::tensors(&self.gvars),
+            m,
+            self.step,
+        )?;
+        save_weights(
+            &dir.join("critics.safetensors"),
+            &Self::tensors(&self.dvars),
+            m,
+            self.step,
+        )?;
+        save_weights(
+            &dir.join("adam_g.safetensors"),
+            &self.opt_g.state(),
+            m,
+            self.step,
+        )?;
+        save_weights(
+            &dir.join("adam_d.safetensors"),
+            &self.opt_d.state(),
+            m,
+            self.step,
+        )?;
         let state = serde_json::json!({
             "config": m, "step": self.step, "seed": self.cfg.seed, "lr": self.cfg.lr, "batch": self.cfg.batch,
             "adam": {"beta1": 0.5, "beta2": 0.9, "step_g": self.opt_g.step, "step_d": self.opt_d.step},
         });
         let p = dir.join("state.json");
-        std::fs::write(&p, serde_json::to_string_pretty(&state).expect("json")).map_err(|e| Error::io(&p, e))
+        std::fs::write(&p, serde_json::to_string_pretty(&state).expect("json"))
+            .map_err(|e| Error::io(&p, e))
     }
 
     pub fn load_checkpoint(&mut self, dir: &Path) -> Result<()> {
         let load = |vm: &mut VarMap, name: &str| -> Result<()> {
             let p = dir.join(name);
-            vm.load(&p).map_err(|e| Error::Model(format!("{}: {e}", p.display())))
+            vm.load(&p)
+                .map_err(|e| Error::Model(format!("{}: {e}", p.display())))
         };
         load(&mut self.gvars, "generator.safetensors")?;
         load(&mut self.dvars, "critics.safetensors")?;
         let p = dir.join("state.json");
-        let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?)
-            .map_err(|e| Error::format(&p, e.to_string()))?;
+        let state: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?)
+                .map_err(|e| Error::format(&p, e.to_string()))?;
         let step = state["step"].as_u64().unwrap_or(0) as usize;
-        for (opt, name) in [(&mut self.opt_g, "adam_g.safetensors"), (&mut self.opt_d, "adam_d.safetensors")] {
+        for (opt, name) in [
+            (&mut self.opt_g, "adam_g.safetensors"),
+            (&mut self.opt_d, "adam_d.safetensors"),
+        ] {
             let p = dir.join(name);
-            let st = candle_core::safetensors::load(&p, &self.device).map_err(|e| Error::Model(format!("{}: {e}", p.display())))?;
+            let st = candle_core::safetensors::load(&p, &self.device)
+                .map_err(|e| Error::Model(format!("{}: {e}", p.display())))?;
             opt.load_state(&st, step)?;
         }
         self.step = step;
@@ -466,7 +635,12 @@ impl Trainer {
 
 /// Validation: mean absolute error (px) inside the holes of fixed examples, for the generator
 /// and for harmonic fill of the same crops.
-pub fn validate(gen: &Generator, examples: &[Example], n: usize, dev: &Device) -> Result<(f64, f64)> {
+pub fn validate(
+    gen: &Generator,
+    examples: &[Example],
+    n: usize,
+    dev: &Device,
+) -> Result<(f64, f64)> {
     let harmonic = crate::inpaint::classical::Harmonic::default();
     let (mut g_err, mut h_err, mut cnt) = (0f64, 0f64, 0f64);
     for chunk in examples.chunks(8) {
@@ -474,8 +648,25 @@ pub fn validate(gen: &Generator, examples: &[Example], n: usize, dev: &Device) -
         let (_, fine) = gen.forward(&bt.x, &bt.mask)?;
         let fine: Vec<f32> = fine.flatten_all()?.to_vec1()?;
         for (k, e) in chunk.iter().enumerate() {
-            let d = Disparity { width: n, height: n, data: e.x.iter().zip(&e.mask).map(|(v, m)| if *m > 0.0 { 0.0 } else { e.norm.inverse(*v) }).collect() };
-            let hole = Mask { width: n, height: n, data: e.mask.iter().map(|m| if *m > 0.0 { 255 } else { 0 }).collect() };
+            let d = Disparity {
+                width: n,
+                height: n,
+                data: e
+                    .x
+                    .iter()
+                    .zip(&e.mask)
+                    .map(|(v, m)| if *m > 0.0 { 0.0 } else { e.norm.inverse(*v) })
+                    .collect(),
+            };
+            let hole = Mask {
+                width: n,
+                height: n,
+                data: e
+                    .mask
+                    .iter()
+                    .map(|m| if *m > 0.0 { 255 } else { 0 })
+                    .collect(),
+            };
             let hfill = harmonic.inpaint(&d, &hole)?;
             for i in 0..n * n {
                 if e.hole[i] > 0.0 {
@@ -496,12 +687,24 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
     std::fs::create_dir_all(&cfg.out_dir).map_err(|e| Error::io(&cfg.out_dir, e))?;
     let samples = load_samples(&cfg.source, 100_000)?;
     let val_source = match &cfg.source {
-        Source::Synth { scenes, width, height, .. } => Source::Synth { scenes: (*scenes / 10).clamp(2, 8), width: *width, height: *height, split: Split::Val },
+        Source::Synth {
+            scenes,
+            width,
+            height,
+            ..
+        } => Source::Synth {
+            scenes: (*scenes / 10).clamp(2, 8),
+            width: *width,
+            height: *height,
+            split: Split::Val,
+        },
         other => other.clone(),
     };
     let val_samples = load_samples(&val_source, 64)?;
     let mut vrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7A11);
-    let val: Vec<Example> = (0..32).map(|_| make_example(&val_samples, &mut vrng, n, cfg.discount_gamma)).collect();
+    let val: Vec<Example> = (0..32)
+        .map(|_| make_example(&val_samples, &mut vrng, n, cfg.discount_gamma))
+        .collect();
     let mut trainer = Trainer::new(cfg.clone())?;
     let latest = cfg.out_dir.join("latest");
     if cfg.resume && latest.join("state.json").exists() {
@@ -509,37 +712,83 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
         tracing::info!("resumed from {} at step {}", latest.display(), trainer.step);
     }
     let rec = match &cfg.rrd {
-        Some(p) => Some(rerun::RecordingStreamBuilder::new("depthfill-train").save(p).map_err(|e| Error::Rerun(e.to_string()))?),
+        Some(p) => Some(
+            rerun::RecordingStreamBuilder::new("depthfill-train")
+                .save(p)
+                .map_err(|e| Error::Rerun(e.to_string()))?,
+        ),
         None => None,
     };
     let log_path = cfg.out_dir.join("losses.csv");
     let new_log = !log_path.exists() || !cfg.resume;
-    let mut log = std::fs::OpenOptions::new().create(true).append(!new_log).write(true).truncate(new_log).open(&log_path).map_err(|e| Error::io(&log_path, e))?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(!new_log)
+        .write(true)
+        .truncate(new_log)
+        .open(&log_path)
+        .map_err(|e| Error::io(&log_path, e))?;
     if new_log {
-        writeln!(log, "step,seconds,d,gp,g,l1,l1_hole,vl,adv,val_mae_px,val_harmonic_mae_px").map_err(|e| Error::io(&log_path, e))?;
+        writeln!(
+            log,
+            "step,seconds,d,gp,g,l1,l1_hole,vl,adv,val_mae_px,val_harmonic_mae_px"
+        )
+        .map_err(|e| Error::io(&log_path, e))?;
     }
     let t0 = Instant::now();
     while trainer.step < cfg.steps {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(1_000_003).wrapping_add(trainer.step as u64));
-        let ex: Vec<Example> = (0..cfg.batch).map(|_| make_example(&samples, &mut rng, n, cfg.discount_gamma)).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            cfg.seed
+                .wrapping_mul(1_000_003)
+                .wrapping_add(trainer.step as u64),
+        );
+        let ex: Vec<Example> = (0..cfg.batch)
+            .map(|_| make_example(&samples, &mut rng, n, cfg.discount_gamma))
+            .collect();
         let bt = batch_tensors(&ex, n, &trainer.device)?;
         let losses = trainer.train_step(&bt)?;
         progress(trainer.step, &losses);
         let at_checkpoint = trainer.step % cfg.checkpoint_every == 0 || trainer.step == cfg.steps;
-        let (vg, vh) = if at_checkpoint { validate(&trainer.gen, &val, n, &trainer.device)? } else { (f64::NAN, f64::NAN) };
+        let (vg, vh) = if at_checkpoint {
+            validate(&trainer.gen, &val, n, &trainer.device)?
+        } else {
+            (f64::NAN, f64::NAN)
+        };
         writeln!(
             log,
             "{},{:.1},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{}",
-            trainer.step, t0.elapsed().as_secs_f64(), losses.d, losses.gp, losses.g, losses.l1, losses.l1_hole, losses.vl, losses.adv,
-            if vg.is_nan() { String::new() } else { format!("{vg:.4}") },
-            if vh.is_nan() { String::new() } else { format!("{vh:.4}") }
+            trainer.step,
+            t0.elapsed().as_secs_f64(),
+            losses.d,
+            losses.gp,
+            losses.g,
+            losses.l1,
+            losses.l1_hole,
+            losses.vl,
+            losses.adv,
+            if vg.is_nan() {
+                String::new()
+            } else {
+                format!("{vg:.4}")
+            },
+            if vh.is_nan() {
+                String::new()
+            } else {
+                format!("{vh:.4}")
+            }
         )
         .map_err(|e| Error::io(&log_path, e))?;
         if at_checkpoint {
             trainer.save_checkpoint(&latest)?;
-            let snap = cfg.out_dir.join(format!("generator_step{:07}.safetensors", trainer.step));
-            std::fs::copy(latest.join("generator.safetensors"), &snap).map_err(|e| Error::io(&snap, e))?;
-            tracing::info!("step {}: validation hole MAE {vg:.3} px (harmonic {vh:.3} px)", trainer.step);
+            let snap = cfg
+                .out_dir
+                .join(format!("generator_step{:07}.safetensors", trainer.step));
+            std::fs::copy(latest.join("generator.safetensors"), &snap)
+                .map_err(|e| Error::io(&snap, e))?;
+            tracing::info!(
+                "step {}: validation hole MAE {vg:.3} px (harmonic {vh:.3} px)",
+                trainer.step
+            );
             if let Some(rec) = &rec {
                 log_samples(rec, &trainer, &val[..4], n)?;
             }
@@ -553,15 +802,29 @@ fn log_samples(rec: &rerun::RecordingStream, t: &Trainer, ex: &[Example], n: usi
     let bt = batch_tensors(ex, n, &t.device)?;
     let (coarse, fine) = t.gen.forward(&bt.x, &bt.mask)?;
     rec.set_time_sequence("step", t.step as i64);
-    let to_img = |v: &[f32]| -> Vec<u8> { v.iter().map(|x| ((x * 0.5 + 0.5) * 255.0).clamp(0.0, 255.0) as u8).collect() };
+    let to_img = |v: &[f32]| -> Vec<u8> {
+        v.iter()
+            .map(|x| ((x * 0.5 + 0.5) * 255.0).clamp(0.0, 255.0) as u8)
+            .collect()
+    };
     let coarse: Vec<f32> = coarse.flatten_all()?.to_vec1()?;
     let fine: Vec<f32> = fine.flatten_all()?.to_vec1()?;
     for (k, e) in ex.iter().enumerate() {
         let s = |v: &[f32]| rerun::Image::from_l8(to_img(v), [n as u32, n as u32]);
-        rec.log(format!("samples/{k}/input"), &s(&e.x)).map_err(rr)?;
-        rec.log(format!("samples/{k}/coarse"), &s(&coarse[k * n * n..(k + 1) * n * n])).map_err(rr)?;
-        rec.log(format!("samples/{k}/refined"), &s(&fine[k * n * n..(k + 1) * n * n])).map_err(rr)?;
-        rec.log(format!("samples/{k}/target"), &s(&e.target)).map_err(rr)?;
+        rec.log(format!("samples/{k}/input"), &s(&e.x))
+            .map_err(rr)?;
+        rec.log(
+            format!("samples/{k}/coarse"),
+            &s(&coarse[k * n * n..(k + 1) * n * n]),
+        )
+        .map_err(rr)?;
+        rec.log(
+            format!("samples/{k}/refined"),
+            &s(&fine[k * n * n..(k + 1) * n * n]),
+        )
+        .map_err(rr)?;
+        rec.log(format!("samples/{k}/target"), &s(&e.target))
+            .map_err(rr)?;
     }
     Ok(())
 }
@@ -571,8 +834,23 @@ mod tests {
     use super::*;
 
     fn tiny(sa: bool, sd: bool) -> TrainConfig {
-        let model = Config { width: 4, sa, sd, vl: true, size: 32 };
-        TrainConfig::new(model, Source::Synth { scenes: 1, width: 128, height: 64, split: Split::Train }, PathBuf::from("/tmp/unused"))
+        let model = Config {
+            width: 4,
+            sa,
+            sd,
+            vl: true,
+            size: 32,
+        };
+        TrainConfig::new(
+            model,
+            Source::Synth {
+                scenes: 1,
+                width: 128,
+                height: 64,
+                split: Split::Train,
+            },
+            PathBuf::from("/tmp/unused"),
+        )
     }
 
     #[test]
@@ -581,14 +859,24 @@ mod tests {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         // f64 so that central differences are accurate.
-        let critic = Critic::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), 2, 16, true).unwrap();
+        let critic =
+            Critic::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), 2, 16, true).unwrap();
         let x = Tensor::randn(0f64, 1.0, (2, 1, 16, 16), &dev).unwrap();
         let region = Tensor::ones((2, 1, 16, 16), DType::F64, &dev).unwrap();
         let gp_at = || gradient_penalty(&critic, &Var::from_tensor(&x).unwrap(), &region).unwrap();
         let grads = gp_at().backward().unwrap();
         let vars = named(&vm);
-        let (name, var) = vars.iter().find(|(k, _)| k.contains("conv0.weight")).unwrap();
-        let analytic: Vec<f64> = grads.get(var.as_tensor()).expect("penalty reaches the critic weights").flatten_all().unwrap().to_vec1().unwrap();
+        let (name, var) = vars
+            .iter()
+            .find(|(k, _)| k.contains("conv0.weight"))
+            .unwrap();
+        let analytic: Vec<f64> = grads
+            .get(var.as_tensor())
+            .expect("penalty reaches the critic weights")
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
         let shape = var.as_tensor().shape().clone();
         let h = 1e-5f64;
@@ -596,16 +884,22 @@ mod tests {
         for i in [0usize, 7, 19, 33] {
             let mut plus = base.clone();
             plus[i] += h;
-            var.set(&Tensor::from_vec(plus, shape.clone(), &dev).unwrap()).unwrap();
+            var.set(&Tensor::from_vec(plus, shape.clone(), &dev).unwrap())
+                .unwrap();
             let fp = gp_at().to_scalar::<f64>().unwrap();
             let mut minus = base.clone();
             minus[i] -= h;
-            var.set(&Tensor::from_vec(minus, shape.clone(), &dev).unwrap()).unwrap();
+            var.set(&Tensor::from_vec(minus, shape.clone(), &dev).unwrap())
+                .unwrap();
             let fm = gp_at().to_scalar::<f64>().unwrap();
-            var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
+            var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap())
+                .unwrap();
             let numeric = (fp - fm) / (2.0 * h);
             let a = analytic[i];
-            assert!((a - numeric).abs() <= 0.05 * numeric.abs().max(a.abs()) + 1e-4, "{name}[{i}]: analytic {a} vs numeric {numeric}");
+            assert!(
+                (a - numeric).abs() <= 0.05 * numeric.abs().max(a.abs()) + 1e-4,
+                "{name}[{i}]: analytic {a} vs numeric {numeric}"
+            );
             checked += 1;
         }
         assert_eq!(checked, 4);
@@ -619,7 +913,9 @@ mod tests {
         cfg.batch = 2;
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let ex: Vec<Example> = (0..2).map(|_| make_example(&samples, &mut rng, 32, 0.9)).collect();
+        let ex: Vec<Example> = (0..2)
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9))
+            .collect();
         let mut t = Trainer::new(cfg).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
         let first = t.train_step(&bt).unwrap().l1_hole;
@@ -636,15 +932,34 @@ mod tests {
         let cfg = tiny(false, false);
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let ex: Vec<Example> = (0..2).map(|_| make_example(&samples, &mut rng, 32, 0.9)).collect();
+        let ex: Vec<Example> = (0..2)
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9))
+            .collect();
         let mut t = Trainer::new(cfg.clone()).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
         t.train_step(&bt).unwrap();
         t.save_checkpoint(dir.path()).unwrap();
-        let (g, step) = super::super::load_generator(&dir.path().join("generator.safetensors"), &Device::Cpu).unwrap();
+        let (g, step) =
+            super::super::load_generator(&dir.path().join("generator.safetensors"), &Device::Cpu)
+                .unwrap();
         assert_eq!(step, 1);
-        let a = t.gen.forward(&bt.x, &bt.mask).unwrap().1.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let b = g.forward(&bt.x, &bt.mask).unwrap().1.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let a = t
+            .gen
+            .forward(&bt.x, &bt.mask)
+            .unwrap()
+            .1
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let b = g
+            .forward(&bt.x, &bt.mask)
+            .unwrap()
+            .1
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(a, b);
         let mut t2 = Trainer::new(cfg.clone()).unwrap();
         t2.load_checkpoint(dir.path()).unwrap();
@@ -656,14 +971,26 @@ mod tests {
         let bytes = std::fs::read(&p).unwrap();
         let bad = dir.path().join("truncated.safetensors");
         std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
-        let e = super::super::load_generator(&bad, &Device::Cpu).err().unwrap().to_string();
+        let e = super::super::load_generator(&bad, &Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("truncated.safetensors"), "{e}");
         // Right file, wrong shapes: metadata claims a wider model.
-        let wide = Config { width: 8, ..cfg.model };
+        let wide = Config {
+            width: 8,
+            ..cfg.model
+        };
         let tensors = Trainer::tensors(&t.gvars);
         let wrong = dir.path().join("wrong.safetensors");
         save_weights(&wrong, &tensors, &wide, 1).unwrap();
-        let e = super::super::load_generator(&wrong, &Device::Cpu).err().unwrap().to_string();
-        assert!(e.contains("do not fit") && e.contains("wrong.safetensors"), "{e}");
+        let e = super::super::load_generator(&wrong, &Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("do not fit") && e.contains("wrong.safetensors"),
+            "{e}"
+        );
     }
 }

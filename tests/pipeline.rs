@@ -1,0 +1,192 @@
+//! End-to-end behaviour of `depthfill run` on logs written by independent tools.
+
+mod common;
+
+use common::*;
+
+/// Writes a log with the Python producer, runs the pipeline, reads the output back with the
+/// Python consumer, and verifies the recording.
+fn round_trip(kind: &str) {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.mcap");
+    let made = json(&run_ok(
+        std::process::Command::new(&py)
+            .arg(root().join("tests/python/make_logs.py"))
+            .args([kind, input.to_str().unwrap(), "--frames", "4"]),
+    ));
+    let out = dir.path().join("out.mcap");
+    let rrd = dir.path().join("out.rrd");
+    let ply = dir.path().join("ply");
+    let summary = dir.path().join("summary.json");
+    run_ok(
+        bin()
+            .args([
+                "run",
+                input.to_str().unwrap(),
+                "--inpainter",
+                "classical:harmonic",
+                "--mesh",
+                "grid",
+                "--out",
+            ])
+            .arg(&out)
+            .arg("--rrd")
+            .arg(&rrd)
+            .arg("--ply-dir")
+            .arg(&ply)
+            .arg("--summary-json")
+            .arg(&summary),
+    );
+
+    let read = json(&run_ok(
+        std::process::Command::new(&py)
+            .arg(root().join("tests/python/read_output.py"))
+            .arg(&out),
+    ));
+    let pc = &read["topics"]["/depthfill/points"];
+    assert_eq!(pc["schema"], "sensor_msgs/msg/PointCloud2");
+    assert_eq!(
+        pc["stamps"], made["stamps"],
+        "one cloud per input frame, on the input stamps"
+    );
+    assert_eq!(
+        pc["fields"],
+        serde_json::json!([["x", 0, 7], ["y", 4, 7], ["z", 8, 7], ["filled", 12, 2]])
+    );
+    // Every pixel of the scene is valid once the obstacle is filled; the box covered 1/12.
+    let pixels = made["pixels"].as_u64().unwrap();
+    for (n, f) in pc["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(pc["filled"].as_array().unwrap())
+    {
+        assert_eq!(n.as_u64().unwrap(), pixels);
+        assert_eq!(f.as_u64().unwrap(), pixels / 12);
+    }
+    assert_eq!(read["topics"]["/depthfill/disparity"]["encoding"], "32FC1");
+    assert_eq!(
+        read["topics"]["/depthfill/camera_info"]["stamps"],
+        made["stamps"]
+    );
+    assert_eq!(read["chunk_compression"], serde_json::json!(["zstd"]));
+
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(s["frames_written"], 4);
+    assert_eq!(s["frames_filled"], 4);
+    assert_eq!(s["skipped"], serde_json::json!({}));
+
+    let ply_files = std::fs::read_dir(&ply).unwrap().count();
+    assert_eq!(ply_files, 8, "a cloud and a mesh per frame");
+
+    let verify = std::process::Command::new(rerun_cli(&py))
+        .args(["rrd", "verify"])
+        .arg(&rrd)
+        .output()
+        .expect("rerun CLI runs");
+    assert!(
+        verify.status.success(),
+        "rerun rrd verify: {}",
+        String::from_utf8_lossy(&verify.stderr)
+    );
+}
+
+#[test]
+fn a_ros2_log_from_the_python_writer_round_trips() {
+    round_trip("ros2");
+}
+
+#[test]
+fn a_foxglove_protobuf_log_round_trips() {
+    round_trip("foxglove");
+}
+
+#[test]
+fn the_middlebury_scene_is_inpainted_within_its_range_and_its_ply_reads_back() {
+    let Some(mb) = middlebury() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = depthfill::disparity::read_pfm(&mb.join("disp0.pfm")).unwrap();
+    let (lo, hi) = d.valid_range().unwrap();
+    let mut mask = depthfill::Mask::new(d.width, d.height);
+    for y in 150..300 {
+        for x in 250..450 {
+            mask.set(x, y, 255);
+        }
+    }
+    let mask_png = dir.path().join("mask.png");
+    depthfill::disparity::write_mask_png(&mask_png, &mask).unwrap();
+    let out = dir.path().join("filled.pfm");
+    let ply = dir.path().join("filled.ply");
+    run_ok(
+        bin()
+            .args([
+                "inpaint",
+                "--inpainter",
+                "classical:harmonic",
+                "--disparity",
+            ])
+            .arg(mb.join("disp0.pfm"))
+            .arg("--mask")
+            .arg(&mask_png)
+            .arg("--out")
+            .arg(&out)
+            .arg("--calib")
+            .arg(mb.join("calib.txt"))
+            .arg("--ply")
+            .arg(&ply),
+    );
+    let filled = depthfill::disparity::read_pfm(&out).unwrap();
+    for (i, m) in mask.data.iter().enumerate() {
+        if *m != 0 {
+            let v = filled.data[i];
+            assert!(
+                v.is_finite() && v >= lo && v <= hi,
+                "pixel {i}: {v} outside [{lo}, {hi}]"
+            );
+        }
+    }
+    let Some(py) = python() else { return };
+    let r = json(&run_ok(
+        std::process::Command::new(&py)
+            .arg(root().join("tests/python/read_ply.py"))
+            .arg(&ply),
+    ));
+    let cam = depthfill::StereoCamera::load(&mb.join("calib.txt")).unwrap();
+    let expected = depthfill::geometry::reproject(&filled, &cam, None, 80.0).len();
+    assert_eq!(r["vertices"].as_u64().unwrap() as usize, expected);
+    assert_eq!(r["filled"].as_u64().unwrap() as usize, mask.count());
+    assert_eq!(r["format"], "<");
+}
+
+#[test]
+fn a_log_without_calibration_skips_frames_and_says_why() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.mcap");
+    // Foxglove RawImage disparity has no f/t; hiding the calibration topics leaves none.
+    run_ok(
+        std::process::Command::new(&py)
+            .arg(root().join("tests/python/make_logs.py"))
+            .args(["foxglove", input.to_str().unwrap()]),
+    );
+    let out = bin()
+        .args([
+            "run",
+            input.to_str().unwrap(),
+            "--inpainter",
+            "classical:row",
+            "--no-rerun",
+            "--camera-info-topic",
+            "/cam/left/calibration",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "nothing processed: {err}");
+    assert!(
+        err.contains("no calibration") && err.contains("/cam/disparity"),
+        "{err}"
+    );
+}

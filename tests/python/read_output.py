@@ -1,0 +1,39 @@
+"""Independent consumer of depthfill's output MCAP: decodes every message with mcap_ros2 and
+prints a JSON summary per topic (stamps, PointCloud2 fields and point counts, filled flags).
+
+usage: read_output.py OUT.mcap
+"""
+import json
+import struct
+import sys
+
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+
+def main():
+    out = {}
+    with open(sys.argv[1], "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, msg in reader.iter_decoded_messages():
+            t = out.setdefault(channel.topic, {"schema": schema.name, "stamps": [], "log_times": []})
+            t["stamps"].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+            t["log_times"].append(message.log_time)
+            if schema.name == "sensor_msgs/msg/PointCloud2":
+                t["fields"] = [(fl.name, fl.offset, fl.datatype) for fl in msg.fields]
+                t.setdefault("points", []).append(msg.width * msg.height)
+                step = msg.point_step
+                filled = sum(msg.data[k * step + 12] for k in range(msg.width))
+                t.setdefault("filled", []).append(filled)
+                zs = [struct.unpack_from("<f", msg.data, k * step + 8)[0] for k in range(0, msg.width, max(1, msg.width // 50))]
+                t.setdefault("min_z", []).append(min(zs) if zs else None)
+            if schema.name == "stereo_msgs/msg/DisparityImage":
+                t.setdefault("encoding", msg.image.encoding)
+                t.setdefault("size", [msg.image.width, msg.image.height])
+        summary = reader.get_summary()
+        compressions = sorted({ci.compression for ci in summary.chunk_indexes}) if summary else []
+    json.dump({"topics": out, "chunk_compression": compressions}, sys.stdout)
+
+
+if __name__ == "__main__":
+    main()
