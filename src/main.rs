@@ -151,9 +151,10 @@ struct DemoArgs {
     dir: PathBuf,
     #[arg(long, default_value_t = 30)]
     frames: usize,
-    #[arg(long, default_value_t = 1024)]
+    /// Frame size (the rig is scaled from Cityscapes' 2048×1024); 640×320 keeps demo.rrd near 100 MB.
+    #[arg(long, default_value_t = 640)]
     width: usize,
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = 320)]
     height: usize,
     /// Inpainting method.
     #[arg(long, default_value = DEFAULT_INPAINTER)]
@@ -406,6 +407,13 @@ fn report(s: &RunSummary) {
         "points: {} ({} filled), triangles: {}, filled pixels: {}",
         s.points, s.filled_points, s.triangles, s.filled_pixels
     );
+    if s.mesh_max_deviation > 0.0 {
+        eprintln!(
+            "adaptive mesh vs pixel surface: depth deviation max {:.2} %, mean {:.3} %",
+            100.0 * s.mesh_max_deviation,
+            100.0 * s.mesh_mean_deviation
+        );
+    }
     eprintln!(
         "seconds: read {:.2}, inpaint {:.2}, geometry {:.2}, outputs {:.2}, wall {:.2}",
         secs("read"),

@@ -55,8 +55,10 @@ pub struct RunSummary {
     pub filled_points: u64,
     pub triangles: u64,
     pub filled_pixels: u64,
-    /// Adaptive meshes: worst relative depth deviation from the pixel surface.
+    /// Adaptive meshes: worst and mean (over frames) relative depth deviation from the
+    /// per-pixel (grid) surface.
     pub mesh_max_deviation: f32,
+    pub mesh_mean_deviation: f32,
     /// Seconds of work per stage (not counting waits on other stages), and wall time.
     pub seconds: BTreeMap<String, f64>,
     /// Why reading stopped early (truncated or damaged log), if it did.
@@ -170,6 +172,9 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                 summary.triangles += p.mesh.as_ref().map_or(0, |m| m.triangles.len() as u64);
                 if let Some(s) = &p.mesh_stats {
                     summary.mesh_max_deviation = summary.mesh_max_deviation.max(s.max_deviation);
+                    let k = summary.frames_written as f32;
+                    summary.mesh_mean_deviation +=
+                        (s.mean_deviation - summary.mesh_mean_deviation) / k;
                 }
             }
         }

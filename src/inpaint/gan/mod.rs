@@ -293,3 +293,90 @@ impl Inpainter for GanInpainter {
         Ok(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    /// A randomly initialised model written like a trained one.
+    fn untrained(dir: &Path) -> PathBuf {
+        let vm = VarMap::new();
+        let cfg = Config::variant("full", 4, 32).unwrap();
+        Generator::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        let tensors: HashMap<String, Tensor> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let p = dir.join("g.safetensors");
+        save_weights(&p, &tensors, &cfg, 0).unwrap();
+        p
+    }
+
+    #[test]
+    fn odd_non_square_frames_inpaint_and_only_hole_pixels_change() {
+        let dir = tempfile::tempdir().unwrap();
+        let g = GanInpainter::load(&untrained(dir.path())).unwrap();
+        for (w, h) in [(37usize, 23usize), (101, 7), (9, 64)] {
+            let mut d = Disparity::new(w, h);
+            for (i, v) in d.data.iter_mut().enumerate() {
+                *v = 10.0 + (i % w) as f32 * 0.1;
+            }
+            let mut hole = Mask::new(w, h);
+            for y in h / 3..(2 * h / 3).max(h / 3 + 1) {
+                for x in w / 3..(2 * w / 3).max(w / 3 + 1) {
+                    hole.set(x, y, 255);
+                }
+            }
+            let out = g.inpaint(&d, &hole).unwrap();
+            for i in 0..w * h {
+                if hole.data[i] == 0 {
+                    assert_eq!(
+                        out.data[i], d.data[i],
+                        "{w}×{h}: pixel {i} outside the hole changed"
+                    );
+                } else {
+                    assert!(
+                        out.data[i].is_finite() && out.data[i] > 0.0,
+                        "{w}×{h}: hole pixel {i} = {}",
+                        out.data[i]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_file_that_is_not_a_model_is_refused_with_its_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("junk.safetensors");
+        std::fs::write(&p, b"definitely not safetensors").unwrap();
+        let e = GanInpainter::load(&p).err().unwrap().to_string();
+        assert!(
+            e.contains("junk.safetensors") && e.contains("not a safetensors file"),
+            "{e}"
+        );
+        let e = GanInpainter::load(&dir.path().join("missing.safetensors"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("missing.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn components_and_dilation() {
+        let mut m = Mask::new(10, 6);
+        m.set(1, 1, 255);
+        m.set(2, 2, 255); // diagonal: same 8-connected component
+        m.set(7, 4, 255);
+        let c = components(&m);
+        assert_eq!(c.len(), 2);
+        assert_eq!(c[0].1, [1, 1, 3, 3]);
+        let d = dilate(&m, 1);
+        // Two overlapping 3×3 blocks (9 + 9 − 4) and one separate 3×3 block.
+        assert_eq!(d.count(), 14 + 9);
+    }
+}
