@@ -7,12 +7,9 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    // The source is part of the message (not `#[source]`), so `{:#}` chains do not repeat it.
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
     /// A file whose content is not what its format requires.
     #[error("{}: {msg}", path.display())]
     Format { path: PathBuf, msg: String },
@@ -23,12 +20,8 @@ pub enum Error {
         stamp_ns: u64,
         msg: String,
     },
-    #[error("{}: MCAP: {source}", path.display())]
-    Mcap {
-        path: PathBuf,
-        #[source]
-        source: mcap::McapError,
-    },
+    #[error("{}: MCAP: {err}", path.display())]
+    Mcap { path: PathBuf, err: mcap::McapError },
     #[error("calibration: {0}")]
     Calib(String),
     #[error("model: {0}")]
@@ -43,7 +36,7 @@ impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            err: source,
         }
     }
     pub fn format(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {

@@ -7,6 +7,7 @@
 pub mod calib;
 pub mod disparity;
 pub mod error;
+pub mod eval;
 pub mod frame;
 pub mod geometry;
 pub mod inpaint;

@@ -75,6 +75,44 @@ Data: synth scenes of the train split rendered on the fly (default), or --data D
 dataset split folder (disparity/, ground_truth/, mask/), Cityscapes 16-bit disparity PNGs or \
 Middlebury PFMs (random rectangle and stroke holes, original values as ground truth).")]
     Train(TrainArgs),
+    /// Compare inpainters on the same holes with the paper's metrics (JSON + Markdown).
+    #[command(after_help = "Examples:\n  \
+depthfill eval --out eval/\n  \
+depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic --middlebury ../shared/data/middlebury2014-motorcycle-quarter\n\n\
+Datasets: the synth test split (obstacle masks, exact hidden background) and, with --middlebury, \
+seeded random 64×64 and 128×128 holes over valid ground truth.")]
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Comma-separated inpainters.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "gan:models/depthfill-urban-v1.safetensors,classical:harmonic,classical:row"
+    )]
+    methods: Vec<String>,
+    /// Output folder for results.json and results.md.
+    #[arg(long, default_value = "eval")]
+    out: PathBuf,
+    /// Synth test scenes (seeds 2000000..) and frames per scene.
+    #[arg(long, default_value_t = 8)]
+    synth_scenes: usize,
+    #[arg(long, default_value_t = 2)]
+    synth_frames: usize,
+    #[arg(long, default_value_t = 512)]
+    width: usize,
+    #[arg(long, default_value_t = 256)]
+    height: usize,
+    /// A Middlebury scene folder (disp0.pfm) for random-hole evaluation on real data.
+    #[arg(long)]
+    middlebury: Option<PathBuf>,
+    /// Holes per size on the Middlebury scene.
+    #[arg(long, default_value_t = 10)]
+    holes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args)]
@@ -304,6 +342,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Synth(a) => cmd_synth(a),
         Command::Demo(a) => cmd_demo(a),
         Command::Train(a) => cmd_train(a),
+        Command::Eval(a) => cmd_eval(a),
     }
 }
 
@@ -640,5 +679,55 @@ fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
         t.elapsed().as_secs_f64(),
         a.out.join("latest/generator.safetensors").display()
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
+    use depthfill::eval::{self, metrics};
+    let methods = a
+        .methods
+        .iter()
+        .map(|m| inpaint::from_spec(m))
+        .collect::<depthfill::Result<Vec<_>>>()?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut datasets: Vec<(String, Vec<eval::Case>)> = vec![(
+        format!(
+            "synth test split ({} scenes × {} frames, {}×{}, obstacle masks)",
+            a.synth_scenes, a.synth_frames, a.width, a.height
+        ),
+        eval::synth_cases(a.synth_scenes, a.synth_frames, a.width, a.height)?,
+    )];
+    if let Some(mb) = &a.middlebury {
+        let gt = disparity::read_pfm(&mb.join("disp0.pfm"))?;
+        for side in [64usize, 128] {
+            datasets.push((
+                format!(
+                    "{} ({} random {side}×{side} holes, seed {})",
+                    mb.display(),
+                    a.holes,
+                    a.seed
+                ),
+                eval::random_hole_cases(&gt, side, a.holes, a.seed + side as u64),
+            ));
+        }
+    }
+    let mut md = format!(
+        "## Evaluation\n\nHole pixels with ground truth only. Disparity histograms: {} bins over [{}, {}) px; normal histograms: {} bins over [−1, 1] for x and y; ε = {:e}; log base 2. VE = mean |n_gen − n_true| per component.\n\n",
+        metrics::DEPTH_BINS, metrics::DEPTH_RANGE.0, metrics::DEPTH_RANGE.1, metrics::NORMAL_BINS, metrics::EPS
+    );
+    let mut json = serde_json::Map::new();
+    for (name, cases) in &datasets {
+        eprintln!("{name}: {} cases", cases.len());
+        let reports = eval::evaluate(&methods, cases)?;
+        md += &metrics::markdown(name, &reports);
+        md += "\n";
+        json.insert(name.clone(), serde_json::to_value(&reports)?);
+    }
+    std::fs::write(
+        a.out.join("results.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
+    std::fs::write(a.out.join("results.md"), &md)?;
+    print!("{md}");
     Ok(ExitCode::SUCCESS)
 }

@@ -287,7 +287,7 @@ fn read_stage(
             Err(e) => {
                 let e = Error::Mcap {
                     path: path.clone(),
-                    source: e,
+                    err: e,
                 };
                 tracing::warn!("{e}; keeping the frames read so far");
                 report.log_error = Some(e.to_string());

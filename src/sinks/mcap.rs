@@ -29,7 +29,7 @@ impl McapSink {
         let file = File::create(path).map_err(|e| Error::io(path, e))?;
         let merr = |source| Error::Mcap {
             path: path.to_path_buf(),
-            source,
+            err: source,
         };
         let mut w = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
@@ -79,7 +79,7 @@ impl McapSink {
         )
         .map_err(|source| Error::Mcap {
             path: self.path.clone(),
-            source,
+            err: source,
         })
     }
 }
@@ -164,7 +164,7 @@ impl Sink for McapSink {
         if let Some(mut w) = self.writer.take() {
             w.finish().map_err(|source| Error::Mcap {
                 path: self.path.clone(),
-                source,
+                err: source,
             })?;
         }
         Ok(())

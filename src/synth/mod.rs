@@ -203,7 +203,7 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
     let file = File::create(path).map_err(|e| Error::io(path, e))?;
     let merr = |source| Error::Mcap {
         path: path.to_path_buf(),
-        source,
+        err: source,
     };
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))

@@ -1,0 +1,103 @@
+//! Evaluation (DESIGN §7): the paper's metrics on hole pixels with ground truth, over methods
+//! and datasets, into JSON and a Markdown table.
+
+pub mod metrics;
+
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::disparity::{Disparity, Mask};
+use crate::error::Result;
+use crate::inpaint::Inpainter;
+use crate::synth::{Sequence, Split, SynthConfig};
+use metrics::{Accumulator, Report};
+
+/// One evaluation case: what the inpainter sees, where to fill, and the truth there.
+pub struct Case {
+    pub input: Disparity,
+    pub hole: Mask,
+    pub truth: Disparity,
+}
+
+/// Synth test split: obstacle masks with the exact background behind them.
+pub fn synth_cases(
+    scenes: usize,
+    frames_per_scene: usize,
+    width: usize,
+    height: usize,
+) -> Result<Vec<Case>> {
+    let mut out = Vec::new();
+    for k in 0..scenes {
+        let seq = Sequence::new(SynthConfig {
+            width,
+            height,
+            frames: 40,
+            seed: Split::Test.seed_offset() + k as u64,
+            ..SynthConfig::default()
+        })?;
+        for j in 0..frames_per_scene {
+            let f = seq.frame(j * 40 / frames_per_scene.max(1));
+            out.push(Case {
+                input: f.disparity,
+                hole: f.mask,
+                truth: f.ground_truth,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// Seeded random `side`×`side` holes placed where the ground truth is at least 90 % valid (the
+/// paper's protocol on real data: the original values are the truth).
+pub fn random_hole_cases(gt: &Disparity, side: usize, count: usize, seed: u64) -> Vec<Case> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    let mut tries = 0;
+    while out.len() < count && tries < count * 200 && gt.width > side && gt.height > side {
+        tries += 1;
+        let (x0, y0) = (
+            rng.random_range(0..gt.width - side),
+            rng.random_range(0..gt.height - side),
+        );
+        let valid = (y0..y0 + side)
+            .flat_map(|y| (x0..x0 + side).map(move |x| (x, y)))
+            .filter(|&(x, y)| gt.get(x, y) > 0.0)
+            .count();
+        if valid * 10 < side * side * 9 {
+            continue;
+        }
+        let mut hole = Mask::new(gt.width, gt.height);
+        let mut input = gt.clone();
+        for y in y0..y0 + side {
+            for x in x0..x0 + side {
+                hole.set(x, y, 255);
+                input.set(x, y, 0.0);
+            }
+        }
+        out.push(Case {
+            input,
+            hole,
+            truth: gt.clone(),
+        });
+    }
+    out
+}
+
+/// Runs every method on every case; returns one report per method.
+pub fn evaluate(methods: &[Arc<dyn Inpainter>], cases: &[Case]) -> Result<Vec<Report>> {
+    let mut reports = Vec::new();
+    for m in methods {
+        let mut acc = Accumulator::default();
+        let t = std::time::Instant::now();
+        for c in cases {
+            let filled = m.inpaint(&c.input, &c.hole)?;
+            acc.add(&filled, &c.truth, &c.hole);
+        }
+        let mut r = acc.finish(m.name());
+        r.seconds_per_case = t.elapsed().as_secs_f64() / cases.len().max(1) as f64;
+        reports.push(r);
+    }
+    Ok(reports)
+}
