@@ -190,3 +190,53 @@ fn a_log_without_calibration_skips_frames_and_says_why() {
         "{err}"
     );
 }
+
+#[test]
+fn the_demo_writes_a_recording_and_an_output_log_with_the_shipped_model() {
+    let model = root().join("models/depthfill-urban-v1.safetensors");
+    assert!(
+        model.exists(),
+        "the shipped model {} is missing",
+        model.display()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let out = run_ok(
+        bin()
+            .current_dir(root())
+            .args([
+                "demo", "--frames", "2", "--width", "256", "--height", "128", "--dir",
+            ])
+            .arg(dir.path()),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("2 processed (2 inpainted"), "{err}");
+    for f in ["demo.mcap", "demo_filled.mcap", "demo.rrd"] {
+        assert!(
+            std::fs::metadata(dir.path().join(f)).unwrap().len() > 1000,
+            "{f} is empty"
+        );
+    }
+    let Some(py) = python() else { return };
+    let read = json(&run_ok(
+        std::process::Command::new(&py)
+            .arg(root().join("tests/python/read_output.py"))
+            .arg(dir.path().join("demo_filled.mcap")),
+    ));
+    assert_eq!(
+        read["topics"]["/depthfill/points"]["points"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    let verify = std::process::Command::new(rerun_cli(&py))
+        .args(["rrd", "verify"])
+        .arg(dir.path().join("demo.rrd"))
+        .output()
+        .unwrap();
+    assert!(
+        verify.status.success(),
+        "{}",
+        String::from_utf8_lossy(&verify.stderr)
+    );
+}

@@ -854,6 +854,32 @@ mod tests {
     }
 
     #[test]
+    fn a_synth_dataset_folder_is_training_data() {
+        let dir = tempfile::tempdir().unwrap();
+        let seq = Sequence::new(SynthConfig {
+            width: 96,
+            height: 48,
+            frames: 2,
+            ..SynthConfig::default()
+        })
+        .unwrap();
+        crate::synth::write_dataset(dir.path(), Split::Train, &seq, |_| {}).unwrap();
+        let samples = load_samples(&Source::Folder(dir.path().join("train")), 10).unwrap();
+        assert_eq!(samples.len(), 2);
+        let f = seq.frame(1);
+        // Cityscapes 16-bit PNGs keep disparity to 1/256 px.
+        let worst = samples[1]
+            .target
+            .data
+            .iter()
+            .zip(&f.ground_truth.data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst <= 1.0 / 512.0 + 1e-6, "{worst}");
+        assert_eq!(samples[1].obstacle.as_ref().unwrap(), &f.mask);
+    }
+
+    #[test]
     fn gradient_penalty_parameter_gradients_match_finite_differences() {
         std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
         let dev = Device::Cpu;
