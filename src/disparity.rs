@@ -217,14 +217,47 @@ pub fn write_pfm(path: &Path, d: &Disparity) -> Result<()> {
     std::fs::write(path, buf).map_err(|e| Error::io(path, e))
 }
 
-/// Reads a disparity PNG: 16-bit with the given scale, or 8-bit as integer pixels.
-pub fn read_png_disparity(path: &Path, scale: PngScale) -> Result<Disparity> {
-    let img = image::ImageReader::open(path)
+fn decode_image(path: &Path) -> Result<image::DynamicImage> {
+    image::ImageReader::open(path)
         .map_err(|e| Error::io(path, e))?
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?
         .decode()
-        .map_err(|e| Error::format(path, e.to_string()))?;
+        .map_err(|e| Error::format(path, e.to_string()))
+}
+
+/// Mask value (255 = obstacle) of a label: in `labels`, or any non-zero label when empty.
+#[inline]
+pub fn mask_value(label: u16, labels: &[u16]) -> u8 {
+    let hit = if labels.is_empty() {
+        label != 0
+    } else {
+        labels.contains(&label)
+    };
+    if hit {
+        255
+    } else {
+        0
+    }
+}
+
+/// 4-neighbours of pixel `p` in a `w`×`h` image.
+#[inline]
+pub fn neighbours4(p: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
+    let (x, y) = (p % w, p / w);
+    [
+        (x > 0).then(|| p - 1),
+        (x + 1 < w).then(|| p + 1),
+        (y > 0).then(|| p - w),
+        (y + 1 < h).then(|| p + w),
+    ]
+    .into_iter()
+    .flatten()
+}
+
+/// Reads a disparity PNG: 16-bit with the given scale, or 8-bit as integer pixels.
+pub fn read_png_disparity(path: &Path, scale: PngScale) -> Result<Disparity> {
+    let img = decode_image(path)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     check_size(w, h, &path.display().to_string())?;
     let data = match img {
@@ -280,25 +313,9 @@ pub fn write_disparity(path: &Path, d: &Disparity, scale: PngScale) -> Result<()
 /// Reads a mask PNG. 8-bit: non-zero = obstacle. 16-bit label images: pixels whose label is in
 /// `labels` (any non-zero label when `labels` is empty).
 pub fn read_mask(path: &Path, labels: &[u16]) -> Result<Mask> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
-        .decode()
-        .map_err(|e| Error::format(path, e.to_string()))?;
+    let img = decode_image(path)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let pick = |v: u16| -> u8 {
-        let hit = if labels.is_empty() {
-            v != 0
-        } else {
-            labels.contains(&v)
-        };
-        if hit {
-            255
-        } else {
-            0
-        }
-    };
+    let pick = |v: u16| mask_value(v, labels);
     let data: Vec<u8> = match img {
         image::DynamicImage::ImageLuma16(g) => g.into_raw().into_iter().map(pick).collect(),
         other => other

@@ -17,31 +17,13 @@ struct Msg {
 }
 
 fn write_log(path: &Path, msgs: &[Msg]) {
-    let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .create(std::io::BufWriter::new(
-            std::fs::File::create(path).unwrap(),
-        ))
-        .unwrap();
+    let mut w = depthfill::log::Ros2Writer::create(path, "test").unwrap();
     let mut channels = BTreeMap::new();
-    for (seq, m) in msgs.iter().enumerate() {
-        let id = *channels.entry(m.topic).or_insert_with(|| {
-            let text = match m.schema {
-                ros2::DISPARITY_NAME => ros2::disparity_schema(),
-                ros2::CAMERA_INFO_NAME => ros2::camera_info_schema(),
-                _ => ros2::image_schema(),
-            };
-            let sid = w.add_schema(m.schema, "ros2msg", text.as_bytes()).unwrap();
-            w.add_channel(sid, m.topic, "cdr", &BTreeMap::new())
-                .unwrap()
-        });
-        let header = mcap::records::MessageHeader {
-            channel_id: id,
-            sequence: seq as u32,
-            log_time: m.stamp,
-            publish_time: m.stamp,
-        };
-        w.write_to_known_channel(&header, &m.data).unwrap();
+    for m in msgs {
+        let id = *channels
+            .entry(m.topic)
+            .or_insert_with(|| w.channel(m.schema, m.topic).unwrap());
+        w.write(id, m.stamp, &m.data).unwrap();
     }
     w.finish().unwrap();
 }

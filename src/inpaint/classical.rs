@@ -1,7 +1,7 @@
 //! Classical hole filling, the baselines every learned method must beat.
 
 use super::{check_inputs, Inpainter};
-use crate::disparity::{Disparity, Mask};
+use crate::disparity::{neighbours4, Disparity, Mask};
 use crate::error::Result;
 
 /// Row-wise background fill, the stereo community's standard hole filler: each run of hole
@@ -102,15 +102,7 @@ impl Inpainter for Harmonic {
         let mut nbrs = vec![[NONE; 4]; n];
         let mut b = vec![0f64; n];
         for (k, &p) in pixels.iter().enumerate() {
-            let (x, y) = (p % w, p / w);
-            let cand = [
-                (x > 0).then(|| p - 1),
-                (x + 1 < w).then(|| p + 1),
-                (y > 0).then(|| p - w),
-                (y + 1 < h).then(|| p + w),
-            ];
-            for (j, q) in cand.into_iter().enumerate() {
-                let Some(q) = q else { continue };
+            for (j, q) in neighbours4(p, w, h).enumerate() {
                 if hole.data[q] != 0 {
                     if index[q] != NONE {
                         diag[k] += 1.0;
@@ -184,27 +176,14 @@ fn supported_unknowns(d: &Disparity, hole: &Mask) -> Vec<bool> {
         if hole.data[p] == 0 {
             continue;
         }
-        let (x, y) = (p % w, p / w);
-        let touches = (x > 0 && is_known(p - 1))
-            || (x + 1 < w && is_known(p + 1))
-            || (y > 0 && is_known(p - w))
-            || (y + 1 < h && is_known(p + w));
+        let touches = neighbours4(p, w, h).any(is_known);
         if touches && !seen[p] {
             seen[p] = true;
             stack.push(p);
         }
     }
     while let Some(p) = stack.pop() {
-        let (x, y) = (p % w, p / w);
-        for q in [
-            (x > 0).then(|| p - 1),
-            (x + 1 < w).then(|| p + 1),
-            (y > 0).then(|| p - w),
-            (y + 1 < h).then(|| p + w),
-        ]
-        .into_iter()
-        .flatten()
-        {
+        for q in neighbours4(p, w, h) {
             if hole.data[q] != 0 && !seen[q] {
                 seen[q] = true;
                 stack.push(q);

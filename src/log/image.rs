@@ -99,18 +99,7 @@ impl RawImageRef<'_> {
         let bpp = self.layout()?;
         let (w, h) = (self.width as usize, self.height as usize);
         let mut out = Vec::with_capacity(w * h);
-        let pick = |v: u16| -> u8 {
-            let hit = if labels.is_empty() {
-                v != 0
-            } else {
-                labels.contains(&v)
-            };
-            if hit {
-                255
-            } else {
-                0
-            }
-        };
+        let pick = |v: u16| crate::disparity::mask_value(v, labels);
         for row in self.rows() {
             let row = &row[..w * bpp];
             match bpp {

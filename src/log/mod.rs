@@ -6,6 +6,8 @@ pub mod foxglove;
 pub mod image;
 pub mod reader;
 pub mod ros2;
+pub mod writer;
 
 pub use assemble::{Assembler, AssemblerConfig, TopicFlags};
 pub use reader::LogReader;
+pub use writer::Ros2Writer;

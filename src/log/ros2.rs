@@ -174,6 +174,17 @@ pub fn pointcloud2_schema() -> String {
     )
 }
 
+/// The `ros2msg` schema text of a message type this crate writes.
+pub fn schema_text(name: &str) -> Option<String> {
+    Some(match name {
+        IMAGE_NAME => image_schema(),
+        DISPARITY_NAME => disparity_schema(),
+        CAMERA_INFO_NAME => camera_info_schema(),
+        POINTCLOUD2_NAME => pointcloud2_schema(),
+        _ => return None,
+    })
+}
+
 /// Camera info for a rectified stereo camera: the left (`right = false`) or right camera.
 pub fn camera_info_for(
     cam: &crate::StereoCamera,

@@ -2,22 +2,18 @@
 //! the inpainted `stereo_msgs/msg/DisparityImage` and the left `CameraInfo`, on the input's
 //! stamps, zstd-compressed chunks.
 
-use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::BufWriter;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use super::{Processed, Sink};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::log::ros2::{self, Header, Time};
+use crate::log::Ros2Writer;
 
 pub struct McapSink {
-    path: PathBuf,
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    writer: Ros2Writer,
     points: u16,
     disparity: u16,
     camera_info: u16,
-    sequence: u32,
 }
 
 /// Point layout: x, y, z float32 at 0, 4, 8; filled uint8 at 12; 16 bytes per point.
@@ -26,60 +22,17 @@ pub const POINT_STEP: usize = 16;
 impl McapSink {
     /// Topics are `<prefix>/points`, `<prefix>/disparity`, `<prefix>/camera_info`.
     pub fn create(path: &Path, prefix: &str) -> Result<Self> {
-        let file = File::create(path).map_err(|e| Error::io(path, e))?;
-        let merr = |source| Error::Mcap {
-            path: path.to_path_buf(),
-            err: source,
-        };
-        let mut w = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .profile("ros2")
-            .library(concat!("depthfill ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(file))
-            .map_err(merr)?;
-        let meta = BTreeMap::new();
-        let mut channel = |name: &str, schema: String, topic: &str| -> Result<u16> {
-            let sid = w
-                .add_schema(name, "ros2msg", schema.as_bytes())
-                .map_err(merr)?;
-            w.add_channel(sid, &format!("{prefix}/{topic}"), "cdr", &meta)
-                .map_err(merr)
-        };
-        let points = channel(ros2::POINTCLOUD2_NAME, ros2::pointcloud2_schema(), "points")?;
-        let disparity = channel(ros2::DISPARITY_NAME, ros2::disparity_schema(), "disparity")?;
-        let camera_info = channel(
-            ros2::CAMERA_INFO_NAME,
-            ros2::camera_info_schema(),
-            "camera_info",
-        )?;
+        let mut writer =
+            Ros2Writer::create(path, concat!("depthfill ", env!("CARGO_PKG_VERSION")))?;
+        let points = writer.channel(ros2::POINTCLOUD2_NAME, &format!("{prefix}/points"))?;
+        let disparity = writer.channel(ros2::DISPARITY_NAME, &format!("{prefix}/disparity"))?;
+        let camera_info =
+            writer.channel(ros2::CAMERA_INFO_NAME, &format!("{prefix}/camera_info"))?;
         Ok(McapSink {
-            path: path.to_path_buf(),
-            writer: Some(w),
+            writer,
             points,
             disparity,
             camera_info,
-            sequence: 0,
-        })
-    }
-
-    fn put(&mut self, channel: u16, log_time: u64, data: &[u8]) -> Result<()> {
-        let w = self
-            .writer
-            .as_mut()
-            .ok_or_else(|| Error::Invalid("MCAP output already finished".into()))?;
-        self.sequence += 1;
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: channel,
-                sequence: self.sequence,
-                log_time,
-                publish_time: log_time,
-            },
-            data,
-        )
-        .map_err(|source| Error::Mcap {
-            path: self.path.clone(),
-            err: source,
         })
     }
 }
@@ -126,7 +79,8 @@ impl Sink for McapSink {
             data: &data,
             is_dense: true,
         };
-        self.put(self.points, f.log_time, &ros2::encode(&cloud))?;
+        self.writer
+            .write(self.points, f.log_time, &ros2::encode(&cloud))?;
 
         let d = &p.filled.filled;
         let bytes: Vec<u8> = d.data.iter().flat_map(|v| v.to_le_bytes()).collect();
@@ -155,18 +109,14 @@ impl Sink for McapSink {
             max_disparity: hi,
             delta_d: 1.0 / 256.0,
         };
-        self.put(self.disparity, f.log_time, &ros2::encode(&disp))?;
+        self.writer
+            .write(self.disparity, f.log_time, &ros2::encode(&disp))?;
         let info = ros2::camera_info_for(&f.camera, d.width, d.height, header, false);
-        self.put(self.camera_info, f.log_time, &ros2::encode(&info))
+        self.writer
+            .write(self.camera_info, f.log_time, &ros2::encode(&info))
     }
 
     fn finish(&mut self) -> Result<()> {
-        if let Some(mut w) = self.writer.take() {
-            w.finish().map_err(|source| Error::Mcap {
-                path: self.path.clone(),
-                err: source,
-            })?;
-        }
-        Ok(())
+        self.writer.finish()
     }
 }

@@ -5,9 +5,6 @@
 pub mod render;
 pub mod scene;
 
-use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::Path;
 
 use crate::calib::StereoCamera;
@@ -200,52 +197,16 @@ pub const TOPIC_RIGHT_INFO: &str = "/stereo/right/camera_info";
 
 /// Writes a ROS 2 MCAP log of the sequence (frames rendered in parallel batches).
 pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) -> Result<()> {
-    let file = File::create(path).map_err(|e| Error::io(path, e))?;
-    let merr = |source| Error::Mcap {
-        path: path.to_path_buf(),
-        err: source,
-    };
-    let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .profile("ros2")
-        .library(concat!("depthfill-synth ", env!("CARGO_PKG_VERSION")))
-        .create(BufWriter::new(file))
-        .map_err(merr)?;
-    let meta = BTreeMap::new();
-    let img = w
-        .add_schema(ros2::IMAGE_NAME, "ros2msg", ros2::image_schema().as_bytes())
-        .map_err(merr)?;
-    let dsp = w
-        .add_schema(
-            ros2::DISPARITY_NAME,
-            "ros2msg",
-            ros2::disparity_schema().as_bytes(),
-        )
-        .map_err(merr)?;
-    let inf = w
-        .add_schema(
-            ros2::CAMERA_INFO_NAME,
-            "ros2msg",
-            ros2::camera_info_schema().as_bytes(),
-        )
-        .map_err(merr)?;
-    let ch_disp = w
-        .add_channel(dsp, TOPIC_DISPARITY, "cdr", &meta)
-        .map_err(merr)?;
-    let ch_mask = w.add_channel(img, TOPIC_MASK, "cdr", &meta).map_err(merr)?;
-    let ch_inst = w
-        .add_channel(img, TOPIC_INSTANCES, "cdr", &meta)
-        .map_err(merr)?;
-    let ch_gt = w
-        .add_channel(img, TOPIC_GROUND_TRUTH, "cdr", &meta)
-        .map_err(merr)?;
-    let ch_left = w
-        .add_channel(inf, TOPIC_LEFT_INFO, "cdr", &meta)
-        .map_err(merr)?;
-    let ch_right = w
-        .add_channel(inf, TOPIC_RIGHT_INFO, "cdr", &meta)
-        .map_err(merr)?;
-    let mut seqno = 0u32;
+    let mut w = crate::log::Ros2Writer::create(
+        path,
+        concat!("depthfill-synth ", env!("CARGO_PKG_VERSION")),
+    )?;
+    let ch_disp = w.channel(ros2::DISPARITY_NAME, TOPIC_DISPARITY)?;
+    let ch_mask = w.channel(ros2::IMAGE_NAME, TOPIC_MASK)?;
+    let ch_inst = w.channel(ros2::IMAGE_NAME, TOPIC_INSTANCES)?;
+    let ch_gt = w.channel(ros2::IMAGE_NAME, TOPIC_GROUND_TRUTH)?;
+    let ch_left = w.channel(ros2::CAMERA_INFO_NAME, TOPIC_LEFT_INFO)?;
+    let ch_right = w.channel(ros2::CAMERA_INFO_NAME, TOPIC_RIGHT_INFO)?;
     for i in 0..seq.cfg.frames {
         let f = seq.frame(i);
         let header = Header {
@@ -326,22 +287,11 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
             (ch_gt, image("32FC1", wd * 4, &gt_bytes)),
         ];
         for (ch, data) in msgs {
-            seqno += 1;
-            w.write_to_known_channel(
-                &mcap::records::MessageHeader {
-                    channel_id: ch,
-                    sequence: seqno,
-                    log_time: f.stamp_ns,
-                    publish_time: f.stamp_ns,
-                },
-                &data,
-            )
-            .map_err(merr)?;
+            w.write(ch, f.stamp_ns, &data)?;
         }
         progress(i + 1);
     }
-    w.finish().map_err(merr)?;
-    Ok(())
+    w.finish()
 }
 
 /// Cityscapes camera JSON for the synth rig.

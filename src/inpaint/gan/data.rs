@@ -3,6 +3,15 @@
 
 use crate::disparity::{Disparity, Mask};
 
+/// Bilinear source taps for output index `i` of `n` over a source of length `len`:
+/// (lower index, upper index, weight of the upper one), pixel centres aligned.
+#[inline]
+fn taps(i: usize, n: usize, len: usize) -> (usize, usize, f32) {
+    let f = ((i as f32 + 0.5) * len as f32 / n as f32 - 0.5).clamp(0.0, (len - 1) as f32);
+    let a = f.floor() as usize;
+    (a, (a + 1).min(len - 1), f.fract())
+}
+
 /// Resizes a `w0`×`h0` window at (`x0`, `y0`) of `d` to `n`×`m` with bilinear weights over
 /// valid pixels only (an output pixel with no valid source stays 0 = invalid).
 pub fn resize_valid(
@@ -15,15 +24,10 @@ pub fn resize_valid(
     m: usize,
 ) -> Vec<f32> {
     let mut out = vec![0f32; n * m];
-    let (sx, sy) = (w0 as f32 / n as f32, h0 as f32 / m as f32);
     for j in 0..m {
-        let fy = ((j as f32 + 0.5) * sy - 0.5).clamp(0.0, (h0 - 1) as f32);
-        let (ya, ty) = (fy.floor() as usize, fy.fract());
-        let yb = (ya + 1).min(h0 - 1);
+        let (ya, yb, ty) = taps(j, m, h0);
         for i in 0..n {
-            let fx = ((i as f32 + 0.5) * sx - 0.5).clamp(0.0, (w0 - 1) as f32);
-            let (xa, tx) = (fx.floor() as usize, fx.fract());
-            let xb = (xa + 1).min(w0 - 1);
+            let (xa, xb, tx) = taps(i, n, w0);
             let mut acc = 0f32;
             let mut wsum = 0f32;
             for (x, y, wt) in [
@@ -109,15 +113,10 @@ impl Normaliser {
 /// Bilinear resize of a dense `n`×`m` grid to `w`×`h`.
 pub fn resize_dense(src: &[f32], n: usize, m: usize, w: usize, h: usize) -> Vec<f32> {
     let mut out = vec![0f32; w * h];
-    let (sx, sy) = (n as f32 / w as f32, m as f32 / h as f32);
     for y in 0..h {
-        let fy = ((y as f32 + 0.5) * sy - 0.5).clamp(0.0, (m - 1) as f32);
-        let (ya, ty) = (fy.floor() as usize, fy.fract());
-        let yb = (ya + 1).min(m - 1);
+        let (ya, yb, ty) = taps(y, h, m);
         for x in 0..w {
-            let fx = ((x as f32 + 0.5) * sx - 0.5).clamp(0.0, (n - 1) as f32);
-            let (xa, tx) = (fx.floor() as usize, fx.fract());
-            let xb = (xa + 1).min(n - 1);
+            let (xa, xb, tx) = taps(x, w, n);
             out[y * w + x] = src[ya * n + xa] * (1.0 - tx) * (1.0 - ty)
                 + src[ya * n + xb] * tx * (1.0 - ty)
                 + src[yb * n + xa] * (1.0 - tx) * ty

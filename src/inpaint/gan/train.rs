@@ -222,16 +222,7 @@ fn discount(hole: &[f32], n: usize, gamma: f32) -> Vec<f32> {
         }
     }
     while let Some(p) = queue.pop_front() {
-        let (x, y) = (p % n, p / n);
-        for q in [
-            (x > 0).then(|| p - 1),
-            (x + 1 < n).then(|| p + 1),
-            (y > 0).then(|| p - n),
-            (y + 1 < n).then(|| p + n),
-        ]
-        .into_iter()
-        .flatten()
-        {
+        for q in disparity::neighbours4(p, n, n) {
             if dist[q] == u32::MAX {
                 dist[q] = dist[p] + 1;
                 queue.push_back(q);
