@@ -242,3 +242,77 @@ fn zero_baseline_calibration_is_refused_with_the_file_name() {
         "{err}"
     );
 }
+
+#[test]
+fn the_same_log_gives_a_byte_identical_output_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut msgs = Vec::new();
+    for i in 0..5 {
+        msgs.extend(good(1_000 + i * 100));
+    }
+    let input = dir.path().join("in.mcap");
+    write_log(&input, &msgs);
+    let outs: Vec<Vec<u8>> = (0..2)
+        .map(|k| {
+            let out = dir.path().join(format!("out{k}.mcap"));
+            let (code, err) = run(
+                &input,
+                &["--out", out.to_str().unwrap(), "--mesh", "adaptive"],
+            );
+            assert_eq!(code, Some(0), "{err}");
+            std::fs::read(&out).unwrap()
+        })
+        .collect();
+    assert_eq!(outs[0], outs[1]);
+}
+
+#[cfg(unix)]
+#[test]
+fn an_interrupted_run_still_finalizes_its_output_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("long.mcap");
+    run_ok(
+        bin()
+            .args([
+                "synth", "--frames", "300", "--width", "320", "--height", "160", "--out",
+            ])
+            .arg(&input),
+    );
+    let out = dir.path().join("out.mcap");
+    let mut child = bin()
+        .arg("run")
+        .arg(&input)
+        .args([
+            "--inpainter",
+            "classical:harmonic",
+            "--mesh",
+            "adaptive",
+            "--no-rerun",
+            "--no-progress",
+            "--out",
+        ])
+        .arg(&out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // SIGINT, as Ctrl-C in a terminal.
+    let pid = child.id().to_string();
+    assert!(std::process::Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let output = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(err.contains("interrupted"), "{err}");
+    // A complete MCAP: summary present, with fewer clouds than the log had frames.
+    let reader = depthfill::log::LogReader::open(&out).unwrap();
+    let chans = reader.channels().expect("the output has a summary section");
+    let clouds: u64 = chans
+        .iter()
+        .filter(|c| c.topic == "/depthfill/points")
+        .filter_map(|c| c.message_count)
+        .sum();
+    assert!(clouds > 0 && clouds < 300, "{clouds} clouds");
+}
