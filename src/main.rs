@@ -201,7 +201,7 @@ struct DemoArgs {
 
 #[derive(Args)]
 struct CommonArgs {
-    /// Inpainting method: gan:MODEL.safetensors, classical:harmonic or classical:row.
+    /// Inpainting method: gan:MODEL.safetensors, classical:harmonic, classical:telea or classical:row.
     #[arg(long, default_value = DEFAULT_INPAINTER)]
     inpainter: String,
     /// Also fill pixels without a measurement, not only the masked obstacles.

@@ -193,6 +193,180 @@ fn supported_unknowns(d: &Disparity, hole: &Mask) -> Vec<bool> {
     seen
 }
 
+/// Telea's fast-marching inpainting (A. Telea, "An image inpainting technique based on the
+/// fast marching method", J. Graphics Tools 9(1), 2004): the hole is filled from its boundary
+/// inwards in order of arrival time T of the eikonal front |∇T| = 1; each pixel takes a
+/// weighted average of the first-order extrapolations I(q) + ∇I(q)·(p − q) of the known
+/// pixels q within `radius`, weighted by direction (along ∇T), distance and level-set
+/// proximity. Invalid pixels outside the hole are neither sources nor filled.
+#[derive(Clone, Copy, Debug)]
+pub struct Telea {
+    pub radius: f32,
+}
+
+impl Default for Telea {
+    fn default() -> Self {
+        Telea { radius: 5.0 }
+    }
+}
+
+const KNOWN: u8 = 0;
+const BAND: u8 = 1;
+const INSIDE: u8 = 2;
+
+#[derive(PartialEq)]
+struct Front(f32, usize);
+impl Eq for Front {}
+impl PartialOrd for Front {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Front {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        // Min-heap on arrival time, ties by pixel index for determinism.
+        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+    }
+}
+
+/// Solves the eikonal update from two neighbours (Telea's `solve`).
+fn solve(t: &[f32], flag: &[u8], a: Option<usize>, b: Option<usize>) -> f32 {
+    let known = |i: Option<usize>| i.filter(|&i| flag[i] != INSIDE).map(|i| t[i]);
+    match (known(a), known(b)) {
+        (Some(t1), Some(t2)) => {
+            let r = 2.0 - (t1 - t2) * (t1 - t2);
+            if r > 0.0 {
+                let s = (t1 + t2 + r.sqrt()) * 0.5;
+                if s >= t1 && s >= t2 {
+                    return s;
+                }
+            }
+            t1.min(t2) + 1.0
+        }
+        (Some(t1), None) | (None, Some(t1)) => t1 + 1.0,
+        (None, None) => f32::INFINITY,
+    }
+}
+
+impl Inpainter for Telea {
+    fn name(&self) -> String {
+        "classical:telea".into()
+    }
+
+    fn inpaint(&self, d: &Disparity, hole: &Mask) -> Result<Disparity> {
+        check_inputs(d, hole)?;
+        let (w, h) = (d.width, d.height);
+        let mut out = d.clone();
+        // Pixels with a value the front can draw on.
+        let mut has_value: Vec<bool> = (0..w * h)
+            .map(|i| hole.data[i] == 0 && d.data[i] > 0.0)
+            .collect();
+        let mut flag: Vec<u8> = hole
+            .data
+            .iter()
+            .map(|m| if *m != 0 { INSIDE } else { KNOWN })
+            .collect();
+        let mut t = vec![0f32; w * h];
+        let mut heap = std::collections::BinaryHeap::new();
+        for p in 0..w * h {
+            if flag[p] == INSIDE {
+                out.data[p] = 0.0;
+                t[p] = f32::INFINITY;
+            }
+        }
+        // The initial band: known pixels with a value next to the hole.
+        for p in 0..w * h {
+            if flag[p] == KNOWN && has_value[p] && neighbours4(p, w, h).any(|q| flag[q] == INSIDE) {
+                flag[p] = BAND;
+                heap.push(Front(0.0, p));
+            }
+        }
+        let r = self.radius.max(1.0);
+        let ri = r.ceil() as i64;
+        while let Some(Front(_, p)) = heap.pop() {
+            if flag[p] == KNOWN {
+                continue;
+            }
+            flag[p] = KNOWN;
+            for q in neighbours4(p, w, h) {
+                if flag[q] != INSIDE {
+                    continue;
+                }
+                let (x, y) = ((q % w) as i64, (q / w) as i64);
+                let at = |dx: i64, dy: i64| -> Option<usize> {
+                    let (nx, ny) = (x + dx, y + dy);
+                    (nx >= 0 && ny >= 0 && nx < w as i64 && ny < h as i64)
+                        .then(|| ny as usize * w + nx as usize)
+                };
+                let tq = solve(&t, &flag, at(0, -1), at(-1, 0))
+                    .min(solve(&t, &flag, at(0, 1), at(-1, 0)))
+                    .min(solve(&t, &flag, at(0, -1), at(1, 0)))
+                    .min(solve(&t, &flag, at(0, 1), at(1, 0)));
+                t[q] = tq;
+                // ∇T at q by central/one-sided differences over non-inside neighbours.
+                let grad_t = |a: Option<usize>, b: Option<usize>| -> f32 {
+                    let ok =
+                        |i: Option<usize>| i.filter(|&i| flag[i] != INSIDE && t[i].is_finite());
+                    match (ok(a), ok(b)) {
+                        (Some(a), Some(b)) => (t[b] - t[a]) * 0.5,
+                        (Some(a), None) => tq - t[a],
+                        (None, Some(b)) => t[b] - tq,
+                        _ => 0.0,
+                    }
+                };
+                let (gx, gy) = (grad_t(at(-1, 0), at(1, 0)), grad_t(at(0, -1), at(0, 1)));
+                let (mut num, mut den) = (0f64, 0f64);
+                for dy in -ri..=ri {
+                    for dx in -ri..=ri {
+                        let Some(k) = at(dx, dy) else { continue };
+                        if !has_value[k] || flag[k] == INSIDE {
+                            continue;
+                        }
+                        let dist2 = (dx * dx + dy * dy) as f32;
+                        if dist2 > r * r || dist2 == 0.0 {
+                            continue;
+                        }
+                        // Vector from the source k to the target q.
+                        let (vx, vy) = (-dx as f32, -dy as f32);
+                        let dir = ((vx * gx + vy * gy) / dist2.sqrt()).abs().max(1e-6);
+                        let dst = 1.0 / dist2;
+                        let lev = 1.0 / (1.0 + (t[k] - tq).abs());
+                        let wgt = (dir * dst * lev) as f64;
+                        // First-order extrapolation with the source's gradient where known.
+                        let (kx, ky) = ((k % w) as i64, (k / w) as i64);
+                        let val = |ax: i64, ay: i64| -> Option<f32> {
+                            let (nx, ny) = (kx + ax, ky + ay);
+                            if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                                return None;
+                            }
+                            let i = ny as usize * w + nx as usize;
+                            has_value[i].then(|| out.data[i])
+                        };
+                        let c = out.data[k];
+                        let diff = |m: Option<f32>, pl: Option<f32>| match (m, pl) {
+                            (Some(a), Some(b)) => (b - a) * 0.5,
+                            (None, Some(b)) => b - c,
+                            (Some(a), None) => c - a,
+                            (None, None) => 0.0,
+                        };
+                        let (ix, iy) = (diff(val(-1, 0), val(1, 0)), diff(val(0, -1), val(0, 1)));
+                        let v = c + ix * vx + iy * vy;
+                        num += wgt * v as f64;
+                        den += wgt;
+                    }
+                }
+                if den > 0.0 {
+                    out.data[q] = (num / den).max(0.0) as f32;
+                    has_value[q] = out.data[q] > 0.0;
+                }
+                flag[q] = BAND;
+                heap.push(Front(tq, q));
+            }
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -259,10 +433,57 @@ mod tests {
     }
 
     #[test]
-    fn constant_is_kept_by_both() {
+    fn telea_continues_a_linear_ramp_closely() {
+        let d = plane(64, 48);
+        let hole = rect_hole(64, 48, 20, 14, 44, 34);
+        let mut input = d.clone();
+        for (v, m) in input.data.iter_mut().zip(&hole.data) {
+            if *m != 0 {
+                *v = 0.0;
+            }
+        }
+        let out = Telea::default().inpaint(&input, &hole).unwrap();
+        let worst = out
+            .data
+            .iter()
+            .zip(&d.data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        // First-order extrapolation reproduces a plane up to the weighting's small bias.
+        assert!(worst < 0.05 * 10.0, "max error {worst}");
+        assert!(out.data.iter().all(|v| *v > 0.0));
+    }
+
+    #[test]
+    fn telea_keeps_a_step_sharp_where_each_side_continues_itself() {
+        // Left half 10 px, right half 30 px; a thin vertical hole on each side of the step.
+        let mut d = Disparity::new(40, 20);
+        for y in 0..20 {
+            for x in 0..40 {
+                d.set(x, y, if x < 20 { 10.0 } else { 30.0 });
+            }
+        }
+        let mut hole = rect_hole(40, 20, 8, 5, 12, 15);
+        for y in 5..15 {
+            for x in 28..32 {
+                hole.set(x, y, 255);
+            }
+        }
+        let out = Telea::default().inpaint(&d, &hole).unwrap();
+        for y in 5..15 {
+            assert!((out.get(10, y) - 10.0).abs() < 1e-3 && (out.get(30, y) - 30.0).abs() < 1e-3);
+        }
+    }
+
+    #[test]
+    fn constant_is_kept_by_all() {
         let d = Disparity::filled(20, 20, 7.5);
         let hole = rect_hole(20, 20, 5, 5, 15, 15);
-        for inp in [&Harmonic::default() as &dyn Inpainter, &RowBackground] {
+        for inp in [
+            &Harmonic::default() as &dyn Inpainter,
+            &RowBackground,
+            &Telea::default(),
+        ] {
             let out = inp.inpaint(&d, &hole).unwrap();
             assert!(
                 out.data.iter().all(|v| (v - 7.5).abs() < 1e-4),

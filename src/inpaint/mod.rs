@@ -19,16 +19,17 @@ pub trait Inpainter: Send + Sync {
     fn inpaint(&self, disparity: &Disparity, hole: &Mask) -> Result<Disparity>;
 }
 
-/// Parses `gan:PATH`, `classical:harmonic` or `classical:row`.
+/// Parses `gan:PATH`, `classical:harmonic`, `classical:row` or `classical:telea`.
 pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
     match spec.split_once(':') {
         Some(("classical", "harmonic")) => Ok(Arc::new(classical::Harmonic::default())),
         Some(("classical", "row")) => Ok(Arc::new(classical::RowBackground)),
+        Some(("classical", "telea")) => Ok(Arc::new(classical::Telea::default())),
         Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(std::path::Path::new(
             path,
         ))?)),
         _ => Err(Error::Invalid(format!(
-            "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic or classical:row"
+            "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, classical:row or classical:telea"
         ))),
     }
 }
