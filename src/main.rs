@@ -90,7 +90,7 @@ struct EvalArgs {
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "gan:models/depthfill-urban-v1.safetensors,classical:harmonic,classical:row"
+        default_value = "gan:models/depthfill-urban-v1.safetensors,classical:harmonic,classical:telea,classical:row"
     )]
     methods: Vec<String>,
     /// Output folder for results.json and results.md.
@@ -716,11 +716,16 @@ fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         metrics::DEPTH_BINS, metrics::DEPTH_RANGE.0, metrics::DEPTH_RANGE.1, metrics::NORMAL_BINS, metrics::EPS
     );
     let mut json = serde_json::Map::new();
-    for (name, cases) in &datasets {
+    for (k, (name, cases)) in datasets.iter().enumerate() {
         eprintln!("{name}: {} cases", cases.len());
-        let reports = eval::evaluate(&methods, cases)?;
+        let tag = format!("dataset{k}");
+        let reports = eval::evaluate(&methods, cases, Some((&a.out, &tag, 3)))?;
         md += &metrics::markdown(name, &reports);
-        md += "\n";
+        md += &format!(
+            "\nFigures: `{tag}_panel_N.png` (top: input with the hole black | {} | ground truth; bottom: |error| in the hole, 0–4 px), `{tag}_hist_*.png` (grey: true, orange: generated disparity histogram, {} bins over [{}, {}) px).\n\n",
+            methods.iter().map(|m| m.name()).collect::<Vec<_>>().join(" | "),
+            metrics::DEPTH_BINS, metrics::DEPTH_RANGE.0, metrics::DEPTH_RANGE.1
+        );
         json.insert(name.clone(), serde_json::to_value(&reports)?);
     }
     std::fs::write(

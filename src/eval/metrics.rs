@@ -162,6 +162,11 @@ impl Accumulator {
         }
     }
 
+    /// (generated, true) disparity histograms so far.
+    pub fn depth_histograms(&self) -> (&[f64], &[f64]) {
+        (&self.hist_gen, &self.hist_true)
+    }
+
     pub fn finish(&self, method: String) -> Report {
         let n = self.n.max(1) as f64;
         let depth_bin = (DEPTH_RANGE.1 - DEPTH_RANGE.0) / DEPTH_BINS as f64;

@@ -1,6 +1,7 @@
 //! Evaluation (DESIGN §7): the paper's metrics on hole pixels with ground truth, over methods
 //! and datasets, into JSON and a Markdown table.
 
+pub mod figures;
 pub mod metrics;
 
 use std::sync::Arc;
@@ -85,19 +86,55 @@ pub fn random_hole_cases(gt: &Disparity, side: usize, count: usize, seed: u64) -
     out
 }
 
-/// Runs every method on every case; returns one report per method.
-pub fn evaluate(methods: &[Arc<dyn Inpainter>], cases: &[Case]) -> Result<Vec<Report>> {
+/// Runs every method on every case; returns one report per method. With `figures`, writes
+/// panels of the first `panels` cases and a disparity histogram per method into that folder,
+/// file names prefixed with `tag`.
+pub fn evaluate(
+    methods: &[Arc<dyn Inpainter>],
+    cases: &[Case],
+    figures: Option<(&std::path::Path, &str, usize)>,
+) -> Result<Vec<Report>> {
     let mut reports = Vec::new();
-    for m in methods {
+    let mut panel_results: Vec<Vec<Disparity>> = vec![Vec::new(); cases.len()];
+    for (mi, m) in methods.iter().enumerate() {
         let mut acc = Accumulator::default();
         let t = std::time::Instant::now();
-        for c in cases {
+        for (ci, c) in cases.iter().enumerate() {
             let filled = m.inpaint(&c.input, &c.hole)?;
             acc.add(&filled, &c.truth, &c.hole);
+            if figures.is_some_and(|f| ci < f.2) {
+                panel_results[ci].push(filled);
+            }
         }
         let mut r = acc.finish(m.name());
         r.seconds_per_case = t.elapsed().as_secs_f64() / cases.len().max(1) as f64;
+        if let Some((dir, tag, _)) = figures {
+            let (g, tr) = acc.depth_histograms();
+            figures::histogram(
+                &dir.join(format!("{tag}_hist_{mi}_{}.png", slug(&r.method))),
+                g,
+                tr,
+            )?;
+        }
         reports.push(r);
     }
+    if let Some((dir, tag, n)) = figures {
+        for (ci, c) in cases.iter().enumerate().take(n) {
+            figures::panel(
+                &dir.join(format!("{tag}_panel_{ci}.png")),
+                &c.input,
+                &c.hole,
+                &panel_results[ci],
+                &c.truth,
+                4.0,
+            )?;
+        }
+    }
     Ok(reports)
+}
+
+fn slug(s: &str) -> String {
+    s.chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect()
 }

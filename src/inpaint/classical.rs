@@ -198,7 +198,9 @@ fn supported_unknowns(d: &Disparity, hole: &Mask) -> Vec<bool> {
 /// inwards in order of arrival time T of the eikonal front |∇T| = 1; each pixel takes a
 /// weighted average of the first-order extrapolations I(q) + ∇I(q)·(p − q) of the known
 /// pixels q within `radius`, weighted by direction (along ∇T), distance and level-set
-/// proximity. Invalid pixels outside the hole are neither sources nor filled.
+/// proximity. Invalid pixels outside the hole are neither sources nor filled. Each estimate is
+/// clamped to the range of its source values (a stability safeguard for disparity, whose
+/// gradients across object edges are large).
 #[derive(Clone, Copy, Debug)]
 pub struct Telea {
     pub radius: f32,
@@ -316,6 +318,7 @@ impl Inpainter for Telea {
                 };
                 let (gx, gy) = (grad_t(at(-1, 0), at(1, 0)), grad_t(at(0, -1), at(0, 1)));
                 let (mut num, mut den) = (0f64, 0f64);
+                let (mut lo, mut hi) = (f32::MAX, f32::MIN);
                 for dy in -ri..=ri {
                     for dx in -ri..=ri {
                         let Some(k) = at(dx, dy) else { continue };
@@ -351,12 +354,16 @@ impl Inpainter for Telea {
                         };
                         let (ix, iy) = (diff(val(-1, 0), val(1, 0)), diff(val(0, -1), val(0, 1)));
                         let v = c + ix * vx + iy * vy;
+                        lo = lo.min(c);
+                        hi = hi.max(c);
                         num += wgt * v as f64;
                         den += wgt;
                     }
                 }
                 if den > 0.0 {
-                    out.data[q] = (num / den).max(0.0) as f32;
+                    // Safeguard: the extrapolation stays within its sources' range, so a
+                    // gradient taken across a depth edge cannot run away as the front advances.
+                    out.data[q] = ((num / den) as f32).clamp(lo, hi).max(0.0);
                     has_value[q] = out.data[q] > 0.0;
                 }
                 flag[q] = BAND;
