@@ -32,7 +32,12 @@ pub enum RerunTarget {
 
 pub struct RerunSink {
     rec: RecordingStream,
+    frames: u64,
 }
+
+/// Frames between blocking flushes: the recording stream queues data for its sink without
+/// bound, so flushing now and then applies back-pressure and keeps memory flat.
+const FLUSH_EVERY: u64 = 8;
 
 const NORMALS_VIEW_GAIN: f32 = 8.0;
 const FILLED_COLOR: [u8; 3] = [255, 140, 0];
@@ -67,7 +72,7 @@ impl RerunSink {
             ]),
         )
         .map_err(rerr)?;
-        Ok(RerunSink { rec })
+        Ok(RerunSink { rec, frames: 0 })
     }
 
     fn depth_image(d: &Disparity, cam: &StereoCamera) -> rerun::DepthImage {
@@ -203,6 +208,10 @@ impl Sink for RerunSink {
                     .with_vertex_colors(colors.map(|c| rerun::Rgba32::from_rgb(c[0], c[1], c[2]))),
             )
             .map_err(rerr)?;
+        }
+        self.frames += 1;
+        if self.frames % FLUSH_EVERY == 0 {
+            self.rec.flush_blocking().map_err(rerr)?;
         }
         Ok(())
     }
