@@ -279,7 +279,7 @@ fn an_interrupted_run_still_finalizes_its_output_log() {
             .arg(&input),
     );
     let out = dir.path().join("out.mcap");
-    let mut child = bin()
+    let child = bin()
         .arg("run")
         .arg(&input)
         .args([

@@ -444,6 +444,48 @@ pub struct Trainer {
     pub device: Device,
 }
 
+/// Re-initialises every variable from a seeded RNG (candle's CPU RNG cannot be seeded), with
+/// candle-nn's distributions: weights Kaiming-normal (std = √2 / √fan_in), biases uniform in
+/// ±1/√fan_in of the layer's weight.
+pub fn seeded_init(vm: &VarMap, seed: u64) -> Result<()> {
+    let vars = {
+        let mut v = named(vm);
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let fan_in = |prefix: &str| -> Option<usize> {
+        vars.iter()
+            .find(|(k, _)| k == &format!("{prefix}.weight"))
+            .map(|(_, w)| w.dims()[1..].iter().product())
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x1417);
+    let normal = rand_distr::StandardNormal;
+    for (name, var) in &vars {
+        let shape = var.as_tensor().shape().clone();
+        let n = shape.elem_count();
+        let data: Vec<f32> = if name.ends_with(".weight") {
+            let fan: usize = var.dims()[1..].iter().product();
+            let std = (2.0f32 / fan.max(1) as f32).sqrt();
+            (0..n).map(|_| rng.sample::<f32, _>(normal) * std).collect()
+        } else {
+            let bound = fan_in(name.strip_suffix(".bias").unwrap_or(name))
+                .map_or(0.0, |f| 1.0 / (f.max(1) as f32).sqrt());
+            (0..n)
+                .map(|_| {
+                    if bound > 0.0 {
+                        rng.random_range(-bound..bound)
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        };
+        let t = Tensor::from_vec(data, shape, var.device())?.to_dtype(var.dtype())?;
+        var.set(&t)?;
+    }
+    Ok(())
+}
+
 fn named(vm: &VarMap) -> Vec<(String, Var)> {
     vm.data()
         .lock()
@@ -468,6 +510,8 @@ impl Trainer {
         let n = cfg.model.size;
         let critic_g = Critic::new(dvb.pp("global"), cfg.model.width, n, cfg.model.sd)?;
         let critic_l = Critic::new(dvb.pp("local"), cfg.model.width, n / 2, cfg.model.sd)?;
+        seeded_init(&gvars, cfg.seed)?;
+        seeded_init(&dvars, cfg.seed.wrapping_add(1))?;
         let opt_g = Adam::new(named(&gvars), cfg.lr, 0.5, 0.9)?;
         let opt_d = Adam::new(named(&dvars), cfg.lr, 0.5, 0.9)?;
         Ok(Trainer {
@@ -510,7 +554,15 @@ impl Trainer {
             );
             let wd = ((fg.mean_all()? - rg.mean_all()?)? + (fl.mean_all()? - rl.mean_all()?)?)?;
             let bsz = b.local.len();
-            let eps = Tensor::rand(0f32, 1.0, (bsz, 1, 1, 1), &self.device)?;
+            // Interpolation weights from the run's seed, so training is reproducible.
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                self.cfg
+                    .seed
+                    .wrapping_mul(31)
+                    .wrapping_add(self.step as u64),
+            );
+            let eps: Vec<f32> = (0..bsz).map(|_| rng.random_range(0.0..1.0)).collect();
+            let eps = Tensor::from_vec(eps, (bsz, 1, 1, 1), &self.device)?;
             let interp = (real.broadcast_mul(&eps)? + fake_d.broadcast_mul(&(1.0 - &eps)?)?)?;
             let ig = Var::from_tensor(&interp)?;
             let il = Var::from_tensor(&local_crops(&interp, &b.local, l)?)?;
@@ -920,6 +972,24 @@ mod tests {
             checked += 1;
         }
         assert_eq!(checked, 4);
+    }
+
+    #[test]
+    fn training_is_reproducible_from_its_seed() {
+        let cfg = tiny(true, true);
+        let samples = load_samples(&cfg.source, 10).unwrap();
+        let run = || {
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            let ex: Vec<Example> = (0..2)
+                .map(|_| make_example(&samples, &mut rng, 32, 0.9))
+                .collect();
+            let mut t = Trainer::new(cfg.clone()).unwrap();
+            let bt = batch_tensors(&ex, 32, &t.device).unwrap();
+            (0..3)
+                .map(|_| t.train_step(&bt).unwrap().g)
+                .collect::<Vec<f32>>()
+        };
+        assert_eq!(run(), run());
     }
 
     #[test]
