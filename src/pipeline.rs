@@ -118,7 +118,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     }
 
     let (tx_frames, rx_frames) = bounded::<Item<Frame>>(DEPTH);
-    let (tx_filled, rx_filled) = bounded::<Item<(FilledFrame, bool)>>(DEPTH);
+    let (tx_filled, rx_filled) = bounded::<Item<FilledFrame>>(DEPTH);
     let (tx_geo, rx_geo) = bounded::<Item<Processed>>(DEPTH);
 
     let stop = opts.stop.clone();
@@ -327,7 +327,7 @@ pub fn hole_mask(frame: &Frame, fill_invalid: bool) -> Option<Mask> {
 
 fn inpaint_stage(
     rx: Receiver<Item<Frame>>,
-    tx: Sender<Item<(FilledFrame, bool)>>,
+    tx: Sender<Item<FilledFrame>>,
     inpainter: Arc<dyn Inpainter>,
     fill_invalid: bool,
 ) -> (f64, u64, u64) {
@@ -367,7 +367,7 @@ fn inpaint_stage(
                         if hole.is_some() {
                             filled_frames += 1;
                         }
-                        Item::Ok((f, hole.is_some()))
+                        Item::Ok(f)
                     }
                     Err(e) => Item::Skipped {
                         reason: "inpainting failed",
@@ -384,7 +384,7 @@ fn inpaint_stage(
 }
 
 fn geometry_stage(
-    rx: Receiver<Item<(FilledFrame, bool)>>,
+    rx: Receiver<Item<FilledFrame>>,
     tx: Sender<Item<Processed>>,
     mode: MeshMode,
     cfg: MeshConfig,
@@ -393,7 +393,7 @@ fn geometry_stage(
     for item in rx.iter() {
         let out = match item {
             Item::Skipped { reason, error } => Item::Skipped { reason, error },
-            Item::Ok((filled, _)) => {
+            Item::Ok(filled) => {
                 let t = Instant::now();
                 let cam = filled.frame.camera;
                 let cloud = geometry::reproject(

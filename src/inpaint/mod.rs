@@ -34,6 +34,18 @@ pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
     }
 }
 
+/// A relative model path is looked up in the working directory, then in the source tree the
+/// binary was built from (where `models/` ships), so the default works from any directory.
+fn resolve_model(path: &str) -> std::path::PathBuf {
+    let p = std::path::Path::new(path);
+    let in_tree = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(p);
+    if p.is_relative() && !p.exists() && in_tree.exists() {
+        in_tree
+    } else {
+        p.to_path_buf()
+    }
+}
+
 /// Checks that disparity and hole agree in size.
 pub(crate) fn check_inputs(d: &Disparity, hole: &Mask) -> Result<()> {
     if !d.same_size(hole) {

@@ -528,10 +528,6 @@ impl Trainer {
         })
     }
 
-    fn feat(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        Ok(x.clone())
-    }
-
     /// One critic update and one generator update.
     pub fn train_step(&mut self, b: &BatchTensors) -> Result<Losses> {
         let n = self.cfg.model.size;
@@ -545,8 +541,8 @@ impl Trainer {
         {
             let fake_d = fake.detach();
             let (rg, fg) = (
-                self.critic_g.forward(&self.feat(&real)?)?,
-                self.critic_g.forward(&self.feat(&fake_d)?)?,
+                self.critic_g.forward(&real)?,
+                self.critic_g.forward(&fake_d)?,
             );
             let (rl, fl) = (
                 self.critic_l.forward(&local_crops(&real, &b.local, l)?)?,
@@ -587,7 +583,7 @@ impl Trainer {
                 vl = (vl + masked_mean(&dn, &b.hole)?)?;
             }
         }
-        let adv = (self.critic_g.forward(&self.feat(&fake)?)?.mean_all()?
+        let adv = (self.critic_g.forward(&fake)?.mean_all()?
             + self
                 .critic_l
                 .forward(&local_crops(&fake, &b.local, l)?)?
