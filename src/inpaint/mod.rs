@@ -25,9 +25,7 @@ pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
         Some(("classical", "harmonic")) => Ok(Arc::new(classical::Harmonic::default())),
         Some(("classical", "row")) => Ok(Arc::new(classical::RowBackground)),
         Some(("classical", "telea")) => Ok(Arc::new(classical::Telea::default())),
-        Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(std::path::Path::new(
-            path,
-        ))?)),
+        Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(&resolve_model(path))?)),
         _ => Err(Error::Invalid(format!(
             "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, classical:row or classical:telea"
         ))),
