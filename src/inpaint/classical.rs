@@ -398,23 +398,32 @@ mod tests {
         m
     }
 
-    #[test]
-    fn harmonic_reproduces_a_linear_ramp_exactly() {
-        let d = plane(64, 48);
-        let hole = rect_hole(64, 48, 10, 8, 50, 40);
-        let mut input = d.clone();
-        for (v, m) in input.data.iter_mut().zip(&hole.data) {
+    /// `d` with the hole's pixels removed, as an inpainter receives it.
+    fn punch(d: &Disparity, hole: &Mask) -> Disparity {
+        let mut out = d.clone();
+        for (v, m) in out.data.iter_mut().zip(&hole.data) {
             if *m != 0 {
                 *v = 0.0;
             }
         }
-        let out = Harmonic::default().inpaint(&input, &hole).unwrap();
-        let worst = out
-            .data
+        out
+    }
+
+    fn max_abs_diff(a: &Disparity, b: &Disparity) -> f32 {
+        a.data
             .iter()
-            .zip(&d.data)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+            .zip(&b.data)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    }
+
+    #[test]
+    fn harmonic_reproduces_a_linear_ramp_exactly() {
+        let d = plane(64, 48);
+        let hole = rect_hole(64, 48, 10, 8, 50, 40);
+        let input = punch(&d, &hole);
+        let out = Harmonic::default().inpaint(&input, &hole).unwrap();
+        let worst = max_abs_diff(&out, &d);
         assert!(worst < 1e-3, "max error {worst}");
     }
 
@@ -443,19 +452,9 @@ mod tests {
     fn telea_continues_a_linear_ramp_closely() {
         let d = plane(64, 48);
         let hole = rect_hole(64, 48, 20, 14, 44, 34);
-        let mut input = d.clone();
-        for (v, m) in input.data.iter_mut().zip(&hole.data) {
-            if *m != 0 {
-                *v = 0.0;
-            }
-        }
+        let input = punch(&d, &hole);
         let out = Telea::default().inpaint(&input, &hole).unwrap();
-        let worst = out
-            .data
-            .iter()
-            .zip(&d.data)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = max_abs_diff(&out, &d);
         // First-order extrapolation reproduces a plane up to the weighting's small bias.
         assert!(worst < 0.05 * 10.0, "max error {worst}");
         assert!(out.data.iter().all(|v| *v > 0.0));
