@@ -1,4 +1,5 @@
 //! Times one generator forward, and forward + backward, at the training size.
+//! `gan_timing WIDTH BATCH [forward]`.
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use depthfill::inpaint::gan::{Config, Generator};
@@ -12,6 +13,7 @@ fn main() -> anyhow::Result<()> {
         .nth(2)
         .map(|s| s.parse().unwrap())
         .unwrap_or(4);
+    let forward_only = std::env::args().nth(3).as_deref() == Some("forward");
     let dev = Device::Cpu;
     let vm = VarMap::new();
     let g = Generator::new(
@@ -24,10 +26,14 @@ fn main() -> anyhow::Result<()> {
         *v = 1.0;
     }
     let mask = Tensor::from_vec(m, (batch, 1, 128, 128), &dev)?;
-    for _ in 0..2 {
+    for _ in 0..if forward_only { 10 } else { 2 } {
         let t = std::time::Instant::now();
         let (_, f) = g.forward(&x, &mask)?;
         let fwd = t.elapsed().as_secs_f64();
+        if forward_only {
+            println!("width {width} batch {batch}: forward {fwd:.3} s");
+            continue;
+        }
         let t = std::time::Instant::now();
         let _ = f.sum_all()?.backward()?;
         println!(

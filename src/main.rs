@@ -37,6 +37,9 @@ Exit status: 0 all frames processed; 2 some frames skipped or the log ended earl
 3 nothing could be processed; 1 a fatal error (unreadable input, unwritable output)."
 )]
 struct Cli {
+    /// Worker threads for the parallel parts (default: one per core).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
@@ -82,6 +85,13 @@ depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:har
 Datasets: the synth test split (obstacle masks, exact hidden background) and, with --middlebury, \
 seeded random 64×64 and 128×128 holes over valid ground truth.")]
     Eval(EvalArgs),
+    /// Benchmark every stage and the whole pipeline (frames/s, ms per stage, peak memory).
+    #[command(after_help = "Examples:\n  \
+depthfill bench --json eval/bench_pipeline.json\n  \
+depthfill bench --frames 100 --model runs/full/generator_step0004000.safetensors\n\n\
+Pipeline figures come from child `depthfill run` processes on a synth 1242×375 log with the \
+Rerun and MCAP outputs on: with all cores, pinned to one core, and with --inpainter none.")]
+    Bench(BenchArgs),
 }
 
 #[derive(Args)]
@@ -183,6 +193,28 @@ struct SynthArgs {
 }
 
 #[derive(Args)]
+struct BenchArgs {
+    /// Write the figures here as JSON (they are printed either way).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Frames of the 1242×375 synth log the whole pipeline runs on.
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Model for the GAN figures and pipeline runs.
+    #[arg(long, default_value = "models/depthfill-urban-v1.safetensors")]
+    model: PathBuf,
+    /// Scratch folder for logs and outputs (default: a temporary folder).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+    /// Seconds to repeat each micro-benchmark.
+    #[arg(long, default_value_t = 2.0)]
+    budget: f64,
+    /// Frames of the short and the long log compared for peak memory.
+    #[arg(long, num_args = 2, value_names = ["SHORT", "LONG"], default_values_t = [20, 400])]
+    rss_frames: Vec<usize>,
+}
+
+#[derive(Args)]
 struct DemoArgs {
     /// Folder for demo.mcap (input), demo_filled.mcap (output) and demo.rrd.
     #[arg(long, default_value = "demo")]
@@ -201,7 +233,8 @@ struct DemoArgs {
 
 #[derive(Args)]
 struct CommonArgs {
-    /// Inpainting method: gan:MODEL.safetensors, classical:harmonic, classical:telea or classical:row.
+    /// Inpainting method: gan:MODEL.safetensors, classical:harmonic, classical:telea,
+    /// classical:row, or none (obstacles removed, not filled).
     #[arg(long, default_value = DEFAULT_INPAINTER)]
     inpainter: String,
     /// Also fill pixels without a measurement, not only the masked obstacles.
@@ -326,6 +359,11 @@ fn main() -> ExitCode {
         .with_target(false)
         .init();
     let cli = Cli::parse();
+    if let Some(n) = cli.threads {
+        // Read by rayon's pool and candle's matrix products when they first run.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    depthfill::configure_threads();
     match dispatch(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -343,6 +381,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Demo(a) => cmd_demo(a),
         Command::Train(a) => cmd_train(a),
         Command::Eval(a) => cmd_eval(a),
+        Command::Bench(a) => cmd_bench(a),
     }
 }
 
@@ -734,5 +773,35 @@ fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     )?;
     std::fs::write(a.out.join("results.md"), &md)?;
     print!("{md}");
+    Ok(ExitCode::SUCCESS)
+}
+
+fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
+    let tmp;
+    let work_dir = match &a.work_dir {
+        Some(d) => d.clone(),
+        None => {
+            tmp = tempfile::tempdir().context("creating a scratch folder")?;
+            tmp.path().to_path_buf()
+        }
+    };
+    let model = inpaint::resolve_model(&a.model.to_string_lossy());
+    let cfg = depthfill::bench::BenchConfig {
+        exe: std::env::current_exe().context("locating the depthfill binary")?,
+        work_dir,
+        model,
+        frames: a.frames,
+        rss_frames: (a.rss_frames[0], a.rss_frames[1]),
+        budget: std::time::Duration::from_secs_f64(a.budget),
+    };
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    let figures = depthfill::bench::run(&cfg, |stage| bar.set_message(stage.to_string()))?;
+    bar.finish_and_clear();
+    let text = serde_json::to_string_pretty(&figures)?;
+    println!("{text}");
+    if let Some(p) = &a.json {
+        std::fs::write(p, text + "\n").with_context(|| format!("writing {}", p.display()))?;
+    }
     Ok(ExitCode::SUCCESS)
 }

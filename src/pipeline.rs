@@ -64,6 +64,8 @@ pub struct RunSummary {
     /// Why reading stopped early (truncated or damaged log), if it did.
     pub log_error: Option<String>,
     pub interrupted: bool,
+    /// Peak resident memory of the process at the end of the run (MiB, Linux only).
+    pub peak_rss_mib: Option<f64>,
 }
 
 impl RunSummary {
@@ -211,6 +213,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     summary
         .seconds
         .insert("wall".into(), wall.elapsed().as_secs_f64());
+    summary.peak_rss_mib = crate::peak_rss_mib();
     Ok(summary)
 }
 

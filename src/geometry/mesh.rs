@@ -8,6 +8,7 @@
 //! change exceeds `depth_jump`·L, i.e. the jump exceeds depth_jump·fx pixel footprints (Z/fx)
 //! per pixel of image distance.
 
+use rayon::prelude::*;
 use spade::{DelaunayTriangulation, Point2, Triangulation};
 
 use crate::calib::StereoCamera;
@@ -214,17 +215,24 @@ pub fn adaptive_mesh(
     let pix = |p: Point2<f64>| p.y as usize * w + p.x as usize;
     // Refinement rounds: each bad triangle gets its worst pixel as a new vertex. A triangle
     // found good stays good while it exists, so only new triangles are scanned again.
-    let mut good = std::collections::HashSet::new();
+    let mut good = rustc_hash::FxHashSet::default();
     for _ in 0..64 {
+        let pending: Vec<[usize; 3]> = tri
+            .inner_faces()
+            .map(|face| {
+                let mut t = face.positions().map(pix);
+                t.sort_unstable();
+                t
+            })
+            .filter(|t| !good.contains(t))
+            .collect();
+        let worst: Vec<Option<usize>> = pending
+            .par_iter()
+            .map(|&t| scan_triangle(&s, w, t, cfg.tolerance, cfg.noise_px).worst)
+            .collect();
         let mut inserts = Vec::new();
-        for face in tri.inner_faces() {
-            let mut t = face.positions().map(pix);
-            t.sort_unstable();
-            if good.contains(&t) {
-                continue;
-            }
-            let scan = scan_triangle(&s, w, t, cfg.tolerance, cfg.noise_px);
-            match scan.worst {
+        for (t, worst) in pending.into_iter().zip(worst) {
+            match worst {
                 Some(p) if !is_vertex[p] => inserts.push(p),
                 Some(_) => {}
                 None => {
@@ -335,10 +343,38 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
         p.iter().map(|q| q.1).fold(f32::MAX, f32::min),
         p.iter().map(|q| q.1).fold(f32::MIN, f32::max),
     );
+    // Along a row each barycentric coordinate is affine in x: l_k = a_k·x + b_k(y). Its
+    // sign bounds the row's span, so thin triangles do not cost their bounding box.
+    let a = [
+        (p[1].1 - p[2].1) / det,
+        (p[2].1 - p[0].1) / det,
+        -((p[1].1 - p[2].1) + (p[2].1 - p[0].1)) / det,
+    ];
     let mut worst_dev = tolerance;
     let mut mixed_candidate = None;
     for y in y0 as usize..=y1 as usize {
-        for x in x0 as usize..=x1 as usize {
+        let fy = y as f32;
+        let b0 = (p[2].0 - p[1].0) * (fy - p[2].1) / det - a[0] * p[2].0;
+        let b1 = (p[0].0 - p[2].0) * (fy - p[2].1) / det - a[1] * p[2].0;
+        let b = [b0, b1, 1.0 - b0 - b1];
+        let (mut lo, mut hi) = (x0, x1);
+        let mut empty = false;
+        for k in 0..3 {
+            if a[k] > 0.0 {
+                lo = lo.max(-b[k] / a[k]);
+            } else if a[k] < 0.0 {
+                hi = hi.min(-b[k] / a[k]);
+            } else {
+                empty |= b[k] < -1e-3;
+            }
+        }
+        if empty || hi < lo - 1.0 {
+            continue;
+        }
+        // One pixel of slack each side: the exact test below decides.
+        let xs = ((lo - 1.0).floor().max(x0)) as usize;
+        let xe = ((hi + 1.0).ceil().min(x1)) as usize;
+        for x in xs..=xe {
             let (fx, fy) = (x as f32, y as f32);
             let l0 = ((p[1].1 - p[2].1) * (fx - p[2].0) + (p[2].0 - p[1].0) * (fy - p[2].1)) / det;
             let l1 = ((p[2].1 - p[0].1) * (fx - p[2].0) + (p[0].0 - p[2].0) * (fy - p[2].1)) / det;

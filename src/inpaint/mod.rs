@@ -19,22 +19,46 @@ pub trait Inpainter: Send + Sync {
     fn inpaint(&self, disparity: &Disparity, hole: &Mask) -> Result<Disparity>;
 }
 
-/// Parses `gan:PATH`, `classical:harmonic`, `classical:row` or `classical:telea`.
+/// No reconstruction: the obstacles are cut out of the disparity and their pixels left
+/// invalid (for point clouds without the dynamic objects, and as the pipeline's baseline
+/// without an inpainting stage).
+pub struct RemoveOnly;
+
+impl Inpainter for RemoveOnly {
+    fn name(&self) -> String {
+        "none".into()
+    }
+    fn inpaint(&self, disparity: &Disparity, hole: &Mask) -> Result<Disparity> {
+        check_inputs(disparity, hole)?;
+        let mut out = disparity.clone();
+        for (v, m) in out.data.iter_mut().zip(&hole.data) {
+            if *m != 0 {
+                *v = 0.0;
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Parses `gan:PATH`, `classical:harmonic`, `classical:row`, `classical:telea` or `none`.
 pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
+    if spec == "none" {
+        return Ok(Arc::new(RemoveOnly));
+    }
     match spec.split_once(':') {
         Some(("classical", "harmonic")) => Ok(Arc::new(classical::Harmonic::default())),
         Some(("classical", "row")) => Ok(Arc::new(classical::RowBackground)),
         Some(("classical", "telea")) => Ok(Arc::new(classical::Telea::default())),
         Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(&resolve_model(path))?)),
         _ => Err(Error::Invalid(format!(
-            "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, classical:row or classical:telea"
+            "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, classical:row, classical:telea or none"
         ))),
     }
 }
 
 /// A relative model path is looked up in the working directory, then in the source tree the
 /// binary was built from (where `models/` ships), so the default works from any directory.
-fn resolve_model(path: &str) -> std::path::PathBuf {
+pub fn resolve_model(path: &str) -> std::path::PathBuf {
     let p = std::path::Path::new(path);
     let in_tree = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(p);
     if p.is_relative() && !p.exists() && in_tree.exists() {

@@ -25,26 +25,30 @@ impl Geometry {
             (self.w + 2 * self.pad - span) / self.stride + 1,
         )
     }
-    /// Visits (column index within a channel block, image index within a channel plane) of
-    /// every in-bounds tap.
+    /// Visits every run of in-bounds taps along an output row as (first column index within
+    /// a channel block, first image index within a channel plane, run length); consecutive
+    /// taps of a run are 1 column and `stride` image pixels apart. Runs rather than single
+    /// taps let stride-1 layers copy whole rows.
     #[inline]
-    fn for_each(&self, mut f: impl FnMut(usize, usize)) {
+    fn for_each_run(&self, mut f: impl FnMut(usize, usize, usize)) {
         let (ho, wo) = self.out_hw();
-        let kk = self.k * self.k;
-        for t in 0..kk {
+        let (s, pad) = (self.stride, self.pad);
+        for t in 0..self.k * self.k {
             let (ky, kx) = (t / self.k, t % self.k);
+            // ix = ox·s + kx·d − pad must lie in [0, w).
+            let shift = kx * self.dilation;
+            let lo = pad.saturating_sub(shift).div_ceil(s);
+            let hi = ((self.w + pad).saturating_sub(shift)).div_ceil(s).min(wo);
+            if lo >= hi {
+                continue;
+            }
             for oy in 0..ho {
-                let iy = (oy * self.stride + ky * self.dilation) as isize - self.pad as isize;
+                let iy = (oy * s + ky * self.dilation) as isize - pad as isize;
                 if iy < 0 || iy >= self.h as isize {
                     continue;
                 }
-                for ox in 0..wo {
-                    let ix = (ox * self.stride + kx * self.dilation) as isize - self.pad as isize;
-                    if ix < 0 || ix >= self.w as isize {
-                        continue;
-                    }
-                    f((t * ho + oy) * wo + ox, iy as usize * self.w + ix as usize);
-                }
+                let ix = lo * s + shift - pad;
+                f((t * ho + oy) * wo + lo, iy as usize * self.w + ix, hi - lo);
             }
         }
     }
@@ -69,7 +73,18 @@ fn unfold_impl<T: WithDType + Send + Sync>(g: &Geometry, x: &[T], b: usize) -> V
     let mut out = vec![T::zero(); b * g.c * block];
     out.par_chunks_mut(block)
         .zip(x.par_chunks(plane))
-        .for_each(|(o, xi)| g.for_each(|col, pix| o[col] = xi[pix]));
+        .for_each(|(o, xi)| {
+            g.for_each_run(|col, pix, n| {
+                let o = &mut o[col..col + n];
+                if g.stride == 1 {
+                    o.copy_from_slice(&xi[pix..pix + n]);
+                } else {
+                    for (j, v) in o.iter_mut().enumerate() {
+                        *v = xi[pix + j * g.stride];
+                    }
+                }
+            })
+        });
     out
 }
 
@@ -80,7 +95,20 @@ fn fold_impl<T: WithDType + Send + Sync>(g: &Geometry, cols: &[T], b: usize) -> 
     let mut out = vec![T::zero(); b * g.c * plane];
     out.par_chunks_mut(plane)
         .zip(cols.par_chunks(block))
-        .for_each(|(o, ci)| g.for_each(|col, pix| o[pix] += ci[col]));
+        .for_each(|(o, ci)| {
+            g.for_each_run(|col, pix, n| {
+                let c = &ci[col..col + n];
+                if g.stride == 1 {
+                    for (v, c) in o[pix..pix + n].iter_mut().zip(c) {
+                        *v += *c;
+                    }
+                } else {
+                    for (j, c) in c.iter().enumerate() {
+                        o[pix + j * g.stride] += *c;
+                    }
+                }
+            })
+        });
     out
 }
 
@@ -176,34 +204,36 @@ mod tests {
     fn fold_is_the_adjoint_of_unfold() {
         // <unfold(x), y> = <x, fold(y)> for random x, y.
         let dev = Device::Cpu;
-        let g = Geometry {
-            c: 3,
-            h: 9,
-            w: 11,
-            k: 3,
-            stride: 2,
-            dilation: 1,
-            pad: 1,
-        };
-        let x = Tensor::randn(0f64, 1.0, (2, 3, 9, 11), &dev).unwrap();
-        let ux = x.apply_op1(Unfold(g)).unwrap();
-        let y = Tensor::randn(0f64, 1.0, ux.shape(), &dev).unwrap();
-        let lhs = (ux * &y)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
-        let rhs = (x * y.apply_op1(Fold(g)).unwrap())
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
-        assert!(
-            (lhs - rhs).abs() < 1e-9 * lhs.abs().max(1.0),
-            "{lhs} vs {rhs}"
-        );
+        for (k, stride, dilation, pad) in [(3, 2, 1, 1), (3, 1, 1, 1), (3, 1, 4, 4), (5, 2, 1, 2)] {
+            let g = Geometry {
+                c: 3,
+                h: 9,
+                w: 11,
+                k,
+                stride,
+                dilation,
+                pad,
+            };
+            let x = Tensor::randn(0f64, 1.0, (2, 3, 9, 11), &dev).unwrap();
+            let ux = x.apply_op1(Unfold(g)).unwrap();
+            let y = Tensor::randn(0f64, 1.0, ux.shape(), &dev).unwrap();
+            let lhs = (ux * &y)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            let rhs = (x * y.apply_op1(Fold(g)).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            assert!(
+                (lhs - rhs).abs() < 1e-9 * lhs.abs().max(1.0),
+                "{g:?}: {lhs} vs {rhs}"
+            );
+        }
     }
 
     #[test]

@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 pub use model::{Config, Generator};
 
@@ -266,11 +267,25 @@ impl Inpainter for GanInpainter {
                 norm,
             });
         }
-        for (chunk_i, chunk) in regions.chunks(self.batch).enumerate() {
-            let b = chunk.len();
-            let off = chunk_i * self.batch * n * n;
-            let y = self.run_batch(&xs[off..off + b * n * n], &ms[off..off + b * n * n], b)?;
-            for (k, r) in chunk.iter().enumerate() {
+        // Batches of regions run side by side: one forward barely gains from a second core
+        // (its layers are small), separate batches do.
+        let per = regions
+            .len()
+            .div_ceil(rayon::current_num_threads())
+            .clamp(1, self.batch.max(1));
+        let batches: Vec<(usize, usize)> = (0..regions.len())
+            .step_by(per)
+            .map(|i| (i, per.min(regions.len() - i)))
+            .collect();
+        let outputs: Vec<Vec<f32>> = batches
+            .par_iter()
+            .map(|&(i, b)| {
+                let span = i * n * n..(i + b) * n * n;
+                self.run_batch(&xs[span.clone()], &ms[span], b)
+            })
+            .collect::<Result<_>>()?;
+        for (&(i, b), y) in batches.iter().zip(&outputs) {
+            for (k, r) in regions[i..i + b].iter().enumerate() {
                 let net = &y[k * n * n..(k + 1) * n * n];
                 let up = data::resize_dense(net, n, n, r.cw, r.ch);
                 for &p in &r.pixels {

@@ -1,0 +1,394 @@
+//! `depthfill bench`: per-stage and whole-pipeline figures in one JSON document.
+//!
+//! Every figure that has a floor or a baseline is measured beside it in the same run (a
+//! memcpy for reprojection, the pipeline without its inpainting stage, one core against
+//! two), so the ratios hold on a shared, noisy machine. Whole-pipeline runs are child
+//! processes of the `depthfill` binary, so each has its own peak RSS and CPU affinity.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Map, Value};
+
+use crate::disparity::{Disparity, Mask};
+use crate::error::{Error, Result};
+use crate::geometry::{self, MeshConfig};
+use crate::inpaint::classical::{Harmonic, Telea};
+use crate::inpaint::gan::GanInpainter;
+use crate::inpaint::Inpainter;
+use crate::log::assemble::Event;
+use crate::log::{Assembler, AssemblerConfig, LogReader};
+use crate::pipeline::RunSummary;
+use crate::synth::{self, Sequence, Split, SynthConfig};
+use crate::StereoCamera;
+
+/// Median seconds per call of `f`, repeated until `budget` is spent (at least 3 times, after
+/// one warm-up call).
+pub fn median_seconds(budget: Duration, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut samples = Vec::new();
+    let start = Instant::now();
+    while start.elapsed() < budget || samples.len() < 3 {
+        let t = Instant::now();
+        f();
+        samples.push(t.elapsed().as_secs_f64());
+    }
+    samples.sort_by(f64::total_cmp);
+    samples[samples.len() / 2]
+}
+
+pub struct BenchConfig {
+    /// The `depthfill` binary whose `run` command the pipeline figures time.
+    pub exe: PathBuf,
+    /// Scratch folder for the synth logs and run outputs.
+    pub work_dir: PathBuf,
+    pub model: PathBuf,
+    /// Frames of the whole-pipeline log (1242×375, KITTI-sized).
+    pub frames: usize,
+    /// Frame counts of the short and the long log for the memory comparison.
+    pub rss_frames: (usize, usize),
+    /// Time spent repeating each micro-benchmark.
+    pub budget: Duration,
+}
+
+/// Three holes the size of cars 10–15 m ahead, side by side at road level.
+pub fn three_car_holes(width: usize, height: usize) -> Mask {
+    let (hw, hh) = (
+        (width as f32 * 0.13) as usize,
+        (width as f32 * 0.075) as usize,
+    );
+    let mut m = Mask::new(width, height);
+    for cx in [0.2f32, 0.5, 0.8] {
+        let x0 = (cx * width as f32) as usize - hw / 2;
+        let y0 = ((0.62 * height as f32) as usize).saturating_sub(hh / 2);
+        for y in y0..(y0 + hh).min(height) {
+            for x in x0..(x0 + hw).min(width) {
+                m.set(x, y, 255);
+            }
+        }
+    }
+    m
+}
+
+/// The obstacle-free background of a synth street and its camera.
+fn synth_frame(width: usize, height: usize) -> Result<(Disparity, StereoCamera)> {
+    let f = Sequence::new(SynthConfig {
+        width,
+        height,
+        frames: 1,
+        seed: Split::Test.seed_offset(),
+        ..SynthConfig::default()
+    })?
+    .frame(0);
+    Ok((f.ground_truth, f.camera))
+}
+
+fn synth_log(path: &Path, width: usize, height: usize, frames: usize) -> Result<()> {
+    let seq = Sequence::new(SynthConfig {
+        width,
+        height,
+        frames,
+        seed: Split::Test.seed_offset(),
+        ..SynthConfig::default()
+    })?;
+    synth::write_mcap(path, &seq, |_| {})
+}
+
+/// Reads and assembles every frame of `log`: (frames, seconds).
+fn read_decode(log: &Path) -> Result<(usize, f64)> {
+    let t = Instant::now();
+    let reader = LogReader::open(log)?;
+    let channels = reader.channels();
+    let mut asm = Assembler::new(AssemblerConfig::default(), channels.as_deref())?;
+    let mut frames = 0;
+    let mut count = |asm: &mut Assembler| {
+        while let Some(ev) = asm.pop() {
+            if let Event::Frame(f) = ev {
+                std::hint::black_box(&f);
+                frames += 1;
+            }
+        }
+    };
+    for msg in reader.messages()? {
+        let msg = msg.map_err(|e| Error::Mcap {
+            path: log.to_path_buf(),
+            err: e,
+        })?;
+        asm.push(&msg);
+        count(&mut asm);
+    }
+    asm.finish();
+    count(&mut asm);
+    Ok((frames, t.elapsed().as_secs_f64()))
+}
+
+/// One `depthfill run` as a child process, on `cores` CPUs, with the Rerun file and MCAP
+/// outputs on; returns its summary.
+fn pipeline_run(
+    cfg: &BenchConfig,
+    log: &Path,
+    inpainter: &str,
+    cores: usize,
+    rerun: bool,
+    tag: &str,
+) -> Result<RunSummary> {
+    let out = cfg.work_dir.join(format!("{tag}.mcap"));
+    let rrd = cfg.work_dir.join(format!("{tag}.rrd"));
+    let summary = cfg.work_dir.join(format!("{tag}.json"));
+    let mut cmd = Command::new(&cfg.exe);
+    cmd.arg("--threads")
+        .arg(cores.to_string())
+        .arg("run")
+        .arg(log);
+    cmd.args(["--inpainter", inpainter, "--no-progress", "--out"]);
+    cmd.arg(&out).arg("--summary-json").arg(&summary);
+    if rerun {
+        cmd.arg("--rrd").arg(&rrd);
+    } else {
+        cmd.arg("--no-rerun");
+    }
+    restrict_to_cores(&mut cmd, cores);
+    let status = cmd
+        .status()
+        .map_err(|e| Error::Invalid(format!("cannot start {}: {e}", cfg.exe.display())))?;
+    if !status.success() {
+        return Err(Error::Invalid(format!(
+            "bench run {tag} ({inpainter}) failed with {status}"
+        )));
+    }
+    let text = std::fs::read_to_string(&summary).map_err(|e| Error::io(&summary, e))?;
+    let s: Value = serde_json::from_str(&text)
+        .map_err(|e| Error::Invalid(format!("{}: {e}", summary.display())))?;
+    let _ = std::fs::remove_file(&rrd);
+    let _ = std::fs::remove_file(&out);
+    Ok(RunSummary {
+        frames_written: s["frames_written"].as_u64().unwrap_or(0),
+        seconds: serde_json::from_value(s["seconds"].clone()).unwrap_or_default(),
+        peak_rss_mib: s["peak_rss_mib"].as_f64(),
+        ..RunSummary::default()
+    })
+}
+
+#[cfg(target_os = "linux")]
+fn restrict_to_cores(cmd: &mut Command, cores: usize) {
+    use std::os::unix::process::CommandExt;
+    let available = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if cores >= available {
+        return;
+    }
+    // SAFETY: only an async-signal-safe system call between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            for c in 0..cores {
+                libc::CPU_SET(c, &mut set);
+            }
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn restrict_to_cores(_cmd: &mut Command, _cores: usize) {}
+
+fn pipeline_figures(s: &RunSummary) -> Value {
+    let sec = |k: &str| s.seconds.get(k).copied().unwrap_or(0.0);
+    let frames = s.frames_written.max(1) as f64;
+    json!({
+        "frames": s.frames_written,
+        "frames_per_s": s.frames_written as f64 / sec("wall"),
+        "ms_per_frame": {
+            "read": 1e3 * sec("read") / frames,
+            "inpaint": 1e3 * sec("inpaint") / frames,
+            "geometry": 1e3 * sec("geometry") / frames,
+            "sinks": 1e3 * sec("sinks") / frames,
+        },
+        "wall_s": sec("wall"),
+        "peak_rss_mib": s.peak_rss_mib,
+    })
+}
+
+/// Runs every benchmark; `progress` hears each figure's name as it starts.
+pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
+    std::fs::create_dir_all(&cfg.work_dir).map_err(|e| Error::io(&cfg.work_dir, e))?;
+    let mut out = Map::new();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    out.insert("cores".into(), cores.into());
+
+    // Logs: KITTI-sized for throughput, small ones for memory against log length.
+    progress("synthesising logs");
+    let (w, h) = (1242, 375);
+    let log = cfg.work_dir.join("bench_1242x375.mcap");
+    synth_log(&log, w, h, cfg.frames)?;
+    let (short, long) = cfg.rss_frames;
+    let log_short = cfg.work_dir.join("bench_rss_short.mcap");
+    let log_long = cfg.work_dir.join("bench_rss_long.mcap");
+    synth_log(&log_short, 320, 160, short)?;
+    synth_log(&log_long, 320, 160, long)?;
+
+    progress("MCAP read + decode");
+    let bytes = std::fs::metadata(&log)
+        .map_err(|e| Error::io(&log, e))?
+        .len();
+    let mut read = (0, f64::MAX);
+    for _ in 0..3 {
+        let r = read_decode(&log)?;
+        if r.1 < read.1 {
+            read = r;
+        }
+    }
+    out.insert(
+        "read_decode".into(),
+        json!({
+            "frames": read.0,
+            "mb_per_s": bytes as f64 / 1e6 / read.1,
+            "frames_per_s": read.0 as f64 / read.1,
+        }),
+    );
+
+    progress("reprojection");
+    let (big, cam) = synth_frame(2048, 1024)?;
+    let n = big.data.len();
+    let rs = median_seconds(cfg.budget, || {
+        std::hint::black_box(geometry::reproject(&big, &cam, None, 1e9));
+    });
+    // The bytes reprojection must touch: disparity in, points (xyz f32), colour and flags out.
+    let src = vec![1u8; n * 4 + n * (12 + 1 + 4)];
+    let mut dst = vec![0u8; src.len()];
+    let ms = median_seconds(cfg.budget, || {
+        dst.copy_from_slice(std::hint::black_box(&src));
+        std::hint::black_box(&dst);
+    });
+    out.insert(
+        "reproject_2048x1024".into(),
+        json!({ "mpixel_per_s": n as f64 / rs / 1e6, "ms": rs * 1e3, "memcpy_floor_ms": ms * 1e3,
+                "over_memcpy_floor": rs / ms }),
+    );
+
+    progress("hole filling");
+    let (d, cam) = synth_frame(w, h)?;
+    let holes = three_car_holes(w, h);
+    let mut fill = Map::new();
+    fill.insert("hole_pixels".into(), holes.count().into());
+    let harmonic = Harmonic::default();
+    let telea = Telea::default();
+    for (name, m) in [
+        ("harmonic_ms", &harmonic as &dyn Inpainter),
+        ("telea_ms", &telea),
+    ] {
+        let s = median_seconds(cfg.budget, || {
+            std::hint::black_box(m.inpaint(&d, &holes).expect("valid inputs"));
+        });
+        fill.insert(name.into(), (s * 1e3).into());
+    }
+    out.insert("fill_1242x375_3holes".into(), Value::Object(fill));
+
+    progress("meshing");
+    let mcfg = MeshConfig::default();
+    let gs = median_seconds(cfg.budget, || {
+        std::hint::black_box(geometry::mesh::grid_mesh(&d, &cam, None, &mcfg));
+    });
+    let as_ = median_seconds(cfg.budget, || {
+        std::hint::black_box(geometry::mesh::adaptive_mesh(&d, &cam, None, &mcfg));
+    });
+    let grid = geometry::mesh::grid_mesh(&d, &cam, None, &mcfg);
+    let (adaptive, stats) = geometry::mesh::adaptive_mesh(&d, &cam, None, &mcfg);
+    let px = (w * h) as f64;
+    out.insert(
+        "mesh_1242x375".into(),
+        json!({
+            "grid_mpixel_per_s": px / gs / 1e6, "grid_triangles": grid.triangles.len(),
+            "adaptive_mpixel_per_s": px / as_ / 1e6, "adaptive_triangles": adaptive.triangles.len(),
+            "adaptive_mean_depth_deviation": stats.mean_deviation,
+        }),
+    );
+
+    progress("GAN inference");
+    let gan = GanInpainter::load(&cfg.model)?;
+    let size = gan.config().size;
+    let x = vec![0f32; size * size];
+    let mut mk = vec![0f32; size * size];
+    mk[size * size / 3..size * size / 2].fill(1.0);
+    let region = median_seconds(cfg.budget, || {
+        std::hint::black_box(gan.run_batch(&x, &mk, 1).expect("network runs"));
+    });
+    let mut g = Map::new();
+    g.insert("model".into(), cfg.model.display().to_string().into());
+    g.insert(format!("region_{size}x{size}_ms"), (region * 1e3).into());
+    for (fw, fh) in [(1242, 375), (2048, 1024)] {
+        let (d, _) = synth_frame(fw, fh)?;
+        let holes = three_car_holes(fw, fh);
+        let s = median_seconds(cfg.budget, || {
+            std::hint::black_box(gan.inpaint(&d, &holes).expect("valid inputs"));
+        });
+        g.insert(format!("frame_{fw}x{fh}_3holes_ms"), (s * 1e3).into());
+    }
+    out.insert("gan".into(), Value::Object(g));
+
+    let model = format!("gan:{}", cfg.model.display());
+    let mut p = Map::new();
+    progress("pipeline: shipped model, Rerun + MCAP, all cores");
+    let full = pipeline_run(cfg, &log, &model, cores, true, "full")?;
+    progress("pipeline: shipped model, Rerun + MCAP, one core");
+    let one = pipeline_run(cfg, &log, &model, 1, true, "one_core")?;
+    progress("pipeline: without the inpainting stage");
+    let bare = pipeline_run(cfg, &log, "none", cores, true, "no_inpaint")?;
+    let fps =
+        |s: &RunSummary| s.frames_written as f64 / s.seconds.get("wall").copied().unwrap_or(1.0);
+    let inpaint_s = full.seconds.get("inpaint").copied().unwrap_or(0.0);
+    let others: f64 = ["read", "geometry", "sinks"]
+        .iter()
+        .map(|k| full.seconds.get(*k).copied().unwrap_or(0.0))
+        .sum();
+    p.insert(
+        "log".into(),
+        format!("synth {w}×{h}, {} frames", cfg.frames).into(),
+    );
+    p.insert(format!("gan_{cores}_cores"), pipeline_figures(&full));
+    p.insert("gan_1_core".into(), pipeline_figures(&one));
+    p.insert("no_inpaint".into(), pipeline_figures(&bare));
+    p.insert(
+        "speedup_all_cores_over_1".into(),
+        (fps(&full) / fps(&one)).into(),
+    );
+    p.insert(
+        "other_stages_over_inpaint".into(),
+        (others / inpaint_s.max(1e-9)).into(),
+    );
+    out.insert("pipeline_1242x375".into(), Value::Object(p));
+
+    progress("memory against log length");
+    let mut mem = Map::new();
+    for (rerun, name) in [(false, "mcap_only"), (true, "rerun_and_mcap")] {
+        let a = pipeline_run(cfg, &log_short, "classical:row", cores, rerun, "rss_short")?;
+        let b = pipeline_run(cfg, &log_long, "classical:row", cores, rerun, "rss_long")?;
+        let (ra, rb) = (a.peak_rss_mib.unwrap_or(0.0), b.peak_rss_mib.unwrap_or(0.0));
+        mem.insert(
+            name.into(),
+            json!({ format!("peak_rss_mib_{short}_frames"): ra, format!("peak_rss_mib_{long}_frames"): rb,
+                    "long_over_short": rb / ra.max(1e-9) }),
+        );
+    }
+    out.insert("memory_320x160".into(), Value::Object(mem));
+    Ok(Value::Object(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn car_holes_are_three_separate_rectangles_inside_the_frame() {
+        let m = three_car_holes(1242, 375);
+        let comps = crate::inpaint::gan::components(&m);
+        assert_eq!(comps.len(), 3);
+        for (px, bb) in &comps {
+            assert_eq!(px.len(), (bb[2] - bb[0]) * (bb[3] - bb[1]));
+            assert!(bb[2] <= 1242 && bb[3] <= 375);
+        }
+    }
+}
