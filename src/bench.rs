@@ -111,9 +111,9 @@ fn read_decode(log: &Path) -> Result<(usize, f64)> {
         }
     };
     for msg in reader.messages()? {
-        let msg = msg.map_err(|e| Error::Mcap {
+        let msg = msg.map_err(|fault| Error::Mcap {
             path: log.to_path_buf(),
-            err: e,
+            err: fault.err,
         })?;
         asm.push(&msg);
         count(&mut asm);

@@ -287,10 +287,24 @@ fn read_stage(
         }
         match msg {
             Ok(m) => assembler.push(&m),
-            Err(e) => {
+            Err(fault) if fault.skipped_chunk.is_some() => {
+                let error = Error::Invalid(format!("{}: {fault}", path.display()));
+                if tx
+                    .send(Item::Skipped {
+                        reason: "damaged chunk",
+                        error,
+                    })
+                    .is_err()
+                {
+                    go_on = false;
+                    break;
+                }
+                continue;
+            }
+            Err(fault) => {
                 let e = Error::Mcap {
                     path: path.clone(),
-                    err: e,
+                    err: fault.err,
                 };
                 tracing::warn!("{e}; keeping the frames read so far");
                 report.log_error = Some(e.to_string());

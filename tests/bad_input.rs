@@ -39,11 +39,15 @@ fn header(stamp: u64) -> Header {
 }
 
 fn disparity(stamp: u64, encoding: &str, values: &[f32], step: u32) -> Msg {
+    disparity_sized(stamp, W, H, encoding, values, step)
+}
+
+fn disparity_sized(stamp: u64, w: u32, h: u32, encoding: &str, values: &[f32], step: u32) -> Msg {
     let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
     let image = ros2::Image {
         header: header(stamp),
-        height: H,
-        width: W,
+        height: h,
+        width: w,
         encoding: encoding.into(),
         is_bigendian: 0,
         step,
@@ -77,6 +81,10 @@ fn mask(stamp: u64, w: u32, h: u32) -> Msg {
             }
         })
         .collect();
+    mask_with(stamp, w, h, data)
+}
+
+fn mask_with(stamp: u64, w: u32, h: u32, data: Vec<u8>) -> Msg {
     let image = ros2::Image {
         header: header(stamp),
         height: h,
@@ -266,9 +274,9 @@ fn the_same_log_gives_a_byte_identical_output_log() {
     assert_eq!(outs[0], outs[1]);
 }
 
+/// Interrupts a run with `signal` mid-log and checks the output MCAP is complete.
 #[cfg(unix)]
-#[test]
-fn an_interrupted_run_still_finalizes_its_output_log() {
+fn interrupt_with(signal: &str) {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("long.mcap");
     run_ok(
@@ -299,7 +307,7 @@ fn an_interrupted_run_still_finalizes_its_output_log() {
     // SIGINT, as Ctrl-C in a terminal.
     let pid = child.id().to_string();
     assert!(std::process::Command::new("kill")
-        .args(["-INT", &pid])
+        .args([signal, &pid])
         .status()
         .unwrap()
         .success());
@@ -315,4 +323,159 @@ fn an_interrupted_run_still_finalizes_its_output_log() {
         .filter_map(|c| c.message_count)
         .sum();
     assert!(clouds > 0 && clouds < 300, "{clouds} clouds");
+    // The independent reader decodes every message of it.
+    if let Some(py) = python() {
+        let read = json(&run_ok(
+            std::process::Command::new(&py)
+                .arg(root().join("tests/python/read_output.py"))
+                .arg(&out),
+        ));
+        let points = read["topics"]["/depthfill/points"]["points"]
+            .as_array()
+            .unwrap()
+            .len() as u64;
+        assert_eq!(points, clouds, "{signal}");
+    }
+}
+
+#[cfg(unix)]
+#[test]
+fn an_interrupted_run_still_finalizes_its_output_log() {
+    interrupt_with("-INT");
+}
+
+#[cfg(unix)]
+#[test]
+fn a_terminated_run_still_finalizes_its_output_log() {
+    interrupt_with("-TERM");
+}
+
+/// Byte offsets where `needle` occurs in `hay`.
+fn find_all(hay: &[u8], needle: &[u8]) -> Vec<usize> {
+    hay.windows(needle.len())
+        .enumerate()
+        .filter(|(_, w)| *w == needle)
+        .map(|(i, _)| i)
+        .collect()
+}
+
+/// A ROS 2 log from the Python writer with one small chunk per frame or so.
+fn chunked_log(py: &Path, path: &Path, compression: &str) -> usize {
+    let made = json(&run_ok(
+        std::process::Command::new(py)
+            .arg(root().join("tests/python/make_logs.py"))
+            .args(["ros2", path.to_str().unwrap(), "--frames", "8"])
+            .args(["--chunk-size", "4096", "--compression", compression]),
+    ));
+    made["stamps"].as_array().unwrap().len()
+}
+
+fn processed(err: &str) -> u64 {
+    let line = err.lines().find(|l| l.starts_with("frames: ")).unwrap();
+    line["frames: ".len()..]
+        .split(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+#[test]
+fn a_chunk_with_a_crc_mismatch_is_skipped_and_the_chunks_after_it_are_read() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("crc.mcap");
+    let frames = chunked_log(&py, &input, "none");
+    let mut bytes = std::fs::read(&input).unwrap();
+    // Uncompressed chunks hold the images verbatim: flip one disparity byte of frame 4.
+    let at = find_all(&bytes, b"32FC1")[4] + 64;
+    bytes[at] ^= 0x55;
+    std::fs::write(&input, &bytes).unwrap();
+    let out = dir.path().join("out.mcap");
+    let (code, err) = run(&input, &["--out", out.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("crc.mcap")
+            && err.contains("chunk at byte")
+            && err.contains("Chunk CRC failed"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // Only the damaged chunk's frame is lost; frames after it are processed.
+    assert_eq!(processed(&err), frames as u64 - 1, "{err}");
+    assert!(depthfill::log::LogReader::open(&out)
+        .unwrap()
+        .channels()
+        .is_some());
+}
+
+#[test]
+fn a_chunk_with_an_unknown_compression_is_skipped_with_its_name() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("lzx.mcap");
+    let frames = chunked_log(&py, &input, "lz4");
+    let mut bytes = std::fs::read(&input).unwrap();
+    // Chunk records name their compression as a length-prefixed string (so do the chunk
+    // indexes in the summary, after them); damage the third chunk.
+    let chunks = find_all(&bytes, b"\x03\x00\x00\x00lz4");
+    assert!(chunks.len() >= 2 * frames, "{} chunks", chunks.len());
+    let at = chunks[2] + 6;
+    bytes[at] = b'x';
+    std::fs::write(&input, &bytes).unwrap();
+    let (code, err) = run(&input, &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("lzx.mcap") && err.contains("Unsupported compression format `lzx`"),
+        "{err}"
+    );
+    assert!(processed(&err) >= frames as u64 - 2, "{err}");
+}
+
+#[test]
+fn degenerate_sizes_and_masks_are_processed_or_refused_before_allocating() {
+    let dir = tempfile::tempdir().unwrap();
+    let plane: Vec<f32> = (0..W * H).map(|i| 10.0 + (i % W) as f32 * 0.1).collect();
+    let mut msgs = Vec::new();
+    // 1×1 frame: processed (nothing to mesh).
+    msgs.push(disparity_sized(1_000, 1, 1, "32FC1", &[12.0], 4));
+    msgs.push(mask_with(1_000, 1, 1, vec![0]));
+    // A 20000×20000 header with a few bytes of data: refused by its size, not by allocating.
+    msgs.push(disparity_sized(
+        2_000, 20_000, 20_000, "32FC1", &[1.0; 4], 80_000,
+    ));
+    msgs.push(mask_with(2_000, 1, 1, vec![0]));
+    // Empty mask: passed through unchanged.
+    msgs.push(disparity(3_000, "32FC1", &plane, W * 4));
+    msgs.push(mask_with(3_000, W, H, vec![0; (W * H) as usize]));
+    // Mask over the whole image: nothing to fill from; the frame is still written.
+    msgs.push(disparity(4_000, "32FC1", &plane, W * 4));
+    msgs.push(mask_with(4_000, W, H, vec![255; (W * H) as usize]));
+    let input = dir.path().join("degenerate.mcap");
+    write_log(&input, &msgs);
+    let out = dir.path().join("out.mcap");
+    let (code, err) = run(&input, &["--out", out.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("20000×20000 exceeds the limit") && err.contains("stamp 2000 ns"),
+        "{err}"
+    );
+    assert_eq!(processed(&err), 3, "{err}");
+}
+
+#[test]
+fn a_topic_flag_naming_a_topic_of_another_type_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("ok.mcap");
+    write_log(&input, &good(1_000));
+    // /disparity holds stereo_msgs/DisparityImage, not a mask image.
+    let (code, err) = run(&input, &["--mask-topic", "/disparity"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains(
+            "--mask-topic /disparity carries stereo_msgs/msg/DisparityImage, not a mask image"
+        ),
+        "{err}"
+    );
 }

@@ -191,6 +191,27 @@ impl Assembler {
                     )));
                 }
             }
+            let schema_of = |t: &str| {
+                chs.iter()
+                    .find(|c| c.topic == t)
+                    .map_or("", |c| c.schema_name.as_str())
+            };
+            if let Some(t) = &disparity_topic {
+                let schema = schema_of(t);
+                if schema != ros2::DISPARITY_NAME && !is_image_schema(schema) {
+                    return Err(Error::Invalid(format!(
+                        "--disparity-topic {t} carries {schema}, not a disparity image (stereo_msgs/msg/DisparityImage, sensor_msgs/msg/Image or foxglove.RawImage)"
+                    )));
+                }
+            }
+            if let Some(t) = &mask_topic {
+                let schema = schema_of(t);
+                if !is_image_schema(schema) {
+                    return Err(Error::Invalid(format!(
+                        "--mask-topic {t} carries {schema}, not a mask image (sensor_msgs/msg/Image or foxglove.RawImage)"
+                    )));
+                }
+            }
             if disparity_topic.is_none() {
                 disparity_topic = pick(chs, disparity_score, "disparity", "--disparity-topic")?;
                 if disparity_topic.is_none() {
@@ -384,19 +405,31 @@ impl Assembler {
                 "schema {schema:?} with encoding {encoding:?} is not a mask image (expected sensor_msgs/msg/Image or foxglove.RawImage)"))))
         };
         self.max_mask_stamp = Some(self.max_mask_stamp.map_or(stamp, |s| s.max(stamp)));
-        let waiting = self
+        // The closest waiting disparity takes it, also from a farther mask it was given
+        // earlier (which goes back to the buffer).
+        let tol = self.cfg.stamp_tolerance_ns;
+        let best = self
             .pending
             .iter()
             .enumerate()
-            .filter(|(_, p)| p.mask.is_none());
-        let idx: Vec<(usize, u64)> = waiting.map(|(i, p)| (i, p.stamp)).collect();
-        if let Some(j) = closest(idx.iter().map(|x| x.1), stamp, self.cfg.stamp_tolerance_ns) {
-            self.pending[idx[j].0].mask = Some((stamp, mask));
-        } else {
+            .filter_map(|(i, p)| {
+                let d = p.stamp.abs_diff(stamp);
+                let better = p
+                    .mask
+                    .as_ref()
+                    .is_none_or(|(ms, _)| ms.abs_diff(p.stamp) > d);
+                (d <= tol && better).then_some((i, d))
+            })
+            .min_by_key(|(_, d)| *d);
+        let unpaired = match best {
+            Some((i, _)) => self.pending[i].mask.replace((stamp, mask)),
+            None => Some((stamp, mask)),
+        };
+        if let Some(m) = unpaired {
             if self.masks.len() == MASK_CAP {
                 self.masks.pop_front();
             }
-            self.masks.push_back((stamp, mask));
+            self.masks.push_back(m);
         }
         Ok(())
     }
@@ -492,8 +525,9 @@ impl Assembler {
     fn release(&mut self, all: bool) {
         let tol = self.cfg.stamp_tolerance_ns;
         while let Some(front) = self.pending.front() {
+            // Paired and no closer mask can follow (mask stamps only grow), or unpairable.
             let ready = all
-                || front.mask.is_some()
+                || front.mask.is_some() && self.max_mask_stamp.is_some_and(|m| m >= front.stamp)
                 || self.mask_topic.is_none() && !self.discovered
                 || self.max_mask_stamp.is_some_and(|m| m > front.stamp + tol)
                 || self.pending.len() > PENDING_CAP;

@@ -1,9 +1,16 @@
 //! Streaming MCAP reading: the summary (when the file has one) for channel discovery and
 //! message counts, then messages in file order with memory bounded by the largest chunk.
+//!
+//! A log with a chunk index is read chunk by chunk, so a damaged chunk (CRC mismatch,
+//! unknown compression, corrupt records) costs only its own messages. A log without one
+//! (cut off mid-write) is read linearly up to the damage.
 
+use std::borrow::Cow;
+use std::collections::VecDeque;
 use std::fs::File;
-use std::io::{BufReader, Read, Seek};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 
@@ -21,8 +28,30 @@ pub struct ChannelInfo {
 
 pub struct LogReader {
     path: PathBuf,
-    summary: Option<mcap::Summary>,
+    summary: Option<Arc<mcap::Summary>>,
 }
+
+/// Why a message could not be read.
+#[derive(Debug)]
+pub struct ReadFault {
+    pub err: mcap::McapError,
+    /// Byte offset of the damaged chunk, when reading goes on after it.
+    pub skipped_chunk: Option<u64>,
+}
+
+impl std::fmt::Display for ReadFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.skipped_chunk {
+            Some(at) => write!(f, "chunk at byte {at} skipped: {}", self.err),
+            None => write!(f, "{}", self.err),
+        }
+    }
+}
+
+/// Messages in file order; a fault with `skipped_chunk` is followed by later messages, any
+/// other fault ends the stream.
+pub type MessageStream =
+    Box<dyn Iterator<Item = std::result::Result<mcap::Message<'static>, ReadFault>>>;
 
 /// Most bytes one record may claim; a corrupt length beyond this is an error, not an allocation.
 const RECORD_LIMIT: usize = 1 << 30;
@@ -45,7 +74,7 @@ impl LogReader {
         };
         Ok(LogReader {
             path: path.to_path_buf(),
-            summary,
+            summary: summary.map(Arc::new),
         })
     }
 
@@ -76,17 +105,105 @@ impl LogReader {
         Some(out)
     }
 
-    /// Messages in file order. Errors (a truncated file, a bad chunk) end the stream after
-    /// the last message that could be read.
-    pub fn messages(&self) -> Result<mcap::io::MessageReader<BufReader<File>>> {
+    /// Messages in file order: chunk by chunk when the summary indexes the chunks, else a
+    /// linear read that ends at the first damage.
+    pub fn messages(&self) -> Result<MessageStream> {
         let file = File::open(&self.path).map_err(|e| Error::io(&self.path, e))?;
+        if let Some(summary) = self
+            .summary
+            .as_ref()
+            .filter(|s| !s.chunk_indexes.is_empty())
+        {
+            let mut chunks = summary.chunk_indexes.clone();
+            chunks.sort_by_key(|c| c.chunk_start_offset);
+            return Ok(Box::new(ChunkedMessages {
+                file,
+                summary: summary.clone(),
+                chunks: chunks.into(),
+                ready: VecDeque::new(),
+            }));
+        }
         let opts = mcap::sans_io::LinearReaderOptions::default()
             .with_record_length_limit(RECORD_LIMIT)
             .with_validate_chunk_crcs(true);
-        Ok(mcap::io::MessageReader::new_with_options(
+        let linear = mcap::io::MessageReader::new_with_options(
             BufReader::with_capacity(1 << 20, file),
             opts,
-        ))
+        );
+        Ok(Box::new(linear.map(|r| {
+            r.map_err(|err| ReadFault {
+                err,
+                skipped_chunk: None,
+            })
+        })))
+    }
+}
+
+/// Reads one indexed chunk at a time; channels come from the summary.
+struct ChunkedMessages {
+    file: File,
+    summary: Arc<mcap::Summary>,
+    chunks: VecDeque<mcap::records::ChunkIndex>,
+    ready: VecDeque<mcap::Message<'static>>,
+}
+
+impl ChunkedMessages {
+    /// All messages of one chunk, or why it is unreadable (then none of them: a chunk that
+    /// fails its CRC may have any of its bytes wrong).
+    fn read_chunk(
+        &mut self,
+        index: &mcap::records::ChunkIndex,
+    ) -> mcap::McapResult<Vec<mcap::Message<'static>>> {
+        if index.chunk_length > RECORD_LIMIT as u64 {
+            return Err(mcap::McapError::RecordTooLarge {
+                opcode: mcap::records::op::CHUNK,
+                len: index.chunk_length,
+            });
+        }
+        let mut buf = vec![0u8; index.chunk_length as usize];
+        self.file.seek(SeekFrom::Start(index.chunk_start_offset))?;
+        self.file.read_exact(&mut buf)?;
+        let local = mcap::records::ChunkIndex {
+            chunk_start_offset: 0,
+            ..index.clone()
+        };
+        let mut out = Vec::new();
+        for m in self.summary.stream_chunk(&buf, &local)? {
+            let m = m?;
+            let Some(channel) = self.summary.channels.get(&m.channel.id) else {
+                return Err(mcap::McapError::UnknownChannel(m.sequence, m.channel.id));
+            };
+            out.push(mcap::Message {
+                channel: channel.clone(),
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+                data: Cow::Owned(m.data.into_owned()),
+            });
+        }
+        Ok(out)
+    }
+}
+
+impl Iterator for ChunkedMessages {
+    type Item = std::result::Result<mcap::Message<'static>, ReadFault>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            if let Some(m) = self.ready.pop_front() {
+                return Some(Ok(m));
+            }
+            let index = self.chunks.pop_front()?;
+            match self.read_chunk(&index) {
+                Ok(msgs) => self.ready.extend(msgs),
+                Err(err) => {
+                    return Some(Err(ReadFault {
+                        err,
+                        skipped_chunk: Some(index.chunk_start_offset),
+                    }))
+                }
+            }
+        }
     }
 }
 

@@ -2,6 +2,7 @@
 files with the official Python packages, so depthfill is tested against logs it did not write.
 
 usage: make_logs.py ros2|foxglove OUT.mcap [--frames N] [--width W] [--height H]
+                    [--chunk-size BYTES] [--compression zstd|lz4|none]  (ros2 only)
 
 Scene: a slanted plane (disparity affine in u, v) with a box obstacle (larger disparity)
 covered by the mask; every pixel is valid, so after filling every pixel reprojects.
@@ -54,13 +55,14 @@ def stamp(i):
     return ns, {"sec": ns // 10**9, "nanosec": ns % 10**9}
 
 
-def ros2(path, frames, w, h):
+def ros2(path, frames, w, h, chunk_size=1 << 20, compression="zstd"):
+    from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
     disp, mask = scene(w, h)
     dbytes = struct.pack("<%df" % len(disp), *disp)
     with open(path, "wb") as f:
-        wr = Writer(f)
+        wr = Writer(f, chunk_size=chunk_size, compression=CompressionType[compression.upper()])
         s_disp = wr.register_msgdef("stereo_msgs/msg/DisparityImage", DISPARITY)
         s_img = wr.register_msgdef("sensor_msgs/msg/Image", IMAGE)
         s_info = wr.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO)
@@ -120,8 +122,13 @@ def main():
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--width", type=int, default=64)
     ap.add_argument("--height", type=int, default=48)
+    ap.add_argument("--chunk-size", type=int, default=1 << 20)
+    ap.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
     a = ap.parse_args()
-    (ros2 if a.kind == "ros2" else foxglove)(a.out, a.frames, a.width, a.height)
+    if a.kind == "ros2":
+        ros2(a.out, a.frames, a.width, a.height, a.chunk_size, a.compression)
+    else:
+        foxglove(a.out, a.frames, a.width, a.height)
     json.dump({"stamps": [stamp(i)[0] for i in range(a.frames)], "pixels": a.width * a.height}, sys.stdout)
 
 
