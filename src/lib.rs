@@ -10,6 +10,7 @@ pub mod disparity;
 pub mod error;
 pub mod eval;
 pub mod frame;
+pub mod fuzz;
 pub mod geometry;
 pub mod inpaint;
 pub mod log;

@@ -163,23 +163,58 @@ impl ChunkedMessages {
         let mut buf = vec![0u8; index.chunk_length as usize];
         self.file.seek(SeekFrom::Start(index.chunk_start_offset))?;
         self.file.read_exact(&mut buf)?;
-        let local = mcap::records::ChunkIndex {
-            chunk_start_offset: 0,
-            ..index.clone()
-        };
+        // The decompressor allocates the size the chunk header claims: bound it first.
+        // Layout: opcode, record length, start time, end time, uncompressed size.
+        let claimed = buf
+            .get(25..33)
+            .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .ok_or(mcap::McapError::UnexpectedEoc)?;
+        if claimed > RECORD_LIMIT as u64 {
+            return Err(mcap::McapError::ChunkTooLarge(claimed));
+        }
+        // A linear reader over this one record, so record-length limits and the CRC check
+        // apply inside the chunk too; channels come from the summary.
+        let mut reader = mcap::sans_io::LinearReader::new_with_options(
+            mcap::sans_io::LinearReaderOptions::default()
+                .with_skip_start_magic(true)
+                .with_skip_end_magic(true)
+                .with_record_length_limit(RECORD_LIMIT)
+                .with_validate_chunk_crcs(true),
+        );
+        let mut rest = &buf[..];
         let mut out = Vec::new();
-        for m in self.summary.stream_chunk(&buf, &local)? {
-            let m = m?;
-            let Some(channel) = self.summary.channels.get(&m.channel.id) else {
-                return Err(mcap::McapError::UnknownChannel(m.sequence, m.channel.id));
-            };
-            out.push(mcap::Message {
-                channel: channel.clone(),
-                sequence: m.sequence,
-                log_time: m.log_time,
-                publish_time: m.publish_time,
-                data: Cow::Owned(m.data.into_owned()),
-            });
+        while let Some(event) = reader.next_event() {
+            match event? {
+                mcap::sans_io::LinearReadEvent::ReadRequest(n) => {
+                    let n = n.min(rest.len());
+                    reader.insert(n).copy_from_slice(&rest[..n]);
+                    reader.notify_read(n);
+                    rest = &rest[n..];
+                }
+                mcap::sans_io::LinearReadEvent::Record { opcode, data } => {
+                    if opcode != mcap::records::op::MESSAGE {
+                        continue;
+                    }
+                    let mcap::records::Record::Message { header, data } =
+                        mcap::parse_record(opcode, data)?
+                    else {
+                        continue;
+                    };
+                    let Some(channel) = self.summary.channels.get(&header.channel_id) else {
+                        return Err(mcap::McapError::UnknownChannel(
+                            header.sequence,
+                            header.channel_id,
+                        ));
+                    };
+                    out.push(mcap::Message {
+                        channel: channel.clone(),
+                        sequence: header.sequence,
+                        log_time: header.log_time,
+                        publish_time: header.publish_time,
+                        data: Cow::Owned(data.into_owned()),
+                    });
+                }
+            }
         }
         Ok(out)
     }
