@@ -262,3 +262,52 @@ fn read_summary<R: Read + Seek>(src: &mut R, len: u64) -> mcap::McapResult<Optio
     }
     Ok(reader.finish())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    /// An uncompressed, indexed log: one message per chunk, payloads `[k; 64]`.
+    fn log(path: &Path, n: u8) {
+        let mut w = mcap::WriteOptions::new()
+            .compression(None)
+            .chunk_size(Some(16))
+            .create(std::io::BufWriter::new(File::create(path).unwrap()))
+            .unwrap();
+        let ch = w.add_channel(0, "/t", "raw", &BTreeMap::new()).unwrap();
+        for k in 0..n {
+            let header = mcap::records::MessageHeader {
+                channel_id: ch,
+                sequence: k as u32,
+                log_time: k as u64,
+                publish_time: k as u64,
+            };
+            w.write_to_known_channel(&header, &[k + 1; 64]).unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn a_record_claiming_a_huge_length_inside_a_chunk_costs_that_chunk_only() {
+        // Found by the `log` fuzz target: the length was allocated before it was checked.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("huge.mcap");
+        log(&p, 4);
+        let mut bytes = std::fs::read(&p).unwrap();
+        // Message record: opcode, length (u64), channel, sequence, two times, payload.
+        let payload = bytes.windows(64).position(|w| w == [2u8; 64]).unwrap();
+        let len_at = payload - 2 - 4 - 8 - 8 - 8;
+        assert_eq!(bytes[len_at - 1], mcap::records::op::MESSAGE);
+        bytes[len_at..len_at + 8].copy_from_slice(&(1u64 << 62).to_le_bytes());
+        std::fs::write(&p, &bytes).unwrap();
+        let items: Vec<_> = LogReader::open(&p).unwrap().messages().unwrap().collect();
+        let payloads: Vec<u8> = items
+            .iter()
+            .filter_map(|m| m.as_ref().ok().map(|m| m.data[0]))
+            .collect();
+        assert_eq!(payloads, vec![1, 3, 4]);
+        let fault = items.iter().find_map(|m| m.as_ref().err()).unwrap();
+        assert!(fault.skipped_chunk.is_some(), "{fault}");
+    }
+}
