@@ -32,6 +32,10 @@ pub struct MeshConfig {
     pub noise_px: f32,
     /// Adaptive mode: spacing of the initial vertex lattice, pixels.
     pub lattice: usize,
+    /// Adaptive mode: invalid islands up to this many pixels (stereo speckles) are bridged
+    /// by the surface around them instead of being cut out, which would cost a vertex on
+    /// every pixel of their outline.
+    pub bridge_px: usize,
     pub max_depth: f32,
 }
 
@@ -42,6 +46,7 @@ impl Default for MeshConfig {
             tolerance: 0.005,
             noise_px: 0.25,
             lattice: 32,
+            bridge_px: 16,
             max_depth: 80.0,
         }
     }
@@ -67,6 +72,8 @@ pub struct MeshStats {
 
 struct Surface<'a> {
     d: &'a Disparity,
+    /// Invalid pixels of small islands, which triangles may span.
+    bridged: Vec<bool>,
     fb: f32,
     doffs: f32,
     max_depth: f32,
@@ -109,6 +116,7 @@ pub fn grid_mesh(
     let (w, h) = (d.width, d.height);
     let s = Surface {
         d,
+        bridged: Vec::new(),
         fb: (cam.fx * cam.baseline) as f32,
         doffs: cam.doffs as f32,
         max_depth: cfg.max_depth,
@@ -165,13 +173,15 @@ pub fn adaptive_mesh(
     cfg: &MeshConfig,
 ) -> (Mesh, MeshStats) {
     let (w, h) = (d.width, d.height);
-    let s = Surface {
+    let mut s = Surface {
         d,
+        bridged: Vec::new(),
         fb: (cam.fx * cam.baseline) as f32,
         doffs: cam.doffs as f32,
         max_depth: cfg.max_depth,
     };
     let valid: Vec<bool> = (0..w * h).map(|i| s.depth(i).is_some()).collect();
+    s.bridged = small_islands(&valid, w, h, cfg.bridge_px);
     let tau = cfg.depth_jump;
     // Seeds: a coarse lattice, the image border every lattice step, and every valid pixel on
     // the outline of a valid region or beside a discontinuity (where no plane continues).
@@ -193,7 +203,7 @@ pub fn adaptive_mesh(
                 }
                 let j = nv as usize * w + nu as usize;
                 match s.depth(j) {
-                    None => edge = true,
+                    None => edge |= !s.bridged[j],
                     Some(zj) if jump(z, zj, 1.0, tau) => edge = true,
                     _ => {}
                 }
@@ -213,74 +223,84 @@ pub fn adaptive_mesh(
         return (Mesh::default(), stats);
     };
     let pix = |p: Point2<f64>| p.y as usize * w + p.x as usize;
-    // Refinement rounds: each bad triangle gets its worst pixel as a new vertex. A triangle
-    // found good stays good while it exists, so only new triangles are scanned again.
-    let mut good = rustc_hash::FxHashSet::default();
+    // Refinement rounds: each bad triangle gets its worst pixel as a new vertex. Delaunay
+    // insertion only creates faces around the new vertex, so the next round scans just the
+    // faces incident to this round's vertices; every other face was scanned and stays as it is.
+    // Each face travels with one corner, the insertion's starting point for locating the
+    // face's worst pixel (which lies inside it).
+    type Face = ([usize; 3], spade::handles::FixedVertexHandle);
+    let key = |face: spade::handles::FaceHandle<spade::handles::InnerTag, _, _, _, _>| -> Face {
+        let mut t = face.positions().map(pix);
+        t.sort_unstable();
+        (t, face.vertices()[0].fix())
+    };
+    let mut pending: Vec<Face> = tri.inner_faces().map(key).collect();
     for _ in 0..64 {
-        let pending: Vec<[usize; 3]> = tri
-            .inner_faces()
-            .map(|face| {
-                let mut t = face.positions().map(pix);
-                t.sort_unstable();
-                t
-            })
-            .filter(|t| !good.contains(t))
-            .collect();
-        let worst: Vec<Option<usize>> = pending
+        let mut inserts: Vec<(usize, spade::handles::FixedVertexHandle)> = pending
             .par_iter()
-            .map(|&t| scan_triangle(&s, w, t, cfg.tolerance, cfg.noise_px).worst)
+            .filter_map(|&(t, corner)| {
+                let p = scan_triangle(&s, w, t, cfg.tolerance, cfg.noise_px).worst?;
+                (!is_vertex[p]).then_some((p, corner))
+            })
             .collect();
-        let mut inserts = Vec::new();
-        for (t, worst) in pending.into_iter().zip(worst) {
-            match worst {
-                Some(p) if !is_vertex[p] => inserts.push(p),
-                Some(_) => {}
-                None => {
-                    good.insert(t);
-                }
-            }
-        }
-        inserts.sort_unstable();
-        inserts.dedup();
+        inserts.sort_unstable_by_key(|x| x.0);
+        inserts.dedup_by_key(|x| x.0);
         if inserts.is_empty() {
             break;
         }
-        for p in inserts {
+        let mut added = Vec::with_capacity(inserts.len());
+        for (p, corner) in inserts {
             is_vertex[p] = true;
-            if tri
-                .insert(Point2::new((p % w) as f64, (p / w) as f64))
-                .is_err()
-            {
-                continue;
+            let at = Point2::new((p % w) as f64, (p / w) as f64);
+            if let Ok(v) = tri.insert_with_hint(at, corner) {
+                added.push(v);
             }
         }
+        let mut next = rustc_hash::FxHashMap::default();
+        for v in added {
+            for e in tri.vertex(v).out_edges() {
+                if let Some(f) = e.face().as_inner() {
+                    let (t, corner) = key(f);
+                    next.insert(t, corner);
+                }
+            }
+        }
+        pending = next.into_iter().collect();
+        pending.sort_unstable_by_key(|x| x.0);
     }
     // Keep triangles with every covered pixel valid and no edge across a discontinuity.
     let mut mesh = Mesh::default();
     let mut index = vec![u32::MAX; w * h];
     let (mut dev_sum, mut dev_n, mut dev_max) = (0f64, 0usize, 0f32);
-    for face in tri.inner_faces() {
-        let t = face.positions().map(pix);
-        let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
-        let len = |a: usize, b: usize| {
-            let (ua, va, ub, vb) = (
-                (t[a] % w) as f32,
-                (t[a] / w) as f32,
-                (t[b] % w) as f32,
-                (t[b] / w) as f32,
-            );
-            ((ua - ub).powi(2) + (va - vb).powi(2)).sqrt()
+    let faces: Vec<[usize; 3]> = tri.inner_faces().map(|f| f.positions().map(pix)).collect();
+    let kept: Vec<Option<Scan>> = faces
+        .par_iter()
+        .map(|&t| {
+            let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
+            let len = |a: usize, b: usize| {
+                let (ua, va, ub, vb) = (
+                    (t[a] % w) as f32,
+                    (t[a] / w) as f32,
+                    (t[b] % w) as f32,
+                    (t[b] / w) as f32,
+                );
+                ((ua - ub).powi(2) + (va - vb).powi(2)).sqrt()
+            };
+            if jump(z[0], z[1], len(0, 1), tau)
+                || jump(z[1], z[2], len(1, 2), tau)
+                || jump(z[0], z[2], len(0, 2), tau)
+            {
+                return None;
+            }
+            let scan = scan_triangle(&s, w, t, f32::INFINITY, f32::INFINITY);
+            (scan.invalid == 0).then_some(scan)
+        })
+        .collect();
+    for (&t, scan) in faces.iter().zip(kept) {
+        let Some(scan) = scan else {
+            continue;
         };
-        if jump(z[0], z[1], len(0, 1), tau)
-            || jump(z[1], z[2], len(1, 2), tau)
-            || jump(z[0], z[2], len(0, 2), tau)
-        {
-            continue;
-        }
-        let scan = scan_triangle(&s, w, t, f32::INFINITY, f32::INFINITY);
-        if scan.invalid > 0 {
-            continue;
-        }
+        let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
         dev_sum += scan.dev_sum;
         dev_n += scan.covered;
         dev_max = dev_max.max(scan.dev_max);
@@ -312,6 +332,56 @@ pub fn adaptive_mesh(
         0.0
     };
     (mesh, stats)
+}
+
+/// Invalid pixels in 4-connected invalid islands of at most `max` pixels that do not touch
+/// the image border.
+fn small_islands(valid: &[bool], w: usize, h: usize, max: usize) -> Vec<bool> {
+    let mut out = vec![false; w * h];
+    if max == 0 {
+        return out;
+    }
+    let mut seen = vec![false; w * h];
+    let mut stack = Vec::new();
+    let mut island = Vec::new();
+    for start in 0..w * h {
+        if valid[start] || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        stack.push(start);
+        island.clear();
+        let mut border = false;
+        while let Some(p) = stack.pop() {
+            island.push(p);
+            let (x, y) = (p % w, p / w);
+            border |= x == 0 || y == 0 || x == w - 1 || y == h - 1;
+            let mut visit = |q: usize| {
+                if !valid[q] && !seen[q] {
+                    seen[q] = true;
+                    stack.push(q);
+                }
+            };
+            if x > 0 {
+                visit(p - 1);
+            }
+            if x + 1 < w {
+                visit(p + 1);
+            }
+            if y > 0 {
+                visit(p - w);
+            }
+            if y + 1 < h {
+                visit(p + w);
+            }
+        }
+        if island.len() <= max && !border {
+            for &p in &island {
+                out[p] = true;
+            }
+        }
+    }
+    out
 }
 
 #[derive(Default)]
@@ -388,7 +458,7 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
                 continue;
             }
             let Some(z) = s.depth(i) else {
-                scan.invalid += 1;
+                scan.invalid += !s.bridged[i] as usize;
                 continue;
             };
             let d_interp = l0 * p[0].2 + l1 * p[1].2 + l2 * p[2].2;
@@ -436,6 +506,52 @@ mod tests {
             }
         }
         d
+    }
+
+    #[test]
+    fn adaptive_bridges_speckles_but_not_large_holes() {
+        let (w, h) = (120, 90);
+        let clean = plane(w, h);
+        let mut d = clean.clone();
+        // Single-pixel speckles on a grid, and one 20×20 hole.
+        for v in (5..h - 5).step_by(7) {
+            for u in (5..w - 5).step_by(7) {
+                d.set(u, v, 0.0);
+            }
+        }
+        for v in 40..60 {
+            for u in 60..80 {
+                d.set(u, v, 0.0);
+            }
+        }
+        let cfg = MeshConfig::default();
+        let (speckled, _) = adaptive_mesh(&d, &cam(), None, &cfg);
+        let (plain, _) = adaptive_mesh(&clean, &cam(), None, &cfg);
+        assert!(
+            speckled.triangles.len() < 3 * plain.triangles.len() + 200,
+            "{} triangles with speckles vs {} without",
+            speckled.triangles.len(),
+            plain.triangles.len()
+        );
+        // No triangle covers the large hole's centre.
+        let centre = [70.0f32, 50.0];
+        let to_px = |p: [f32; 3]| {
+            let c = cam();
+            [
+                (p[0] / p[2]) as f64 * c.fx + c.cx,
+                (p[1] / p[2]) as f64 * c.fy + c.cy,
+            ]
+        };
+        for t in &speckled.triangles {
+            let q = t.map(|i| to_px(speckled.vertices[i as usize]));
+            let side = |a: [f64; 2], b: [f64; 2]| {
+                (b[0] - a[0]) * (centre[1] as f64 - a[1])
+                    - (b[1] - a[1]) * (centre[0] as f64 - a[0])
+            };
+            let s = [side(q[0], q[1]), side(q[1], q[2]), side(q[2], q[0])];
+            let inside = s.iter().all(|v| *v > 0.0) || s.iter().all(|v| *v < 0.0);
+            assert!(!inside, "a triangle spans the 20×20 hole: {q:?}");
+        }
     }
 
     #[test]
