@@ -149,12 +149,16 @@ fn pipeline_run(
         cmd.arg("--no-rerun");
     }
     restrict_to_cores(&mut cmd, cores);
-    let status = cmd
-        .status()
+    let run = cmd
+        .output()
         .map_err(|e| Error::Invalid(format!("cannot start {}: {e}", cfg.exe.display())))?;
-    if !status.success() {
+    if !run.status.success() {
+        let err = String::from_utf8_lossy(&run.stderr);
+        let tail: Vec<&str> = err.lines().rev().take(5).collect();
         return Err(Error::Invalid(format!(
-            "bench run {tag} ({inpainter}) failed with {status}"
+            "bench run {tag} ({inpainter}) failed with {}: {}",
+            run.status,
+            tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
         )));
     }
     let text = std::fs::read_to_string(&summary).map_err(|e| Error::io(&summary, e))?;
