@@ -240,3 +240,45 @@ fn the_demo_writes_a_recording_and_an_output_log_with_the_shipped_model() {
         String::from_utf8_lossy(&verify.stderr)
     );
 }
+
+#[test]
+fn bench_writes_every_stage_and_pipeline_figure_as_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let json_path = dir.path().join("bench.json");
+    run_ok(
+        bin()
+            .args([
+                "bench",
+                "--frames",
+                "2",
+                "--rss-frames",
+                "2",
+                "4",
+                "--budget",
+                "0.01",
+            ])
+            .arg("--work-dir")
+            .arg(dir.path().join("work"))
+            .arg("--json")
+            .arg(&json_path),
+    );
+    let b: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
+    let num = |path: &[&str]| {
+        let mut v = &b;
+        for k in path {
+            v = &v[*k];
+        }
+        v.as_f64()
+            .unwrap_or_else(|| panic!("{path:?} missing in {b:#}"))
+    };
+    assert!(num(&["read_decode", "frames_per_s"]) > 0.0);
+    assert!(num(&["reproject_2048x1024", "over_memcpy_floor"]) > 0.0);
+    assert!(num(&["gan", "frame_1242x375_3holes_ms"]) > 0.0);
+    assert!(num(&["mesh_1242x375", "adaptive_triangles"]) > 0.0);
+    for run in ["gan_1_core", "no_inpaint"] {
+        assert_eq!(num(&["pipeline_1242x375", run, "frames"]), 2.0, "{run}");
+    }
+    assert!(num(&["pipeline_1242x375", "speedup_all_cores_over_1"]) > 0.0);
+    assert!(num(&["memory_320x160", "rerun_and_mcap", "long_over_short"]) > 0.0);
+}

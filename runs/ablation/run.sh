@@ -4,7 +4,7 @@
 # The three run side by side, one thread each.
 set -e
 BIN=${BIN:-depthfill}
-STEPS=${STEPS:-1000}
+STEPS=${STEPS:-800}
 train() {
   RAYON_NUM_THREADS=1 nice -n 19 "$BIN" train --out runs/ablation/$1 --variant $1 --width 8 --size 128 \
     --steps $STEPS --lr 4e-4 --checkpoint-every 200 --synth-scenes 100 --seed 0 $RESUME \

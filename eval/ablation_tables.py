@@ -1,0 +1,53 @@
+"""The paper's Tables 1 and 2 from a `depthfill eval` results.json of the ablation models.
+
+usage: python3 eval/ablation_tables.py eval/ablation/results.json > eval/ablation/tables.md
+
+Methods named gan:runs/ablation/VARIANT/... or gan:runs/urban-v1/... (the `full` variant) are
+labelled by variant; classical methods keep their names. Table 1: MSE (0-255 scale, as the
+paper reports it) and VE; Table 2: the surface-normal histogram distances.
+"""
+import json
+import sys
+
+ORDER = ["ca", "ca-vl", "sa-vl", "full"]
+
+
+def label(method):
+    if not method.startswith("gan:"):
+        return method
+    path = method[4:]
+    for v in ORDER:
+        if f"/ablation/{v}/" in path:
+            return v
+    return "full" if "urban-v1" in path else path
+
+
+def rows(results):
+    out = [(label(r["method"]), r) for r in results]
+    rank = {v: i for i, v in enumerate(ORDER)}
+    return sorted(out, key=lambda x: (rank.get(x[0], len(ORDER)), x[0]))
+
+
+def main():
+    data = json.load(open(sys.argv[1]))
+    print("### Table 1 analogue: reconstruction error in the holes\n")
+    for name, results in sorted(data.items()):
+        print(f"**{name}**\n")
+        print("| variant | MSE (0–255) | MSE px² | MAE px | VE |")
+        print("|---|---|---|---|---|")
+        for lab, r in rows(results):
+            print(f"| {lab} | {r['mse_255']:.2f} | {r['mse_px2']:.3f} | {r['mae_px']:.3f} | {r['ve']:.4f} |")
+        print()
+    print("### Table 2 analogue: surface-normal distributions, generated vs ground truth\n")
+    for name, results in sorted(data.items()):
+        print(f"**{name}**\n")
+        print("| variant | JS ↓ | KL ↓ | W1 ↓ | HI ↑ | corr ↑ |")
+        print("|---|---|---|---|---|---|")
+        for lab, r in rows(results):
+            s = r["surface"]
+            print(f"| {lab} | {s['js']:.4f} | {s['kl']:.4f} | {s['wasserstein']:.4f} | {s['intersection']:.3f} | {s['correlation']:.3f} |")
+        print()
+
+
+if __name__ == "__main__":
+    main()
