@@ -31,15 +31,15 @@ fn the_seeds_reach_frame_assembly() {
     }
 }
 
-#[test]
-fn message_corpus_and_mutants_never_panic() {
+/// The corpus and `mutants` seeded mutants of it run without a panic.
+fn never_panics(target: Target, mutants: u64) {
     let scratch = tempfile::tempdir().unwrap();
     let found = fuzz::campaign(
-        Target::Message,
-        &corpus(Target::Message),
-        20_000,
+        target,
+        &corpus(target),
+        mutants,
         7,
-        &scratch.path().join("x"),
+        &scratch.path().join("input.mcap"),
         |_| {},
     );
     let report: Vec<String> = found.iter().map(|f| f.panic.clone()).collect();
@@ -47,16 +47,11 @@ fn message_corpus_and_mutants_never_panic() {
 }
 
 #[test]
+fn message_corpus_and_mutants_never_panic() {
+    never_panics(Target::Message, 20_000);
+}
+
+#[test]
 fn log_corpus_and_mutants_never_panic() {
-    let scratch = tempfile::tempdir().unwrap();
-    let found = fuzz::campaign(
-        Target::Log,
-        &corpus(Target::Log),
-        1_000,
-        7,
-        &scratch.path().join("x.mcap"),
-        |_| {},
-    );
-    let report: Vec<String> = found.iter().map(|f| f.panic.clone()).collect();
-    assert!(found.is_empty(), "{report:?}");
+    never_panics(Target::Log, 1_000);
 }

@@ -1,0 +1,54 @@
+"""Markdown tables from `depthfill bench --json FILE`, with each issue target beside its figure.
+
+usage: python3 eval/bench_table.py eval/bench_pipeline.json
+"""
+import json
+import sys
+
+
+def main():
+    b = json.load(open(sys.argv[1]))
+    p = b["pipeline_1242x375"]
+    cores = b["cores"]
+    full = p[f"gan_{cores}_cores"]
+    one = p["gan_1_core"]
+    bare = p["no_inpaint"]
+    g = b["gan"]
+    r = b["reproject_2048x1024"]
+    ok = lambda c: "met" if c else "**not met**"
+    print("| figure | measured | target |")
+    print("|---|---|---|")
+    print(f"| MCAP read + decode (1242×375 synth log) | {b['read_decode']['mb_per_s']:.0f} MB/s, {b['read_decode']['frames_per_s']:.0f} frames/s | |")
+    print(f"| reprojection 2048×1024 | {r['mpixel_per_s']:.0f} Mpixel/s, {r['over_memcpy_floor']:.2f}× its memcpy floor ({r['memcpy_floor_ms']:.1f} ms) | ≤ 3×: {ok(r['over_memcpy_floor'] <= 3)} |")
+    m = b["mesh_1242x375"]
+    print(f"| grid mesh 1242×375 (exact background) | {m['grid_mpixel_per_s']:.1f} Mpixel/s, {m['grid_triangles']} triangles | |")
+    print(f"| adaptive mesh 1242×375 (exact background) | {m['adaptive_mpixel_per_s']:.2f} Mpixel/s, {m['adaptive_triangles']} triangles, mean depth deviation {100 * m['adaptive_mean_depth_deviation']:.2f} % | |")
+    f = b["fill_1242x375_3holes"]
+    print(f"| harmonic / Telea fill, 3 car-sized holes ({f['hole_pixels']} px) | {f['harmonic_ms']:.0f} ms / {f['telea_ms']:.0f} ms | |")
+    size = next(k for k in g if k.startswith("region_"))
+    print(f"| GAN, one {size[7:-3]} region | {g[size]:.0f} ms | |")
+    print(f"| GAN, 1242×375 frame with 3 car-sized holes | {g['frame_1242x375_3holes_ms']:.0f} ms | ≤ 250 ms: {ok(g['frame_1242x375_3holes_ms'] <= 250)} |")
+    print(f"| GAN, 2048×1024 frame with 3 car-sized holes | {g['frame_2048x1024_3holes_ms']:.0f} ms | |")
+    print(f"| pipeline, shipped GAN, Rerun + MCAP, {cores} cores | {full['frames_per_s']:.2f} frames/s | ≥ 4: {ok(full['frames_per_s'] >= 4)} |")
+    print(f"| pipeline, the same on 1 core | {one['frames_per_s']:.2f} frames/s ({p['speedup_all_cores_over_1']:.2f}× from 1 to {cores} cores) | scales with cores |")
+    print(f"| pipeline without the inpainting stage (`--inpainter none`) | {bare['frames_per_s']:.2f} frames/s | |")
+    print(f"| everything but inpainting, over inpainting (stage seconds) | {p['other_stages_over_inpaint']:.2f} | ≤ 0.10: {ok(p['other_stages_over_inpaint'] <= 0.10)} |")
+    print()
+    print("Per-stage milliseconds per frame (work done in each stage's thread, not waits):\n")
+    print("| run | read | inpaint | geometry | sinks | wall s | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|")
+    for name, run in [(f"GAN, {cores} cores", full), ("GAN, 1 core", one), ("no inpainting", bare)]:
+        s = run["ms_per_frame"]
+        print(f"| {name} | {s['read']:.0f} | {s['inpaint']:.0f} | {s['geometry']:.0f} | {s['sinks']:.0f} | {run['wall_s']:.1f} | {run['peak_rss_mib']:.0f} |")
+    print()
+    mem = b["memory_320x160"]
+    print("| outputs (320×160, `classical:row`) | peak RSS, short log | peak RSS, long log | long / short | target ≤ 1.15 |")
+    print("|---|---|---|---|---|")
+    for name, label in [("mcap_only", "MCAP only"), ("rerun_and_mcap", "Rerun file + MCAP")]:
+        v = mem[name]
+        short, long_ = sorted((k for k in v if k.startswith("peak_rss")), key=lambda k: int(k.split("_")[3]))
+        print(f"| {label} | {v[short]:.1f} MiB ({short.split('_')[3]} frames) | {v[long_]:.1f} MiB ({long_.split('_')[3]} frames) | {v['long_over_short']:.3f} | {ok(v['long_over_short'] <= 1.15)} |")
+
+
+if __name__ == "__main__":
+    main()
