@@ -7,14 +7,13 @@ labelled by variant; classical methods keep their names. Table 1: MSE (0-255 sca
 paper reports it) and VE; Table 2: the surface-normal histogram distances.
 """
 import json
+import re
 import sys
 
 ORDER = ["ca", "ca-vl", "sa-vl", "full"]
 
 
-def label(method):
-    if not method.startswith("gan:"):
-        return method
+def variant(method):
     path = method[4:]
     for v in ORDER:
         if f"/ablation/{v}/" in path:
@@ -22,10 +21,25 @@ def label(method):
     return "full" if "urban-v1" in path else path
 
 
+def label(method):
+    """`variant @ step` for GAN snapshots, the method name otherwise."""
+    if not method.startswith("gan:"):
+        return method
+    m = re.search(r"generator_step0*(\d+)", method)
+    return f"{variant(method)} @ {m.group(1)}" if m else variant(method)
+
+
 def rows(results):
-    out = [(label(r["method"]), r) for r in results]
     rank = {v: i for i, v in enumerate(ORDER)}
-    return sorted(out, key=lambda x: (rank.get(x[0], len(ORDER)), x[0]))
+
+    def key(r):
+        m = r["method"]
+        if not m.startswith("gan:"):
+            return (len(ORDER), 0, m)
+        step = re.search(r"generator_step0*(\d+)", m)
+        return (rank.get(variant(m), len(ORDER)), int(step.group(1)) if step else 0, m)
+
+    return [(label(r["method"]), r) for r in sorted(results, key=key)]
 
 
 def main():
