@@ -32,12 +32,15 @@ def main():
     print(f"| pipeline, shipped GAN, Rerun + MCAP, {cores} cores | {full['frames_per_s']:.2f} frames/s | ≥ 4: {ok(full['frames_per_s'] >= 4)} |")
     print(f"| pipeline, the same on 1 core | {one['frames_per_s']:.2f} frames/s ({p['speedup_all_cores_over_1']:.2f}× from 1 to {cores} cores) | scales with cores |")
     print(f"| pipeline without the inpainting stage (`--inpainter none`) | {bare['frames_per_s']:.2f} frames/s | |")
+    nm = p["gan_no_mesh"]
+    print(f"| pipeline, shipped GAN, Rerun + MCAP, `--mesh none` | {nm['frames_per_s']:.2f} frames/s | |")
     print(f"| everything but inpainting, over inpainting (stage seconds) | {p['other_stages_over_inpaint']:.2f} | ≤ 0.10: {ok(p['other_stages_over_inpaint'] <= 0.10)} |")
     print()
     print("Per-stage milliseconds per frame (work done in each stage's thread, not waits):\n")
     print("| run | read | inpaint | geometry | sinks | wall s | peak RSS MiB |")
     print("|---|---|---|---|---|---|---|")
-    for name, run in [(f"GAN, {cores} cores", full), ("GAN, 1 core", one), ("no inpainting", bare)]:
+    for name, run in [(f"GAN, {cores} cores", full), ("GAN, 1 core", one), ("no inpainting", bare),
+                      ("GAN, no meshing", p["gan_no_mesh"])]:
         s = run["ms_per_frame"]
         print(f"| {name} | {s['read']:.0f} | {s['inpaint']:.0f} | {s['geometry']:.0f} | {s['sinks']:.0f} | {run['wall_s']:.1f} | {run['peak_rss_mib']:.0f} |")
     print()

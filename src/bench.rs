@@ -131,6 +131,7 @@ fn pipeline_run(
     inpainter: &str,
     cores: usize,
     rerun: bool,
+    extra: &[&str],
     tag: &str,
 ) -> Result<RunSummary> {
     let out = cfg.work_dir.join(format!("{tag}.mcap"));
@@ -143,6 +144,7 @@ fn pipeline_run(
         .arg(log);
     cmd.args(["--inpainter", inpainter, "--no-progress", "--out"]);
     cmd.arg(&out).arg("--summary-json").arg(&summary);
+    cmd.args(extra);
     if rerun {
         cmd.arg("--rrd").arg(&rrd);
     } else {
@@ -336,11 +338,21 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     let model = format!("gan:{}", cfg.model.display());
     let mut p = Map::new();
     progress("pipeline: shipped model, Rerun + MCAP, all cores");
-    let full = pipeline_run(cfg, &log, &model, cores, true, "full")?;
+    let full = pipeline_run(cfg, &log, &model, cores, true, &[], "full")?;
     progress("pipeline: shipped model, Rerun + MCAP, one core");
-    let one = pipeline_run(cfg, &log, &model, 1, true, "one_core")?;
+    let one = pipeline_run(cfg, &log, &model, 1, true, &[], "one_core")?;
     progress("pipeline: without the inpainting stage");
-    let bare = pipeline_run(cfg, &log, "none", cores, true, "no_inpaint")?;
+    let bare = pipeline_run(cfg, &log, "none", cores, true, &[], "no_inpaint")?;
+    progress("pipeline: shipped model, Rerun + MCAP, no meshing");
+    let no_mesh = pipeline_run(
+        cfg,
+        &log,
+        &model,
+        cores,
+        true,
+        &["--mesh", "none"],
+        "no_mesh",
+    )?;
     let fps =
         |s: &RunSummary| s.frames_written as f64 / s.seconds.get("wall").copied().unwrap_or(1.0);
     let inpaint_s = full.seconds.get("inpaint").copied().unwrap_or(0.0);
@@ -355,6 +367,7 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     p.insert(format!("gan_{cores}_cores"), pipeline_figures(&full));
     p.insert("gan_1_core".into(), pipeline_figures(&one));
     p.insert("no_inpaint".into(), pipeline_figures(&bare));
+    p.insert("gan_no_mesh".into(), pipeline_figures(&no_mesh));
     p.insert(
         "speedup_all_cores_over_1".into(),
         (fps(&full) / fps(&one)).into(),
@@ -368,8 +381,24 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     progress("memory against log length");
     let mut mem = Map::new();
     for (rerun, name) in [(false, "mcap_only"), (true, "rerun_and_mcap")] {
-        let a = pipeline_run(cfg, &log_short, "classical:row", cores, rerun, "rss_short")?;
-        let b = pipeline_run(cfg, &log_long, "classical:row", cores, rerun, "rss_long")?;
+        let a = pipeline_run(
+            cfg,
+            &log_short,
+            "classical:row",
+            cores,
+            rerun,
+            &[],
+            "rss_short",
+        )?;
+        let b = pipeline_run(
+            cfg,
+            &log_long,
+            "classical:row",
+            cores,
+            rerun,
+            &[],
+            "rss_long",
+        )?;
         let (ra, rb) = (a.peak_rss_mib.unwrap_or(0.0), b.peak_rss_mib.unwrap_or(0.0));
         mem.insert(
             name.into(),
