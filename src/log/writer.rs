@@ -20,6 +20,9 @@ impl Ros2Writer {
         let file = File::create(path).map_err(|e| Error::io(path, e))?;
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            // Level 1: point clouds of floats barely compress further at higher levels,
+            // and the default level made compression the costliest output step.
+            .compression_level(1)
             .profile("ros2")
             .library(library)
             .create(BufWriter::new(file))
