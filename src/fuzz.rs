@@ -303,16 +303,7 @@ pub fn seeds(target: Target) -> Vec<(String, Vec<u8>)> {
     };
     let disp: &'static [u8] = Box::leak(disp.into_boxed_slice());
     let mask: &'static [u8] = Box::leak(mask.into_boxed_slice());
-    let dimg = ros2::DisparityImage {
-        header: header.clone(),
-        image: image("32FC1", w * 4, disp),
-        f: 400.0,
-        t: 0.3,
-        valid_window: ros2::RegionOfInterest::default(),
-        min_disparity: 0.0,
-        max_disparity: 64.0,
-        delta_d: 0.1,
-    };
+    let dimg = ros2::DisparityImage::new(image("32FC1", w * 4, disp), 400.0, 0.3, 64.0);
     let cam =
         crate::StereoCamera::from_f_t(400.0, 0.3, w as usize, h as usize).expect("valid camera");
     let info = ros2::camera_info_for(&cam, w as usize, h as usize, header.clone(), true);

@@ -53,16 +53,7 @@ fn disparity_sized(stamp: u64, w: u32, h: u32, encoding: &str, values: &[f32], s
         step,
         data: &data,
     };
-    let m = ros2::DisparityImage {
-        header: header(stamp),
-        image,
-        f: 400.0,
-        t: 0.3,
-        valid_window: ros2::RegionOfInterest::default(),
-        min_disparity: 0.0,
-        max_disparity: 64.0,
-        delta_d: 0.1,
-    };
+    let m = ros2::DisparityImage::new(image, 400.0, 0.3, 64.0);
     Msg {
         topic: "/disparity",
         schema: ros2::DISPARITY_NAME,

@@ -668,6 +668,87 @@ mod tests {
         assert!(e.contains("/nope is not in the log"), "{e}");
     }
 
+    fn message(id: u16, topic: &str, schema: &str, data: Vec<u8>) -> mcap::Message<'static> {
+        mcap::Message {
+            channel: std::sync::Arc::new(mcap::Channel {
+                id,
+                topic: topic.into(),
+                schema: Some(std::sync::Arc::new(mcap::Schema {
+                    id,
+                    name: schema.into(),
+                    encoding: "ros2msg".into(),
+                    data: std::borrow::Cow::Borrowed(b""),
+                })),
+                message_encoding: "cdr".into(),
+                metadata: Default::default(),
+            }),
+            sequence: 0,
+            log_time: 0,
+            publish_time: 0,
+            data: std::borrow::Cow::Owned(data),
+        }
+    }
+
+    fn header(stamp: u64) -> ros2::Header {
+        ros2::Header {
+            stamp: ros2::Time::from_nanos(stamp),
+            frame_id: "cam".into(),
+        }
+    }
+
+    /// A 2×1 mask with only pixel `on` set.
+    fn mask_msg(stamp: u64, on: usize) -> mcap::Message<'static> {
+        let mut data = vec![0u8; 2];
+        data[on] = 255;
+        let img = ros2::Image {
+            header: header(stamp),
+            height: 1,
+            width: 2,
+            encoding: "mono8".into(),
+            is_bigendian: 0,
+            step: 2,
+            data: &data,
+        };
+        message(2, "/mask", ros2::IMAGE_NAME, ros2::encode(&img))
+    }
+
+    fn disparity_msg(stamp: u64) -> mcap::Message<'static> {
+        let data: Vec<u8> = [10f32, 11.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let image = ros2::Image {
+            header: header(stamp),
+            height: 1,
+            width: 2,
+            encoding: "32FC1".into(),
+            is_bigendian: 0,
+            step: 8,
+            data: &data,
+        };
+        let m = ros2::DisparityImage::new(image, 400.0, 0.3, 64.0);
+        message(1, "/disparity", ros2::DISPARITY_NAME, ros2::encode(&m))
+    }
+
+    #[test]
+    fn a_disparity_takes_the_closest_mask_even_when_it_arrives_later() {
+        let chs = [
+            ch(1, "/disparity", ros2::DISPARITY_NAME),
+            ch(2, "/mask", ros2::IMAGE_NAME),
+        ];
+        let mut a = Assembler::new(AssemblerConfig::default(), Some(&chs)).unwrap();
+        // Within the 5 ms tolerance both masks qualify; the one at the same stamp must win.
+        a.push(&mask_msg(1_000_000, 0));
+        a.push(&disparity_msg(2_000_000));
+        a.push(&mask_msg(2_000_000, 1));
+        a.finish();
+        let frames: Vec<Frame> = std::iter::from_fn(|| a.pop())
+            .filter_map(|e| match e {
+                Event::Frame(f) => Some(f),
+                Event::Skipped { .. } => None,
+            })
+            .collect();
+        assert_eq!(frames.len(), 1);
+        assert_eq!(frames[0].mask.as_ref().unwrap().data, vec![0, 255]);
+    }
+
     #[test]
     fn closest_respects_the_tolerance() {
         assert_eq!(closest([100u64, 205, 300].into_iter(), 200, 10), Some(1));

@@ -65,6 +65,27 @@ pub struct DisparityImage<'a> {
     pub delta_d: f32,
 }
 
+impl<'a> DisparityImage<'a> {
+    /// A disparity image with focal length `f` (px) and baseline `t` (m), its header's copy
+    /// of the image's, the whole image valid and a 0–`max_disparity` search range in 1/16 px.
+    pub fn new(image: Image<'a>, f: f32, t: f32, max_disparity: f32) -> Self {
+        DisparityImage {
+            header: image.header.clone(),
+            valid_window: RegionOfInterest {
+                width: image.width,
+                height: image.height,
+                ..RegionOfInterest::default()
+            },
+            image,
+            f,
+            t,
+            min_disparity: 0.0,
+            max_disparity,
+            delta_d: 1.0 / 16.0,
+        }
+    }
+}
+
 /// `sensor_msgs/msg/CameraInfo`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CameraInfo {
