@@ -17,7 +17,6 @@ use crate::geometry::{self, MeshConfig};
 use crate::inpaint::classical::{Harmonic, Telea};
 use crate::inpaint::gan::GanInpainter;
 use crate::inpaint::Inpainter;
-use crate::log::assemble::Event;
 use crate::log::{Assembler, AssemblerConfig, LogReader};
 use crate::pipeline::RunSummary;
 use crate::synth::{self, Sequence, Split, SynthConfig};
@@ -102,24 +101,16 @@ fn read_decode(log: &Path) -> Result<(usize, f64)> {
     let channels = reader.channels();
     let mut asm = Assembler::new(AssemblerConfig::default(), channels.as_deref())?;
     let mut frames = 0;
-    let mut count = |asm: &mut Assembler| {
-        while let Some(ev) = asm.pop() {
-            if let Event::Frame(f) = ev {
-                std::hint::black_box(&f);
-                frames += 1;
-            }
-        }
-    };
     for msg in reader.messages()? {
         let msg = msg.map_err(|fault| Error::Mcap {
             path: log.to_path_buf(),
             err: fault.err,
         })?;
         asm.push(&msg);
-        count(&mut asm);
+        frames += asm.discard_ready();
     }
     asm.finish();
-    count(&mut asm);
+    frames += asm.discard_ready();
     Ok((frames, t.elapsed().as_secs_f64()))
 }
 
@@ -164,16 +155,9 @@ fn pipeline_run(
         )));
     }
     let text = std::fs::read_to_string(&summary).map_err(|e| Error::io(&summary, e))?;
-    let s: Value = serde_json::from_str(&text)
-        .map_err(|e| Error::Invalid(format!("{}: {e}", summary.display())))?;
     let _ = std::fs::remove_file(&rrd);
     let _ = std::fs::remove_file(&out);
-    Ok(RunSummary {
-        frames_written: s["frames_written"].as_u64().unwrap_or(0),
-        seconds: serde_json::from_value(s["seconds"].clone()).unwrap_or_default(),
-        peak_rss_mib: s["peak_rss_mib"].as_f64(),
-        ..RunSummary::default()
-    })
+    serde_json::from_str(&text).map_err(|e| Error::Invalid(format!("{}: {e}", summary.display())))
 }
 
 #[cfg(target_os = "linux")]

@@ -86,6 +86,16 @@ impl Grid<f32> {
     pub fn valid_count(&self) -> usize {
         self.data.iter().filter(|d| **d > 0.0).count()
     }
+    /// A copy with the pixels set in `mask` (same size) made invalid.
+    pub fn without(&self, mask: &Grid<u8>) -> Self {
+        let mut out = self.clone();
+        for (v, m) in out.data.iter_mut().zip(&mask.data) {
+            if *m != 0 {
+                *v = 0.0;
+            }
+        }
+        out
+    }
     /// (min, max) over valid pixels, None when none is valid.
     pub fn valid_range(&self) -> Option<(f32, f32)> {
         let mut it = self.data.iter().copied().filter(|d| *d > 0.0);

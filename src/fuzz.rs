@@ -52,7 +52,13 @@ const KINDS: [(&str, &str); 5] = [
     (crate::log::foxglove::CAMERA_CALIBRATION_NAME, "protobuf"),
 ];
 
-fn channel(id: u16, topic: &str, schema: &str, encoding: &str) -> Arc<mcap::Channel<'static>> {
+/// A channel as a log would declare it, schema text left out (the decoders do not read it).
+pub(crate) fn channel(
+    id: u16,
+    topic: &str,
+    schema: &str,
+    encoding: &str,
+) -> Arc<mcap::Channel<'static>> {
     Arc::new(mcap::Channel {
         id,
         topic: topic.into(),
@@ -70,15 +76,6 @@ fn channel(id: u16, topic: &str, schema: &str, encoding: &str) -> Arc<mcap::Chan
         message_encoding: encoding.into(),
         metadata: BTreeMap::new(),
     })
-}
-
-/// Frames among the assembler's pending events.
-fn drain(asm: &mut Assembler) -> usize {
-    let mut frames = 0;
-    while let Some(ev) = asm.pop() {
-        frames += matches!(ev, crate::log::assemble::Event::Frame(_)) as usize;
-    }
-    frames
 }
 
 /// Decodes one message of the kind `data[0]` selects (bit 7: on the mask topic) and
@@ -112,7 +109,7 @@ pub fn message(data: &[u8]) -> usize {
     };
     asm.push(&msg);
     asm.finish();
-    drain(&mut asm)
+    asm.discard_ready()
 }
 
 /// Reads `data` as an MCAP file (written to `scratch`) and assembles its frames; returns
@@ -138,10 +135,10 @@ pub fn log(data: &[u8], scratch: &Path) -> usize {
             Err(f) if f.skipped_chunk.is_some() => continue,
             Err(_) => break,
         }
-        frames += drain(&mut asm);
+        frames += asm.discard_ready();
     }
     asm.finish();
-    frames + drain(&mut asm)
+    frames + asm.discard_ready()
 }
 
 /// Values that sit on the boundaries decoders get wrong.

@@ -90,7 +90,8 @@ seeded random 64×64 and 128×128 holes over valid ground truth.")]
 depthfill bench --json eval/bench_pipeline.json\n  \
 depthfill bench --frames 100 --model runs/full/generator_step0004000.safetensors\n\n\
 Pipeline figures come from child `depthfill run` processes on a synth 1242×375 log with the \
-Rerun and MCAP outputs on: with all cores, pinned to one core, and with --inpainter none.")]
+Rerun and MCAP outputs on: with all cores, pinned to one core, with --inpainter none and with \
+--mesh none.")]
     Bench(BenchArgs),
 }
 

@@ -39,7 +39,7 @@ pub struct RunOptions {
 }
 
 /// What a run did, for the final report and for tests.
-#[derive(Clone, Debug, Default, serde::Serialize)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct RunSummary {
     pub frames_read: u64,
     /// Frames whose mask had pixels and that went through the inpainter.

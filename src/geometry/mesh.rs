@@ -273,7 +273,7 @@ pub fn adaptive_mesh(
     let mut index = vec![u32::MAX; w * h];
     let (mut dev_sum, mut dev_n, mut dev_max) = (0f64, 0usize, 0f32);
     let faces: Vec<[usize; 3]> = tri.inner_faces().map(|f| f.positions().map(pix)).collect();
-    let kept: Vec<Option<Scan>> = faces
+    let kept: Vec<Option<(Scan, [f32; 3])>> = faces
         .par_iter()
         .map(|&t| {
             let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
@@ -293,14 +293,13 @@ pub fn adaptive_mesh(
                 return None;
             }
             let scan = scan_triangle(&s, w, t, f32::INFINITY, f32::INFINITY);
-            (scan.invalid == 0).then_some(scan)
+            (scan.invalid == 0).then_some((scan, z))
         })
         .collect();
     for (&t, scan) in faces.iter().zip(kept) {
-        let Some(scan) = scan else {
+        let Some((scan, z)) = scan else {
             continue;
         };
-        let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
         dev_sum += scan.dev_sum;
         dev_n += scan.covered;
         dev_max = dev_max.max(scan.dev_max);

@@ -400,13 +400,7 @@ mod tests {
 
     /// `d` with the hole's pixels removed, as an inpainter receives it.
     fn punch(d: &Disparity, hole: &Mask) -> Disparity {
-        let mut out = d.clone();
-        for (v, m) in out.data.iter_mut().zip(&hole.data) {
-            if *m != 0 {
-                *v = 0.0;
-            }
-        }
-        out
+        d.without(hole)
     }
 
     fn max_abs_diff(a: &Disparity, b: &Disparity) -> f32 {

@@ -30,13 +30,7 @@ impl Inpainter for RemoveOnly {
     }
     fn inpaint(&self, disparity: &Disparity, hole: &Mask) -> Result<Disparity> {
         check_inputs(disparity, hole)?;
-        let mut out = disparity.clone();
-        for (v, m) in out.data.iter_mut().zip(&hole.data) {
-            if *m != 0 {
-                *v = 0.0;
-            }
-        }
-        Ok(out)
+        Ok(disparity.without(hole))
     }
 }
 

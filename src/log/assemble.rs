@@ -325,6 +325,16 @@ impl Assembler {
         self.out.pop_front()
     }
 
+    /// Discards the events ready so far; returns how many of them were frames (for
+    /// benchmarks and fuzzing, which only count).
+    pub fn discard_ready(&mut self) -> usize {
+        let mut frames = 0;
+        while let Some(ev) = self.out.pop_front() {
+            frames += matches!(ev, Event::Frame(_)) as usize;
+        }
+        frames
+    }
+
     fn on_disparity(
         &mut self,
         msg: &mcap::Message,
@@ -670,18 +680,7 @@ mod tests {
 
     fn message(id: u16, topic: &str, schema: &str, data: Vec<u8>) -> mcap::Message<'static> {
         mcap::Message {
-            channel: std::sync::Arc::new(mcap::Channel {
-                id,
-                topic: topic.into(),
-                schema: Some(std::sync::Arc::new(mcap::Schema {
-                    id,
-                    name: schema.into(),
-                    encoding: "ros2msg".into(),
-                    data: std::borrow::Cow::Borrowed(b""),
-                })),
-                message_encoding: "cdr".into(),
-                metadata: Default::default(),
-            }),
+            channel: crate::fuzz::channel(id, topic, schema, "cdr"),
             sequence: 0,
             log_time: 0,
             publish_time: 0,

@@ -163,8 +163,8 @@ impl ChunkedMessages {
         let mut buf = vec![0u8; index.chunk_length as usize];
         self.file.seek(SeekFrom::Start(index.chunk_start_offset))?;
         self.file.read_exact(&mut buf)?;
-        // The decompressor allocates the size the chunk header claims: bound it first.
-        // Layout: opcode, record length, start time, end time, uncompressed size.
+        // The chunk header's claimed decompressed size is refused above the limit before any
+        // decompression. Layout: opcode, record length, start time, end time, uncompressed size.
         let claimed = buf
             .get(25..33)
             .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
@@ -268,10 +268,10 @@ mod tests {
     use super::*;
     use std::collections::BTreeMap;
 
-    /// An uncompressed, indexed log: one message per chunk, payloads `[k; 64]`.
-    fn log(path: &Path, n: u8) {
+    /// An indexed log: one message per chunk, payloads `[k; 64]`.
+    fn log(path: &Path, n: u8, compression: Option<mcap::Compression>) {
         let mut w = mcap::WriteOptions::new()
-            .compression(None)
+            .compression(compression)
             .chunk_size(Some(16))
             .create(std::io::BufWriter::new(File::create(path).unwrap()))
             .unwrap();
@@ -288,12 +288,26 @@ mod tests {
         w.finish().unwrap();
     }
 
+    /// The first payload byte of every message read, and the one fault met.
+    fn read_back(p: &Path) -> (Vec<u8>, ReadFault) {
+        let mut payloads = Vec::new();
+        let mut faults = Vec::new();
+        for m in LogReader::open(p).unwrap().messages().unwrap() {
+            match m {
+                Ok(m) => payloads.push(m.data[0]),
+                Err(f) => faults.push(f),
+            }
+        }
+        assert_eq!(faults.len(), 1, "{faults:?}");
+        (payloads, faults.remove(0))
+    }
+
     #[test]
     fn a_record_claiming_a_huge_length_inside_a_chunk_costs_that_chunk_only() {
         // Found by the `log` fuzz target: the length was allocated before it was checked.
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("huge.mcap");
-        log(&p, 4);
+        log(&p, 4, None);
         let mut bytes = std::fs::read(&p).unwrap();
         // Message record: opcode, length (u64), channel, sequence, two times, payload.
         let payload = bytes.windows(64).position(|w| w == [2u8; 64]).unwrap();
@@ -301,13 +315,32 @@ mod tests {
         assert_eq!(bytes[len_at - 1], mcap::records::op::MESSAGE);
         bytes[len_at..len_at + 8].copy_from_slice(&(1u64 << 62).to_le_bytes());
         std::fs::write(&p, &bytes).unwrap();
-        let items: Vec<_> = LogReader::open(&p).unwrap().messages().unwrap().collect();
-        let payloads: Vec<u8> = items
-            .iter()
-            .filter_map(|m| m.as_ref().ok().map(|m| m.data[0]))
-            .collect();
+        let (payloads, fault) = read_back(&p);
         assert_eq!(payloads, vec![1, 3, 4]);
-        let fault = items.iter().find_map(|m| m.as_ref().err()).unwrap();
         assert!(fault.skipped_chunk.is_some(), "{fault}");
+    }
+
+    #[test]
+    fn a_chunk_claiming_a_huge_decompressed_size_costs_that_chunk_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("claim.mcap");
+        log(&p, 3, Some(mcap::Compression::Zstd));
+        let mut bytes = std::fs::read(&p).unwrap();
+        // The first chunk holding a message (payload 1); its header holds start time, end
+        // time, then the uncompressed size.
+        let summary = LogReader::open(&p).unwrap().summary.unwrap();
+        let at = summary
+            .chunk_indexes
+            .iter()
+            .filter(|c| !c.message_index_offsets.is_empty())
+            .map(|c| c.chunk_start_offset as usize)
+            .min()
+            .unwrap();
+        assert_eq!(bytes[at], mcap::records::op::CHUNK);
+        bytes[at + 25..at + 33].copy_from_slice(&(1u64 << 62).to_le_bytes());
+        std::fs::write(&p, &bytes).unwrap();
+        let (payloads, fault) = read_back(&p);
+        assert_eq!(payloads, vec![2, 3]);
+        assert_eq!(fault.skipped_chunk, Some(at as u64), "{fault}");
     }
 }

@@ -213,18 +213,8 @@ impl Inpainter for GanInpainter {
         let (w, h) = (d.width, d.height);
         let n = self.config().size;
         let grown = dilate(hole, self.dilate);
-        let mut known = d.clone();
-        for (v, m) in known.data.iter_mut().zip(&grown.data) {
-            if *m != 0 {
-                *v = 0.0;
-            }
-        }
-        let mut out = d.clone();
-        for (v, m) in out.data.iter_mut().zip(&hole.data) {
-            if *m != 0 {
-                *v = 0.0;
-            }
-        }
+        let known = d.without(&grown);
+        let mut out = d.without(hole);
         let mut regions = Vec::new();
         let (mut xs, mut ms) = (Vec::new(), Vec::new());
         let mut fallback = Mask::new(w, h);
