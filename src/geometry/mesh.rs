@@ -30,6 +30,9 @@ pub struct MeshConfig {
     /// Adaptive mode: disparity noise (px) the mesh need not follow; deviations below it never
     /// add vertices. 0 for exact data.
     pub noise_px: f32,
+    /// Adaptive mode: the noise floor also rises to this many times the frame's own estimated
+    /// residual noise (`disparity_noise`), so matcher noise does not drive refinement.
+    pub noise_sigmas: f32,
     /// Adaptive mode: spacing of the initial vertex lattice, pixels.
     pub lattice: usize,
     /// Adaptive mode: invalid islands up to this many pixels (stereo speckles) are bridged
@@ -45,6 +48,7 @@ impl Default for MeshConfig {
             depth_jump: 0.05,
             tolerance: 0.005,
             noise_px: 0.25,
+            noise_sigmas: 5.0,
             lattice: 32,
             bridge_px: 16,
             max_depth: 80.0,
@@ -68,6 +72,8 @@ pub struct MeshStats {
     /// Relative depth deviation |Z_mesh − Z_pixel| / Z_pixel.
     pub max_deviation: f32,
     pub mean_deviation: f32,
+    /// The disparity deviation (px) below which refinement ignored a pixel in this frame.
+    pub noise_px: f32,
 }
 
 struct Surface<'a> {
@@ -79,7 +85,17 @@ struct Surface<'a> {
     max_depth: f32,
 }
 
-impl Surface<'_> {
+impl<'a> Surface<'a> {
+    fn new(d: &'a Disparity, cam: &StereoCamera, max_depth: f32) -> Self {
+        Surface {
+            d,
+            bridged: Vec::new(),
+            fb: (cam.fx * cam.baseline) as f32,
+            doffs: cam.doffs as f32,
+            max_depth,
+        }
+    }
+
     #[inline]
     fn depth(&self, i: usize) -> Option<f32> {
         let disp = self.d.data[i];
@@ -114,13 +130,7 @@ pub fn grid_mesh(
     cfg: &MeshConfig,
 ) -> Mesh {
     let (w, h) = (d.width, d.height);
-    let s = Surface {
-        d,
-        bridged: Vec::new(),
-        fb: (cam.fx * cam.baseline) as f32,
-        doffs: cam.doffs as f32,
-        max_depth: cfg.max_depth,
-    };
+    let s = Surface::new(d, cam, cfg.max_depth);
     let mut index = vec![u32::MAX; w * h];
     let mut depth = vec![0f32; w * h];
     let mut mesh = Mesh::default();
@@ -173,44 +183,59 @@ pub fn adaptive_mesh(
     cfg: &MeshConfig,
 ) -> (Mesh, MeshStats) {
     let (w, h) = (d.width, d.height);
-    let mut s = Surface {
-        d,
-        bridged: Vec::new(),
-        fb: (cam.fx * cam.baseline) as f32,
-        doffs: cam.doffs as f32,
-        max_depth: cfg.max_depth,
-    };
-    let valid: Vec<bool> = (0..w * h).map(|i| s.depth(i).is_some()).collect();
+    let mut s = Surface::new(d, cam, cfg.max_depth);
+    // Depth per pixel once (0 = invalid): the seed test reads each pixel five times.
+    let mut depth = vec![0f32; w * h];
+    depth
+        .par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(v, row)| {
+            for (u, z) in row.iter_mut().enumerate() {
+                *z = s.depth(v * w + u).unwrap_or(0.0);
+            }
+        });
+    let valid: Vec<bool> = depth.iter().map(|&z| z > 0.0).collect();
     s.bridged = small_islands(&valid, w, h, cfg.bridge_px);
     let tau = cfg.depth_jump;
     // Seeds: a coarse lattice, the image border every lattice step, and every valid pixel on
     // the outline of a valid region or beside a discontinuity (where no plane continues).
     let step = cfg.lattice.max(2);
     let mut is_vertex = vec![false; w * h];
-    for v in 0..h {
-        for u in 0..w {
-            let i = v * w + u;
-            if !valid[i] {
-                continue;
-            }
-            let lattice = (u % step == 0 || u == w - 1) && (v % step == 0 || v == h - 1);
-            let z = s.depth(i).expect("valid");
-            let mut edge = false;
-            for (du, dv) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
-                let (nu, nv) = (u as i64 + du, v as i64 + dv);
-                if nu < 0 || nv < 0 || nu >= w as i64 || nv >= h as i64 {
+    is_vertex
+        .par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(v, out)| {
+            for (u, seed) in out.iter_mut().enumerate() {
+                let i = v * w + u;
+                let z = depth[i];
+                if z <= 0.0 {
                     continue;
                 }
-                let j = nv as usize * w + nu as usize;
-                match s.depth(j) {
-                    None => edge |= !s.bridged[j],
-                    Some(zj) if jump(z, zj, 1.0, tau) => edge = true,
-                    _ => {}
+                let lattice = (u % step == 0 || u == w - 1) && (v % step == 0 || v == h - 1);
+                let mut edge = false;
+                let mut near = |j: usize| {
+                    let zj = depth[j];
+                    edge |= if zj > 0.0 {
+                        jump(z, zj, 1.0, tau)
+                    } else {
+                        !s.bridged[j]
+                    };
+                };
+                if u > 0 {
+                    near(i - 1);
                 }
+                if u + 1 < w {
+                    near(i + 1);
+                }
+                if v > 0 {
+                    near(i - w);
+                }
+                if v + 1 < h {
+                    near(i + w);
+                }
+                *seed = lattice || edge;
             }
-            is_vertex[i] = lattice || edge;
-        }
-    }
+        });
     let seeds: Vec<Point2<f64>> = (0..w * h)
         .filter(|&i| is_vertex[i])
         .map(|i| Point2::new((i % w) as f64, (i / w) as f64))
@@ -234,15 +259,25 @@ pub fn adaptive_mesh(
         t.sort_unstable();
         (t, face.vertices()[0].fix())
     };
+    let noise_px = cfg.noise_px.max(cfg.noise_sigmas * disparity_noise(d));
+    stats.noise_px = noise_px;
+    // Every face of the final triangulation was scanned in the round that created it; its
+    // coverage and deviation are kept here so the final pass need not scan again.
+    let mut scanned: rustc_hash::FxHashMap<[usize; 3], Coverage> = Default::default();
     let mut pending: Vec<Face> = tri.inner_faces().map(key).collect();
     for _ in 0..64 {
-        let mut inserts: Vec<(usize, spade::handles::FixedVertexHandle)> = pending
+        let results: Vec<(Face, Scan)> = pending
             .par_iter()
-            .filter_map(|&(t, corner)| {
-                let p = scan_triangle(&s, w, t, cfg.tolerance, cfg.noise_px).worst?;
-                (!is_vertex[p]).then_some((p, corner))
-            })
+            .map(|&f| (f, scan_triangle(&s, w, f.0, cfg.tolerance, noise_px)))
             .collect();
+        let mut inserts = Vec::new();
+        scanned.reserve(results.len());
+        for ((t, corner), scan) in results {
+            if let Some(p) = scan.worst.filter(|&p| !is_vertex[p]) {
+                inserts.push((p, corner));
+            }
+            scanned.insert(t, scan.coverage);
+        }
         inserts.sort_unstable_by_key(|x| x.0);
         inserts.dedup_by_key(|x| x.0);
         if inserts.is_empty() {
@@ -273,7 +308,7 @@ pub fn adaptive_mesh(
     let mut index = vec![u32::MAX; w * h];
     let (mut dev_sum, mut dev_n, mut dev_max) = (0f64, 0usize, 0f32);
     let faces: Vec<[usize; 3]> = tri.inner_faces().map(|f| f.positions().map(pix)).collect();
-    let kept: Vec<Option<(Scan, [f32; 3])>> = faces
+    let kept: Vec<Option<(Coverage, [f32; 3])>> = faces
         .par_iter()
         .map(|&t| {
             let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
@@ -292,17 +327,23 @@ pub fn adaptive_mesh(
             {
                 return None;
             }
-            let scan = scan_triangle(&s, w, t, f32::INFINITY, f32::INFINITY);
-            (scan.invalid == 0).then_some((scan, z))
+            let mut sorted = t;
+            sorted.sort_unstable();
+            // Only faces left unscanned when the round limit stopped refinement miss here.
+            let cov = match scanned.get(&sorted) {
+                Some(c) => *c,
+                None => scan_triangle(&s, w, t, f32::INFINITY, f32::INFINITY).coverage,
+            };
+            (cov.invalid == 0).then_some((cov, z))
         })
         .collect();
     for (&t, scan) in faces.iter().zip(kept) {
-        let Some((scan, z)) = scan else {
+        let Some((cov, z)) = scan else {
             continue;
         };
-        dev_sum += scan.dev_sum;
-        dev_n += scan.covered;
-        dev_max = dev_max.max(scan.dev_max);
+        dev_sum += cov.dev_sum;
+        dev_n += cov.covered;
+        dev_max = dev_max.max(cov.dev_max);
         let mut ids = [0u32; 3];
         for k in 0..3 {
             if index[t[k]] == u32::MAX {
@@ -383,20 +424,58 @@ fn small_islands(valid: &[bool], w: usize, h: usize, max: usize) -> Vec<bool> {
     out
 }
 
+/// What a triangle covers, independent of the refinement thresholds.
+#[derive(Clone, Copy, Default)]
+struct Coverage {
+    /// Invalid pixels not bridged.
+    invalid: usize,
+    covered: usize,
+    /// Relative depth deviation of the covered pixels from the face.
+    dev_sum: f64,
+    dev_max: f32,
+}
+
 #[derive(Default)]
 struct Scan {
     /// Pixel with the largest deviation above the tolerance (or a valid pixel beside an
     /// invalid one, when the triangle mixes both).
     worst: Option<usize>,
-    invalid: usize,
-    covered: usize,
-    dev_sum: f64,
-    dev_max: f32,
+    coverage: Coverage,
 }
 
-/// Visits the pixels inside triangle `t` (pixel indices) and compares each pixel's depth with
-/// the affine interpolation of disparity from the corners. A pixel is bad when its relative
-/// depth deviation exceeds `tolerance` and its disparity deviation exceeds `noise_px`.
+/// Residual disparity noise of a frame (px): the robust (MAD) spread of the horizontal second
+/// difference d(u) − (d(u−1) + d(u+1))/2 over valid pixel triples. It vanishes on planes, whose
+/// disparity is affine in (u, v), and discontinuities are too rare to move a median, so what it
+/// measures is the matcher's noise — scaled as the residual of a pixel against the affine
+/// interpolation of noisy corners (σ·√1.5 for i.i.d. noise σ). Every other row and triple is
+/// sampled.
+pub fn disparity_noise(d: &Disparity) -> f32 {
+    let w = d.width;
+    let mut e: Vec<f32> = d
+        .data
+        .chunks_exact(w.max(1))
+        .step_by(2)
+        .flat_map(|row| {
+            row.windows(3).step_by(2).filter_map(|t| {
+                (t[0] > 0.0 && t[1] > 0.0 && t[2] > 0.0).then(|| (t[1] - 0.5 * (t[0] + t[2])).abs())
+            })
+        })
+        .filter(|v| v.is_finite())
+        .collect();
+    if e.is_empty() {
+        return 0.0;
+    }
+    let mid = e.len() / 2;
+    let (_, m, _) = e.select_nth_unstable_by(mid, f32::total_cmp);
+    1.4826 * *m
+}
+
+/// Visits the pixels inside triangle `t` (pixel indices) and compares each pixel's disparity
+/// with the affine interpolation from the corners. A pixel is bad when its relative depth
+/// deviation exceeds `tolerance` and its disparity deviation exceeds `noise_px`.
+///
+/// With Z = fb / (d + doffs), the relative depth deviation of a pixel of disparity d from the
+/// interpolated d̂ is |d − d̂| / (d̂ + doffs): one division per pixel, no depths needed.
 fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px: f32) -> Scan {
     let p = t.map(|i| ((i % w) as f32, (i / w) as f32, s.d.data[i]));
     let det = (p[1].1 - p[2].1) * (p[0].0 - p[2].0) + (p[2].0 - p[1].0) * (p[0].1 - p[2].1);
@@ -419,8 +498,12 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
         (p[2].1 - p[0].1) / det,
         -((p[1].1 - p[2].1) + (p[2].1 - p[0].1)) / det,
     ];
+    // A valid pixel has d > 0 and a depth within max_depth: d + doffs ≥ fb / max_depth.
+    let min_den = (s.fb / s.max_depth).max(0.0);
+    let valid = |d: f32| d > 0.0 && d + s.doffs > 0.0 && d + s.doffs >= min_den;
     let mut worst_dev = tolerance;
     let mut mixed_candidate = None;
+    let cov = &mut scan.coverage;
     for y in y0 as usize..=y1 as usize {
         let fy = y as f32;
         let b0 = (p[2].0 - p[1].0) * (fy - p[2].1) / det - a[0] * p[2].0;
@@ -443,10 +526,11 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
         // One pixel of slack each side: the exact test below decides.
         let xs = ((lo - 1.0).floor().max(x0)) as usize;
         let xe = ((hi + 1.0).ceil().min(x1)) as usize;
-        for x in xs..=xe {
-            let (fx, fy) = (x as f32, y as f32);
-            let l0 = ((p[1].1 - p[2].1) * (fx - p[2].0) + (p[2].0 - p[1].0) * (fy - p[2].1)) / det;
-            let l1 = ((p[2].1 - p[0].1) * (fx - p[2].0) + (p[0].0 - p[2].0) * (fy - p[2].1)) / det;
+        let row = &s.d.data[y * w..(y + 1) * w];
+        for (x, &d) in row.iter().enumerate().take(xe + 1).skip(xs) {
+            let fx = x as f32;
+            let l0 = a[0] * fx + b0;
+            let l1 = a[1] * fx + b1;
             let l2 = 1.0 - l0 - l1;
             const E: f32 = -1e-4;
             if l0 < E || l1 < E || l2 < E {
@@ -456,17 +540,17 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
             if t.contains(&i) {
                 continue;
             }
-            let Some(z) = s.depth(i) else {
-                scan.invalid += !s.bridged[i] as usize;
+            if !valid(d) {
+                cov.invalid += !s.bridged[i] as usize;
                 continue;
-            };
+            }
             let d_interp = l0 * p[0].2 + l1 * p[1].2 + l2 * p[2].2;
-            let z_interp = s.fb / (d_interp + s.doffs);
-            let dev = ((z_interp - z) / z).abs();
-            scan.covered += 1;
-            scan.dev_sum += dev as f64;
-            scan.dev_max = scan.dev_max.max(dev);
-            if dev > worst_dev && (d_interp - s.d.data[i]).abs() > noise_px {
+            let resid = (d - d_interp).abs();
+            let dev = resid / (d_interp + s.doffs);
+            cov.covered += 1;
+            cov.dev_sum += dev as f64;
+            cov.dev_max = cov.dev_max.max(dev);
+            if dev > worst_dev && resid > noise_px {
                 worst_dev = dev;
                 scan.worst = Some(i);
             }
@@ -475,7 +559,7 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
             }
         }
     }
-    if scan.worst.is_none() && scan.invalid > 0 {
+    if scan.worst.is_none() && cov.invalid > 0 {
         scan.worst = mixed_candidate;
     }
     scan
@@ -619,5 +703,68 @@ mod tests {
             );
             assert!(hi / lo < 1.5, "face spans the step: {zs:?}");
         }
+    }
+
+    /// Deterministic zero-mean noise, roughly uniform in [−a, a] (σ = a/√3).
+    fn noisy(d: &Disparity, a: f32) -> Disparity {
+        let mut out = d.clone();
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        for v in out.data.iter_mut() {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            *v += a * ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0);
+        }
+        out
+    }
+
+    #[test]
+    fn the_noise_estimate_sees_matcher_noise_not_planes_or_steps() {
+        let (w, h) = (200, 120);
+        let mut d = plane(w, h);
+        for v in 30..90 {
+            for u in 50..120 {
+                d.set(u, v, 45.0 - 0.03 * u as f32);
+            }
+        }
+        assert!(disparity_noise(&d) < 1e-3, "{}", disparity_noise(&d));
+        // Uniform noise of half-width a: σ = a/√3; the residual scale is σ·√1.5.
+        let a = 0.3f32;
+        let expect = a / 3f32.sqrt() * 1.5f32.sqrt();
+        let got = disparity_noise(&noisy(&d, a));
+        assert!((got / expect - 1.0).abs() < 0.25, "{got} vs {expect}");
+    }
+
+    #[test]
+    fn matcher_noise_does_not_drive_adaptive_refinement() {
+        let (w, h) = (320, 240);
+        let cfg = MeshConfig {
+            max_depth: 1000.0,
+            ..MeshConfig::default()
+        };
+        let clean = plane(w, h);
+        let (exact, _) = adaptive_mesh(&clean, &cam(), None, &cfg);
+        // ±0.3 px is beyond the fixed 0.25 px floor, so only the frame's own estimate keeps
+        // the mesh coarse.
+        let (mesh, stats) = adaptive_mesh(&noisy(&clean, 0.3), &cam(), None, &cfg);
+        assert!(stats.noise_px > 0.3, "{stats:?}");
+        assert!(
+            mesh.triangles.len() <= 2 * exact.triangles.len(),
+            "{} triangles on the noisy plane vs {} on the exact one",
+            mesh.triangles.len(),
+            exact.triangles.len()
+        );
+        // With the estimate off, the same noise refines the plane into many more faces.
+        let fixed = MeshConfig {
+            noise_sigmas: 0.0,
+            ..cfg
+        };
+        let (chased, _) = adaptive_mesh(&noisy(&clean, 0.3), &cam(), None, &fixed);
+        assert!(
+            chased.triangles.len() > 4 * mesh.triangles.len(),
+            "{} vs {}",
+            chased.triangles.len(),
+            mesh.triangles.len()
+        );
     }
 }

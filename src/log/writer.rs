@@ -23,6 +23,10 @@ impl Ros2Writer {
             // Level 1: point clouds of floats barely compress further at higher levels,
             // and the default level made compression the costliest output step.
             .compression_level(1)
+            // In-line compression: zstd's worker pool first copies every chunk into its own
+            // job buffers (9 % of a pipeline run's CPU in memmove) and competes with the
+            // pipeline's stages for the same cores.
+            .compression_threads(0)
             .profile("ros2")
             .library(library)
             .create(BufWriter::new(file))

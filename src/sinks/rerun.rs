@@ -3,15 +3,19 @@
 //! Entity layout (a scene graph in the left camera's optical frame):
 //! ```text
 //! world                      view coordinates RDF (x right, y down, z forward)
-//! world/camera               pinhole of the left rectified camera
-//! world/camera/depth/input   measured depth (m), obstacles removed = holes
+//! world/camera               pinhole of the left rectified camera (logged when it changes)
+//! world/camera/depth/input   measured depth (m), obstacles removed = holes; under the
+//!                            pinhole the viewer also shows it in 3-D as the measured points
 //! world/camera/depth/filled  depth after inpainting
 //! world/camera/mask          obstacle mask (segmentation)
 //! world/camera/normals       surface normals of the filled disparity (RGB)
-//! world/points/measured      measured points
 //! world/points/filled        reconstructed points (orange)
 //! world/mesh                 triangulated surface
 //! ```
+//!
+//! The measured points are not logged a second time as `Points3D`: the depth image already
+//! carries them at 4 bytes a pixel against 12 + colour, and the viewer back-projects it
+//! through the pinhole.
 
 use std::path::Path;
 
@@ -33,15 +37,29 @@ pub enum RerunTarget {
 pub struct RerunSink {
     rec: RecordingStream,
     frames: u64,
+    /// The last pinhole logged, as (fx, fy, cx, cy, width, height).
+    pinhole: Option<[f32; 6]>,
 }
 
 /// Frames between blocking flushes: the recording stream queues data for its sink without
 /// bound, so flushing now and then applies back-pressure and keeps memory flat.
-const FLUSH_EVERY: u64 = 8;
+const FLUSH_EVERY: u64 = 4;
+
+/// The file sink keeps a footer entry for every chunk until the recording closes, so memory
+/// grows with the number of chunks. Per-frame chunks (the default batcher flushes every
+/// 200 ms) would make that grow with the log; letting an entity's frames accumulate up to
+/// this many bytes (or `FLUSH_EVERY` frames) merges them into one chunk and bounds what the
+/// batcher holds.
+fn batcher() -> rerun::log::ChunkBatcherConfig {
+    rerun::log::ChunkBatcherConfig {
+        flush_tick: std::time::Duration::from_secs(10),
+        flush_num_bytes: 4 * 1024 * 1024,
+        ..rerun::log::ChunkBatcherConfig::DEFAULT
+    }
+}
 
 const NORMALS_VIEW_GAIN: f32 = 8.0;
 const FILLED_COLOR: [u8; 3] = [255, 140, 0];
-const MEASURED_COLOR: [u8; 3] = [90, 160, 230];
 
 fn rerr(e: impl std::fmt::Display) -> Error {
     Error::Rerun(e.to_string())
@@ -53,8 +71,9 @@ impl RerunSink {
         let rec = match target {
             RerunTarget::File(p) => {
                 check_writable(p)?;
-                b.save(p).map_err(rerr)?
+                b.batcher_config(batcher()).save(p).map_err(rerr)?
             }
+            // A live viewer wants frames as they come: the default batcher.
             RerunTarget::Spawn => b.spawn().map_err(rerr)?,
             RerunTarget::Connect(url) => b.connect_grpc_opts(url.clone()).map_err(rerr)?,
         };
@@ -72,7 +91,11 @@ impl RerunSink {
             ]),
         )
         .map_err(rerr)?;
-        Ok(RerunSink { rec, frames: 0 })
+        Ok(RerunSink {
+            rec,
+            frames: 0,
+            pinhole: None,
+        })
     }
 
     fn depth_image(d: &Disparity, cam: &StereoCamera) -> rerun::DepthImage {
@@ -116,16 +139,23 @@ impl Sink for RerunSink {
         rec.set_time_sequence("frame", f.index as i64);
         let (w, h) = (f.disparity.width, f.disparity.height);
         let cam = &f.camera;
-        rec.log(
-            "world/camera",
-            &rerun::Pinhole::from_focal_length_and_resolution(
-                [cam.fx as f32, cam.fy as f32],
-                [w as f32, h as f32],
+        let pinhole = [cam.fx, cam.fy, cam.cx, cam.cy].map(|v| v as f32);
+        let pinhole = [
+            pinhole[0], pinhole[1], pinhole[2], pinhole[3], w as f32, h as f32,
+        ];
+        if self.pinhole != Some(pinhole) {
+            rec.log(
+                "world/camera",
+                &rerun::Pinhole::from_focal_length_and_resolution(
+                    [pinhole[0], pinhole[1]],
+                    [w as f32, h as f32],
+                )
+                .with_principal_point([pinhole[2], pinhole[3]])
+                .with_image_plane_distance(2.0),
             )
-            .with_principal_point([cam.cx as f32, cam.cy as f32])
-            .with_image_plane_distance(2.0),
-        )
-        .map_err(rerr)?;
+            .map_err(rerr)?;
+            self.pinhole = Some(pinhole);
+        }
         // The input as the inpainter saw it: obstacle pixels removed.
         let mut input = f.disparity.clone();
         if let Some(m) = &f.mask {
@@ -167,21 +197,13 @@ impl Sink for RerunSink {
         )
         .map_err(rerr)?;
 
-        let (mut measured, mut filled) = (Vec::new(), Vec::new());
-        for (pt, fl) in p.cloud.points.iter().zip(&p.cloud.filled) {
-            if *fl != 0 {
-                filled.push(*pt)
-            } else {
-                measured.push(*pt)
-            }
-        }
-        rec.log(
-            "world/points/measured",
-            &rerun::Points3D::new(measured)
-                .with_colors([MEASURED_COLOR])
-                .with_radii([-1.5f32]),
-        )
-        .map_err(rerr)?;
+        let filled = p
+            .cloud
+            .points
+            .iter()
+            .zip(&p.cloud.filled)
+            .filter(|(_, fl)| **fl != 0)
+            .map(|(pt, _)| *pt);
         rec.log(
             "world/points/filled",
             &rerun::Points3D::new(filled)

@@ -25,6 +25,27 @@ impl Geometry {
             (self.w + 2 * self.pad - span) / self.stride + 1,
         )
     }
+    /// Visits every output row (tap-major: row = t·Ho + oy) of one channel block, with its run of
+    /// in-bounds taps as (first output column, first image index, length), or `None` when no
+    /// tap of the row lies inside the image.
+    #[inline]
+    fn for_each_row(&self, mut f: impl FnMut(usize, Option<(usize, usize, usize)>)) {
+        let (ho, wo) = self.out_hw();
+        let (s, pad) = (self.stride, self.pad);
+        for t in 0..self.k * self.k {
+            let (ky, kx) = (t / self.k, t % self.k);
+            let shift = kx * self.dilation;
+            let lo = pad.saturating_sub(shift).div_ceil(s);
+            let hi = ((self.w + pad).saturating_sub(shift)).div_ceil(s).min(wo);
+            for oy in 0..ho {
+                let iy = (oy * s + ky * self.dilation) as isize - pad as isize;
+                let run = (lo < hi && iy >= 0 && iy < self.h as isize)
+                    .then(|| (lo, iy as usize * self.w + lo * s + shift - pad, hi - lo));
+                f(t * ho + oy, run);
+            }
+        }
+    }
+
     /// Visits every run of in-bounds taps along an output row as (first column index within
     /// a channel block, first image index within a channel plane, run length); consecutive
     /// taps of a run are 1 column and `stride` image pixels apart. Runs rather than single
@@ -70,21 +91,37 @@ fn unfold_impl<T: WithDType + Send + Sync>(g: &Geometry, x: &[T], b: usize) -> V
     let (ho, wo) = g.out_hw();
     let block = g.k * g.k * ho * wo;
     let plane = g.h * g.w;
-    let mut out = vec![T::zero(); b * g.c * block];
-    out.par_chunks_mut(block)
+    let len = b * g.c * block;
+    // Every element is written exactly once below (each output row is zeros, an in-bounds run,
+    // zeros), so the buffer need not be zeroed first: that memset was a tenth of inference.
+    let mut out: Vec<T> = Vec::with_capacity(len);
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(block)
         .zip(x.par_chunks(plane))
         .for_each(|(o, xi)| {
-            g.for_each_run(|col, pix, n| {
-                let o = &mut o[col..col + n];
+            g.for_each_row(|row, run| {
+                let o = &mut o[row * wo..(row + 1) * wo];
+                let Some((lo, pix, n)) = run else {
+                    o.fill(std::mem::MaybeUninit::new(T::zero()));
+                    return;
+                };
+                o[..lo].fill(std::mem::MaybeUninit::new(T::zero()));
+                o[lo + n..].fill(std::mem::MaybeUninit::new(T::zero()));
+                let o = &mut o[lo..lo + n];
                 if g.stride == 1 {
-                    o.copy_from_slice(&xi[pix..pix + n]);
+                    for (v, &src) in o.iter_mut().zip(&xi[pix..pix + n]) {
+                        v.write(src);
+                    }
                 } else {
                     for (j, v) in o.iter_mut().enumerate() {
-                        *v = xi[pix + j * g.stride];
+                        v.write(xi[pix + j * g.stride]);
                     }
                 }
             })
         });
+    // SAFETY: the loop above initialised all `len` elements: `for_each_row` visits every one
+    // of the k·k·Ho rows of each (batch, channel) block, and each row is written in full.
+    unsafe { out.set_len(len) };
     out
 }
 

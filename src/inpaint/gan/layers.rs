@@ -1,7 +1,8 @@
 //! Small building blocks shared by the generator and the critics.
 
-use candle_core::{Result, Tensor};
+use candle_core::{CpuStorage, InplaceOp1, Layout, Result, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 /// A "same"-padded convolution (padding = dilation·(k − 1)/2), computed as im2col and one
 /// matrix product. candle's CPU conv2d backward goes through a direct transposed convolution
@@ -50,6 +51,14 @@ impl Conv {
         })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv(x, false)
+    }
+    /// Convolution followed by ELU, the generator's activation.
+    pub fn elu(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv(x, true)
+    }
+
+    fn conv(&self, x: &Tensor, elu: bool) -> Result<Tensor> {
         let (b, _, h, w) = x.dims4()?;
         let (cout, cin, k, _) = self.weight.dims4()?;
         let pad = self.dilation * (k - 1) / 2;
@@ -60,11 +69,54 @@ impl Conv {
         );
         let wm = self.weight.reshape((1, cout, cin * k * k))?;
         let y = wm.broadcast_matmul(&cols)?.reshape((b, cout, ho, wo))?;
-        y.broadcast_add(&self.bias.reshape((1, cout, 1, 1))?)
+        if y.track_op() || y.dtype() != candle_core::DType::F32 || !y.device().is_cpu() {
+            // Training (or another backend): ops the autograd graph can differentiate.
+            let y = y.broadcast_add(&self.bias.reshape((1, cout, 1, 1))?)?;
+            return if elu { y.elu(1.0) } else { Ok(y) };
+        }
+        // Inference: bias and activation in one pass over the product, in place, instead of
+        // two more tensors.
+        y.inplace_op1(&BiasElu {
+            bias: self.bias.to_vec1()?,
+            plane: ho * wo,
+            elu,
+        })?;
+        Ok(y)
     }
-    /// Convolution followed by ELU, the generator's activation.
-    pub fn elu(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward(x)?.elu(1.0)
+}
+
+/// `y[b, c, ·] += bias[c]`, then ELU (α = 1) when `elu`; the same arithmetic as candle's
+/// `broadcast_add` + `elu`.
+struct BiasElu {
+    bias: Vec<f32>,
+    plane: usize,
+    elu: bool,
+}
+
+impl InplaceOp1 for BiasElu {
+    fn name(&self) -> &'static str {
+        "bias-elu"
+    }
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> Result<()> {
+        let (CpuStorage::F32(v), Some((a, e))) = (s, l.contiguous_offsets()) else {
+            candle_core::bail!("bias-elu: needs a contiguous f32 tensor");
+        };
+        let cout = self.bias.len();
+        v[a..e]
+            .par_chunks_mut(self.plane)
+            .enumerate()
+            .for_each(|(i, plane)| {
+                let bias = self.bias[i % cout];
+                for y in plane {
+                    let t = *y + bias;
+                    *y = if self.elu && t < 0.0 {
+                        t.exp() - 1.0
+                    } else {
+                        t
+                    };
+                }
+            });
+        Ok(())
     }
 }
 
@@ -95,39 +147,61 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
 
+    /// The same weights as plain tensors, as inference loads them (no autograd tracking).
+    fn frozen(vm: &candle_nn::VarMap, dev: &Device) -> VarBuilder<'static> {
+        let map = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_detached_tensor()))
+            .collect();
+        VarBuilder::from_tensors(map, DType::F32, dev)
+    }
+
     #[test]
-    fn im2col_convolution_equals_candles_conv2d() {
+    fn im2col_convolution_equals_candles_conv2d_in_training_and_inference() {
         let dev = Device::Cpu;
         let vm = candle_nn::VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 24), &dev).unwrap();
-        for (i, (k, s, d)) in [
+        let geometries = [
             (3usize, 1usize, 1usize),
             (3, 2, 1),
             (5, 2, 1),
             (3, 1, 4),
             (5, 1, 1),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let conv = Conv::new(vb.pp(format!("c{i}")), 3, 4, k, s, d).unwrap();
-            let ours = conv.forward(&x).unwrap();
+        ];
+        for (i, &(k, s, d)) in geometries.iter().enumerate() {
+            Conv::new(vb.pp(format!("c{i}")), 3, 4, k, s, d).unwrap();
+        }
+        let fb = frozen(&vm, &dev);
+        for (i, &(k, s, d)) in geometries.iter().enumerate() {
+            let trained = Conv::new(vb.pp(format!("c{i}")), 3, 4, k, s, d).unwrap();
+            let inference = Conv::new(fb.pp(format!("c{i}")), 3, 4, k, s, d).unwrap();
             let want = x
-                .conv2d(&conv.weight, d * (k - 1) / 2, s, d, 1)
+                .conv2d(&trained.weight, d * (k - 1) / 2, s, d, 1)
                 .unwrap()
-                .broadcast_add(&conv.bias.reshape((1, 4, 1, 1)).unwrap())
+                .broadcast_add(&trained.bias.reshape((1, 4, 1, 1)).unwrap())
                 .unwrap();
-            assert_eq!(ours.dims(), want.dims());
-            let diff = (ours - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(diff < 1e-4, "k {k} s {s} d {d}: {diff}");
+            let want_elu = want.elu(1.0).unwrap();
+            for (conv, path) in [(&trained, "autograd"), (&inference, "fused")] {
+                for (ours, want, act) in [
+                    (conv.forward(&x).unwrap(), &want, "linear"),
+                    (conv.elu(&x).unwrap(), &want_elu, "elu"),
+                ] {
+                    assert_eq!(ours.dims(), want.dims());
+                    let diff = (ours - want)
+                        .unwrap()
+                        .abs()
+                        .unwrap()
+                        .max_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap();
+                    assert!(diff < 1e-4, "{path} {act} k {k} s {s} d {d}: {diff}");
+                }
+            }
         }
     }
 }
