@@ -35,14 +35,18 @@ def main():
     nm = p["gan_no_mesh"]
     print(f"| pipeline, shipped GAN, Rerun + MCAP, `--mesh none` | {nm['frames_per_s']:.2f} frames/s | |")
     print(f"| everything but inpainting, over inpainting (stage seconds) | {p['other_stages_over_inpaint']:.2f} | ≤ 0.10: {ok(p['other_stages_over_inpaint'] <= 0.10)} |")
+    if "other_cpu_over_inpaint_cpu" in p:
+        print(f"| everything but inpainting, over inpainting (CPU time: the `none` run against the GAN run's extra) | {p['other_cpu_over_inpaint_cpu']:.2f} | ≤ 0.10: {ok(p['other_cpu_over_inpaint_cpu'] <= 0.10)} |")
     print()
     print("Per-stage milliseconds per frame (work done in each stage's thread, not waits):\n")
-    print("| run | read | inpaint | geometry | sinks | wall s | peak RSS MiB |")
-    print("|---|---|---|---|---|---|---|")
+    print("| run | read | inpaint | geometry | sinks | wall s | CPU ms/frame | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, run in [(f"GAN, {cores} cores", full), ("GAN, 1 core", one), ("no inpainting", bare),
                       ("GAN, no meshing", p["gan_no_mesh"])]:
         s = run["ms_per_frame"]
-        print(f"| {name} | {s['read']:.0f} | {s['inpaint']:.0f} | {s['geometry']:.0f} | {s['sinks']:.0f} | {run['wall_s']:.1f} | {run['peak_rss_mib']:.0f} |")
+        cpu = run.get("cpu_ms_per_frame")
+        cpu = f"{cpu:.0f}" if cpu is not None else "–"
+        print(f"| {name} | {s['read']:.0f} | {s['inpaint']:.0f} | {s['geometry']:.0f} | {s['sinks']:.0f} | {run['wall_s']:.1f} | {cpu} | {run['peak_rss_mib']:.0f} |")
     print()
     mem = b["memory_320x160"]
     print("| outputs (320×160, `classical:row`) | peak RSS, short log | peak RSS, long log | long / short | target ≤ 1.15 |")

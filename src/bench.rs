@@ -114,6 +114,29 @@ fn read_decode(log: &Path) -> Result<(usize, f64)> {
     Ok((frames, t.elapsed().as_secs_f64()))
 }
 
+/// A finished child run: its summary and the CPU seconds (user + system) it used.
+struct Run {
+    s: RunSummary,
+    cpu_s: f64,
+}
+
+/// CPU seconds used so far by this process's reaped children.
+#[cfg(unix)]
+fn children_cpu_s() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
+}
+
+#[cfg(not(unix))]
+fn children_cpu_s() -> f64 {
+    f64::NAN
+}
+
 /// One `depthfill run` as a child process, on `cores` CPUs, with the Rerun file and MCAP
 /// outputs on; returns its summary.
 fn pipeline_run(
@@ -124,7 +147,7 @@ fn pipeline_run(
     rerun: bool,
     extra: &[&str],
     tag: &str,
-) -> Result<RunSummary> {
+) -> Result<Run> {
     let out = cfg.work_dir.join(format!("{tag}.mcap"));
     let rrd = cfg.work_dir.join(format!("{tag}.rrd"));
     let summary = cfg.work_dir.join(format!("{tag}.json"));
@@ -142,6 +165,7 @@ fn pipeline_run(
         cmd.arg("--no-rerun");
     }
     restrict_to_cores(&mut cmd, cores);
+    let cpu0 = children_cpu_s();
     let run = cmd
         .output()
         .map_err(|e| Error::Invalid(format!("cannot start {}: {e}", cfg.exe.display())))?;
@@ -157,7 +181,12 @@ fn pipeline_run(
     let text = std::fs::read_to_string(&summary).map_err(|e| Error::io(&summary, e))?;
     let _ = std::fs::remove_file(&rrd);
     let _ = std::fs::remove_file(&out);
-    serde_json::from_str(&text).map_err(|e| Error::Invalid(format!("{}: {e}", summary.display())))
+    let s = serde_json::from_str(&text)
+        .map_err(|e| Error::Invalid(format!("{}: {e}", summary.display())))?;
+    Ok(Run {
+        s,
+        cpu_s: children_cpu_s() - cpu0,
+    })
 }
 
 #[cfg(target_os = "linux")]
@@ -185,7 +214,8 @@ fn restrict_to_cores(cmd: &mut Command, cores: usize) {
 #[cfg(not(target_os = "linux"))]
 fn restrict_to_cores(_cmd: &mut Command, _cores: usize) {}
 
-fn pipeline_figures(s: &RunSummary) -> Value {
+fn pipeline_figures(r: &Run) -> Value {
+    let s = &r.s;
     let sec = |k: &str| s.seconds.get(k).copied().unwrap_or(0.0);
     let frames = s.frames_written.max(1) as f64;
     json!({
@@ -198,6 +228,7 @@ fn pipeline_figures(s: &RunSummary) -> Value {
             "sinks": 1e3 * sec("sinks") / frames,
         },
         "wall_s": sec("wall"),
+        "cpu_ms_per_frame": 1e3 * r.cpu_s / frames,
         "peak_rss_mib": s.peak_rss_mib,
     })
 }
@@ -337,13 +368,18 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
         &["--mesh", "none"],
         "no_mesh",
     )?;
-    let fps =
-        |s: &RunSummary| s.frames_written as f64 / s.seconds.get("wall").copied().unwrap_or(1.0);
-    let inpaint_s = full.seconds.get("inpaint").copied().unwrap_or(0.0);
+    let fps = |r: &Run| r.s.frames_written as f64 / r.s.seconds.get("wall").copied().unwrap_or(1.0);
+    let inpaint_s = full.s.seconds.get("inpaint").copied().unwrap_or(0.0);
     let others: f64 = ["read", "geometry", "sinks"]
         .iter()
-        .map(|k| full.seconds.get(*k).copied().unwrap_or(0.0))
+        .map(|k| full.s.seconds.get(*k).copied().unwrap_or(0.0))
         .sum();
+    // Stage seconds are wall time inside each stage's thread, so on a busy machine they also
+    // count waits for a core. CPU time separates the work: everything else is the whole run
+    // without inpainting, inpainting is what the GAN run costs beyond it.
+    let per_frame = |r: &Run| r.cpu_s / r.s.frames_written.max(1) as f64;
+    let cpu_other = per_frame(&bare);
+    let cpu_inpaint = per_frame(&full) - cpu_other;
     p.insert(
         "log".into(),
         format!("synth {w}×{h}, {} frames", cfg.frames).into(),
@@ -359,6 +395,10 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     p.insert(
         "other_stages_over_inpaint".into(),
         (others / inpaint_s.max(1e-9)).into(),
+    );
+    p.insert(
+        "other_cpu_over_inpaint_cpu".into(),
+        (cpu_other / cpu_inpaint.max(1e-9)).into(),
     );
     out.insert("pipeline_1242x375".into(), Value::Object(p));
 
@@ -383,7 +423,10 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
             &[],
             "rss_long",
         )?;
-        let (ra, rb) = (a.peak_rss_mib.unwrap_or(0.0), b.peak_rss_mib.unwrap_or(0.0));
+        let (ra, rb) = (
+            a.s.peak_rss_mib.unwrap_or(0.0),
+            b.s.peak_rss_mib.unwrap_or(0.0),
+        );
         mem.insert(
             name.into(),
             json!({ format!("peak_rss_mib_{short}_frames"): ra, format!("peak_rss_mib_{long}_frames"): rb,
