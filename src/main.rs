@@ -107,7 +107,11 @@ struct EvalArgs {
     /// Output folder for results.json and results.md.
     #[arg(long, default_value = "eval")]
     out: PathBuf,
-    /// Synth test scenes (seeds 2000000..) and frames per scene.
+    /// Synth split to evaluate on: `test` for reported figures, `val` for choosing among
+    /// checkpoints without looking at the test scenes.
+    #[arg(long, value_enum, default_value = "test")]
+    split: depthfill::synth::Split,
+    /// Synth scenes (test: seeds 2000000.., val: 1000000..) and frames per scene.
     #[arg(long, default_value_t = 8)]
     synth_scenes: usize,
     #[arg(long, default_value_t = 2)]
@@ -732,10 +736,14 @@ fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut datasets: Vec<(String, Vec<eval::Case>)> = vec![(
         format!(
-            "synth test split ({} scenes × {} frames, {}×{}, obstacle masks)",
-            a.synth_scenes, a.synth_frames, a.width, a.height
+            "synth {} split ({} scenes × {} frames, {}×{}, obstacle masks)",
+            a.split.name(),
+            a.synth_scenes,
+            a.synth_frames,
+            a.width,
+            a.height
         ),
-        eval::synth_cases(a.synth_scenes, a.synth_frames, a.width, a.height)?,
+        eval::synth_cases(a.split, a.synth_scenes, a.synth_frames, a.width, a.height)?,
     )];
     if let Some(mb) = &a.middlebury {
         let gt = disparity::read_pfm(&mb.join("disp0.pfm"))?;

@@ -22,8 +22,9 @@ pub struct Case {
     pub truth: Disparity,
 }
 
-/// Synth test split: obstacle masks with the exact background behind them.
+/// Synth scenes of one split: obstacle masks with the exact background behind them.
 pub fn synth_cases(
+    split: Split,
     scenes: usize,
     frames_per_scene: usize,
     width: usize,
@@ -35,7 +36,7 @@ pub fn synth_cases(
             width,
             height,
             frames: 40,
-            seed: Split::Test.seed_offset() + k as u64,
+            seed: split.seed_offset() + k as u64,
             ..SynthConfig::default()
         })?;
         for j in 0..frames_per_scene {
