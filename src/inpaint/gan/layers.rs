@@ -58,6 +58,32 @@ impl Conv {
         self.conv(x, true)
     }
 
+    /// Two convolutions of the same input and geometry as one product (stacked weights): the
+    /// input is unfolded once, and the taller weight matrix fills the matrix kernel's rows.
+    /// Returns (ELU(a ∗ x), ELU(b ∗ x)).
+    pub fn elu_pair(a: &Conv, b: &Conv, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        if (a.k, a.stride, a.dilation) != (b.k, b.stride, b.dilation)
+            || a.weight.dims()[1..] != b.weight.dims()[1..]
+        {
+            candle_core::bail!("elu_pair: the two convolutions differ in geometry");
+        }
+        let both = Conv {
+            weight: Tensor::cat(&[&a.weight, &b.weight], 0)?,
+            bias: Tensor::cat(&[&a.bias, &b.bias], 0)?,
+            k: a.k,
+            stride: a.stride,
+            dilation: a.dilation,
+        };
+        let y = both.conv(x, true)?;
+        let ca = a.weight.dims()[0];
+        let cb = b.weight.dims()[0];
+        // Contiguous already for a batch of one (no copy); batches of several are copied.
+        Ok((
+            y.narrow(1, 0, ca)?.contiguous()?,
+            y.narrow(1, ca, cb)?.contiguous()?,
+        ))
+    }
+
     fn conv(&self, x: &Tensor, elu: bool) -> Result<Tensor> {
         let (b, _, h, w) = x.dims4()?;
         let (cout, cin, k, _) = self.weight.dims4()?;

@@ -100,6 +100,7 @@ pub struct GanInpainter {
     pub dilate: usize,
     /// Crop side = `context` × the region's larger side.
     pub context: f32,
+    /// Most regions per forward pass.
     pub batch: usize,
 }
 
@@ -113,7 +114,10 @@ impl GanInpainter {
             device,
             dilate: 3,
             context: 2.0,
-            batch: 8,
+            // One region per forward pass, regions side by side on the pool: larger batches
+            // only grow the im2col matrices past the caches (a 40-frame 1242×375 run used 7 %
+            // more CPU with batches of up to 8).
+            batch: 1,
         })
     }
 

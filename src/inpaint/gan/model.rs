@@ -200,13 +200,13 @@ impl Generator {
         // Refinement on the coarse result pasted into the hole.
         let xr = (coarse.mul(mask)? + &xm)?;
         let inp = self.inputs(&xr, mask)?;
-        let mut hb = inp.clone();
-        for conv in &self.refine.hallu {
+        // Both branches open with a 5×5 convolution of the same input.
+        let enc = &self.refine.attn_enc;
+        let (mut hb, mut a) = Conv::elu_pair(&self.refine.hallu[0], &enc[0], &inp)?;
+        for conv in &self.refine.hallu[1..] {
             hb = conv.elu(&hb)?;
         }
-        let enc = &self.refine.attn_enc;
-        let mut a = inp;
-        for conv in &enc[..enc.len() - 1] {
+        for conv in &enc[1..enc.len() - 1] {
             a = conv.elu(&a)?;
         }
         a = enc[enc.len() - 1].forward(&a)?.relu()?;
