@@ -23,6 +23,11 @@ def main():
     m = b["mesh_1242x375"]
     print(f"| grid mesh 1242×375 (exact background) | {m['grid_mpixel_per_s']:.1f} Mpixel/s, {m['grid_triangles']} triangles | |")
     print(f"| adaptive mesh 1242×375 (exact background) | {m['adaptive_mpixel_per_s']:.2f} Mpixel/s, {m['adaptive_triangles']} triangles, mean depth deviation {100 * m['adaptive_mean_depth_deviation']:.2f} % | |")
+    nz = b.get("mesh_1242x375_noisy")
+    if nz:
+        for key, label in [("fixed_floor", "fixed 0.25 px floor"), ("noise_estimate", "floor raised to 5× the frame's noise estimate")]:
+            v = nz[key]
+            print(f"| adaptive mesh 1242×375 noisy frame, {label} | {v['ms']:.0f} ms, {v['triangles']} triangles, mean depth error against the exact surface {100 * v['mean_depth_error']:.2f} % (noise floor {v['noise_px']:.2f} px; the pixels themselves: {100 * nz['pixels_mean_depth_error']:.2f} %) | |")
     f = b["fill_1242x375_3holes"]
     print(f"| harmonic / Telea fill, 3 car-sized holes ({f['hole_pixels']} px) | {f['harmonic_ms']:.0f} ms / {f['telea_ms']:.0f} ms | |")
     size = next(k for k in g if k.startswith("region_"))

@@ -83,6 +83,31 @@ fn synth_frame(width: usize, height: usize) -> Result<(Disparity, StereoCamera)>
     Ok((f.ground_truth, f.camera))
 }
 
+/// A noisy measured frame (stereo-matcher noise and speckles, obstacles replaced by what they
+/// hide, as perfect inpainting would leave it) and its exact background.
+fn noisy_frame(width: usize, height: usize) -> Result<(Disparity, Disparity, StereoCamera)> {
+    let f = Sequence::new(SynthConfig {
+        width,
+        height,
+        frames: 1,
+        seed: Split::Test.seed_offset(),
+        ..SynthConfig::default()
+    })?
+    .frame(0);
+    let mut d = f.disparity;
+    for ((v, m), t) in d
+        .data
+        .iter_mut()
+        .zip(&f.mask.data)
+        .zip(&f.ground_truth.data)
+    {
+        if *m != 0 {
+            *v = *t;
+        }
+    }
+    Ok((d, f.ground_truth, f.camera))
+}
+
 fn synth_log(path: &Path, width: usize, height: usize, frames: usize) -> Result<()> {
     let seq = Sequence::new(SynthConfig {
         width,
@@ -327,6 +352,38 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
             "adaptive_mean_depth_deviation": stats.mean_deviation,
         }),
     );
+    // The same on noisy disparity, with and without the frame's noise estimate, scored
+    // against the exact surface; the pixels' own error is the reference.
+    let (noisy, truth, ncam) = noisy_frame(w, h)?;
+    let pixel_error = {
+        let (mut sum, mut n) = (0f64, 0usize);
+        for (d, t) in noisy.data.iter().zip(&truth.data) {
+            if *d > 0.0 && *t > 0.0 {
+                sum += ((t - d) / (d + ncam.doffs as f32)).abs() as f64;
+                n += 1;
+            }
+        }
+        sum / n.max(1) as f64
+    };
+    let mut noisy_fig = Map::new();
+    noisy_fig.insert("pixels_mean_depth_error".into(), pixel_error.into());
+    for (name, sigmas) in [("fixed_floor", 0.0), ("noise_estimate", mcfg.noise_sigmas)] {
+        let c = MeshConfig {
+            noise_sigmas: sigmas,
+            ..mcfg
+        };
+        let t = median_seconds(cfg.budget, || {
+            std::hint::black_box(geometry::mesh::adaptive_mesh(&noisy, &ncam, None, &c));
+        });
+        let (m, st) = geometry::mesh::adaptive_mesh(&noisy, &ncam, None, &c);
+        let (err, covered) = geometry::mesh::depth_error(&m, &ncam, &truth);
+        noisy_fig.insert(
+            name.into(),
+            json!({ "ms": t * 1e3, "triangles": m.triangles.len(), "noise_px": st.noise_px,
+                    "mean_depth_error": err, "covered_pixels": covered }),
+        );
+    }
+    out.insert("mesh_1242x375_noisy".into(), Value::Object(noisy_fig));
 
     progress("GAN inference");
     let gan = GanInpainter::load(&cfg.model)?;

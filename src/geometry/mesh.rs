@@ -374,6 +374,65 @@ pub fn adaptive_mesh(
     (mesh, stats)
 }
 
+/// Mean relative depth error |Z_mesh − Z_true| / Z_true of `mesh` (built from `cam`'s image)
+/// over the pixels its faces cover where `truth` is valid, and that pixel count: how close a
+/// mesh of noisy disparity stays to the surface the noise hides.
+pub fn depth_error(mesh: &Mesh, cam: &StereoCamera, truth: &Disparity) -> (f32, usize) {
+    let (w, h) = (truth.width, truth.height);
+    let (fb, doffs) = ((cam.fx * cam.baseline) as f32, cam.doffs as f32);
+    // Vertices back to their pixels and disparities.
+    let px: Vec<(f32, f32, f32)> = mesh
+        .vertices
+        .iter()
+        .map(|p| {
+            let u = (p[0] / p[2]) as f64 * cam.fx + cam.cx;
+            let v = (p[1] / p[2]) as f64 * cam.fy + cam.cy;
+            (u.round() as f32, v.round() as f32, fb / p[2] - doffs)
+        })
+        .collect();
+    let (sum, n) = mesh
+        .triangles
+        .par_iter()
+        .map(|t| {
+            let q = t.map(|i| px[i as usize]);
+            let det = (q[1].1 - q[2].1) * (q[0].0 - q[2].0) + (q[2].0 - q[1].0) * (q[0].1 - q[2].1);
+            let (mut sum, mut n) = (0f64, 0usize);
+            if det.abs() < 1e-9 {
+                return (sum, n);
+            }
+            let lo = |k: fn(&(f32, f32, f32)) -> f32| q.iter().map(k).fold(f32::MAX, f32::min);
+            let hi = |k: fn(&(f32, f32, f32)) -> f32| q.iter().map(k).fold(f32::MIN, f32::max);
+            let (x0, x1) = (lo(|p| p.0).max(0.0), hi(|p| p.0).min(w as f32 - 1.0));
+            let (y0, y1) = (lo(|p| p.1).max(0.0), hi(|p| p.1).min(h as f32 - 1.0));
+            for y in y0 as usize..=y1 as usize {
+                for x in x0 as usize..=x1 as usize {
+                    let (fx, fy) = (x as f32, y as f32);
+                    let l0 = ((q[1].1 - q[2].1) * (fx - q[2].0)
+                        + (q[2].0 - q[1].0) * (fy - q[2].1))
+                        / det;
+                    let l1 = ((q[2].1 - q[0].1) * (fx - q[2].0)
+                        + (q[0].0 - q[2].0) * (fy - q[2].1))
+                        / det;
+                    let l2 = 1.0 - l0 - l1;
+                    // Half-open on one side so shared edges count once.
+                    if l0 < 0.0 || l1 < 0.0 || l2 <= 0.0 {
+                        continue;
+                    }
+                    let d_true = truth.data[y * w + x];
+                    if d_true <= 0.0 {
+                        continue;
+                    }
+                    let d_mesh = l0 * q[0].2 + l1 * q[1].2 + l2 * q[2].2;
+                    sum += ((d_true - d_mesh) / (d_mesh + doffs)).abs() as f64;
+                    n += 1;
+                }
+            }
+            (sum, n)
+        })
+        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    ((sum / n.max(1) as f64) as f32, n)
+}
+
 /// Invalid pixels in 4-connected invalid islands of at most `max` pixels that do not touch
 /// the image border.
 fn small_islands(valid: &[bool], w: usize, h: usize, max: usize) -> Vec<bool> {
@@ -766,5 +825,25 @@ mod tests {
             chased.triangles.len(),
             mesh.triangles.len()
         );
+    }
+
+    #[test]
+    fn depth_error_is_zero_on_the_true_surface_and_grows_with_an_offset() {
+        let (w, h) = (120, 90);
+        let truth = plane(w, h);
+        let cfg = MeshConfig {
+            max_depth: 1000.0,
+            ..MeshConfig::default()
+        };
+        let (exact, _) = adaptive_mesh(&truth, &cam(), None, &cfg);
+        let (err, covered) = depth_error(&exact, &cam(), &truth);
+        assert!(err < 1e-5, "{err}");
+        assert!(covered > (w - 1) * (h - 1) * 9 / 10, "{covered}");
+        // Disparity 1 % too high everywhere: depth about 1 % too short.
+        let mut high = truth.clone();
+        high.data.iter_mut().for_each(|v| *v *= 1.01);
+        let (shifted, _) = adaptive_mesh(&high, &cam(), None, &cfg);
+        let (err, _) = depth_error(&shifted, &cam(), &truth);
+        assert!((err - 0.01 / 1.01).abs() < 1e-3, "{err}");
     }
 }
