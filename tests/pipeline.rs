@@ -282,3 +282,61 @@ fn bench_writes_every_stage_and_pipeline_figure_as_json() {
     assert!(num(&["pipeline_1242x375", "speedup_all_cores_over_1"]) > 0.0);
     assert!(num(&["memory_320x160", "rerun_and_mcap", "long_over_short"]) > 0.0);
 }
+
+/// The Rerun file sink holds an index entry per chunk in memory until the recording closes, so
+/// a long log must not cost a chunk per entity per frame: frames are merged into chunks, and
+/// the camera, which does not change, is logged once.
+#[test]
+fn the_recording_merges_frames_into_chunks_and_logs_the_camera_once() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("street.mcap");
+    let frames = 24;
+    run_ok(
+        bin()
+            .args([
+                "synth",
+                "--frames",
+                &frames.to_string(),
+                "--width",
+                "96",
+                "--height",
+                "48",
+                "--out",
+            ])
+            .arg(&log),
+    );
+    let rrd = dir.path().join("out.rrd");
+    run_ok(
+        bin()
+            .args([
+                "run",
+                "--inpainter",
+                "classical:row",
+                "--no-progress",
+                "--out",
+            ])
+            .arg(dir.path().join("out.mcap"))
+            .arg("--rrd")
+            .arg(&rrd)
+            .arg(&log),
+    );
+    let stats = run_ok(
+        std::process::Command::new(rerun_cli(&py))
+            .args(["rrd", "stats"])
+            .arg(&rrd),
+    );
+    let text = String::from_utf8_lossy(&stats.stdout);
+    let field = |name: &str| -> usize {
+        text.lines()
+            .find_map(|l| l.trim().strip_prefix(name)?.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no {name:?} in `rerun rrd stats`:\n{text}"))
+    };
+    let entities = field("num_entity_paths =");
+    let chunks = field("num_chunks =");
+    assert!(
+        chunks * 3 <= entities * frames,
+        "{chunks} chunks for {frames} frames of {entities} entities:\n{text}"
+    );
+    assert_eq!(field("/world/camera:"), 1, "{text}");
+}

@@ -46,13 +46,13 @@ pub struct RerunSink {
 const FLUSH_EVERY: u64 = 4;
 
 /// The file sink keeps a footer entry for every chunk until the recording closes, so memory
-/// grows with the number of chunks. Per-frame chunks (the default batcher flushes every
-/// 200 ms) would make that grow with the log; letting an entity's frames accumulate up to
-/// this many bytes (or `FLUSH_EVERY` frames) merges them into one chunk and bounds what the
-/// batcher holds.
+/// grows with the number of chunks. The default batcher cuts a chunk every 200 ms, which is
+/// about one per entity per frame. Here an entity's frames accumulate until the blocking flush
+/// every `FLUSH_EVERY` frames (or 4 MiB, whichever comes first), and become one chunk. That
+/// bounds what the batcher holds and makes the chunk layout independent of timing.
 fn batcher() -> rerun::log::ChunkBatcherConfig {
     rerun::log::ChunkBatcherConfig {
-        flush_tick: std::time::Duration::from_secs(10),
+        flush_tick: std::time::Duration::MAX,
         flush_num_bytes: 4 * 1024 * 1024,
         ..rerun::log::ChunkBatcherConfig::DEFAULT
     }
