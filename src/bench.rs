@@ -70,30 +70,28 @@ pub fn three_car_holes(width: usize, height: usize) -> Mask {
     m
 }
 
-/// The obstacle-free background of a synth street and its camera.
-fn synth_frame(width: usize, height: usize) -> Result<(Disparity, StereoCamera)> {
-    let f = Sequence::new(SynthConfig {
+/// Frame 0 of a synth test street.
+fn synth(width: usize, height: usize) -> Result<crate::synth::SynthFrame> {
+    Ok(Sequence::new(SynthConfig {
         width,
         height,
         frames: 1,
         seed: Split::Test.seed_offset(),
         ..SynthConfig::default()
     })?
-    .frame(0);
+    .frame(0))
+}
+
+/// The obstacle-free background of a synth street and its camera.
+fn synth_frame(width: usize, height: usize) -> Result<(Disparity, StereoCamera)> {
+    let f = synth(width, height)?;
     Ok((f.ground_truth, f.camera))
 }
 
 /// A noisy measured frame (stereo-matcher noise and speckles, obstacles replaced by what they
 /// hide, as perfect inpainting would leave it) and its exact background.
 fn noisy_frame(width: usize, height: usize) -> Result<(Disparity, Disparity, StereoCamera)> {
-    let f = Sequence::new(SynthConfig {
-        width,
-        height,
-        frames: 1,
-        seed: Split::Test.seed_offset(),
-        ..SynthConfig::default()
-    })?
-    .frame(0);
+    let f = synth(width, height)?;
     let mut d = f.disparity;
     for ((v, m), t) in d
         .data

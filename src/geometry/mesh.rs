@@ -221,18 +221,7 @@ pub fn adaptive_mesh(
                         !s.bridged[j]
                     };
                 };
-                if u > 0 {
-                    near(i - 1);
-                }
-                if u + 1 < w {
-                    near(i + 1);
-                }
-                if v > 0 {
-                    near(i - w);
-                }
-                if v + 1 < h {
-                    near(i + w);
-                }
+                neighbours4(i, w, h, &mut near);
                 *seed = lattice || edge;
             }
         });
@@ -433,6 +422,24 @@ pub fn depth_error(mesh: &Mesh, cam: &StereoCamera, truth: &Disparity) -> (f32, 
     ((sum / n.max(1) as f64) as f32, n)
 }
 
+/// Calls `f` with each 4-neighbour of pixel `i` inside the w×h image.
+#[inline]
+fn neighbours4(i: usize, w: usize, h: usize, mut f: impl FnMut(usize)) {
+    let (x, y) = (i % w, i / w);
+    if x > 0 {
+        f(i - 1);
+    }
+    if x + 1 < w {
+        f(i + 1);
+    }
+    if y > 0 {
+        f(i - w);
+    }
+    if y + 1 < h {
+        f(i + w);
+    }
+}
+
 /// Invalid pixels in 4-connected invalid islands of at most `max` pixels that do not touch
 /// the image border.
 fn small_islands(valid: &[bool], w: usize, h: usize, max: usize) -> Vec<bool> {
@@ -461,18 +468,7 @@ fn small_islands(valid: &[bool], w: usize, h: usize, max: usize) -> Vec<bool> {
                     stack.push(q);
                 }
             };
-            if x > 0 {
-                visit(p - 1);
-            }
-            if x + 1 < w {
-                visit(p + 1);
-            }
-            if y > 0 {
-                visit(p - w);
-            }
-            if y + 1 < h {
-                visit(p + w);
-            }
+            neighbours4(p, w, h, &mut visit);
         }
         if island.len() <= max && !border {
             for &p in &island {

@@ -52,26 +52,12 @@ impl Geometry {
     /// taps let stride-1 layers copy whole rows.
     #[inline]
     fn for_each_run(&self, mut f: impl FnMut(usize, usize, usize)) {
-        let (ho, wo) = self.out_hw();
-        let (s, pad) = (self.stride, self.pad);
-        for t in 0..self.k * self.k {
-            let (ky, kx) = (t / self.k, t % self.k);
-            // ix = ox·s + kx·d − pad must lie in [0, w).
-            let shift = kx * self.dilation;
-            let lo = pad.saturating_sub(shift).div_ceil(s);
-            let hi = ((self.w + pad).saturating_sub(shift)).div_ceil(s).min(wo);
-            if lo >= hi {
-                continue;
+        let wo = self.out_hw().1;
+        self.for_each_row(|row, run| {
+            if let Some((lo, pix, n)) = run {
+                f(row * wo + lo, pix, n);
             }
-            for oy in 0..ho {
-                let iy = (oy * s + ky * self.dilation) as isize - pad as isize;
-                if iy < 0 || iy >= self.h as isize {
-                    continue;
-                }
-                let ix = lo * s + shift - pad;
-                f((t * ho + oy) * wo + lo, iy as usize * self.w + ix, hi - lo);
-            }
-        }
+        });
     }
 }
 
