@@ -299,6 +299,9 @@ struct RunArgs {
     /// Topic prefix in the output MCAP.
     #[arg(long, default_value = "/depthfill")]
     out_prefix: String,
+    /// Chunk compression of the output MCAP (lz4: faster, larger files).
+    #[arg(long, value_enum, default_value = "zstd")]
+    compression: depthfill::log::ChunkCompression,
     /// Folder for one PLY point cloud (and mesh) per frame.
     #[arg(long)]
     ply_dir: Option<PathBuf>,
@@ -442,6 +445,7 @@ fn cmd_run(a: RunArgs) -> Result<ExitCode> {
         rerun: rerun.clone(),
         out_mcap: a.out.clone(),
         out_prefix: a.out_prefix,
+        compression: a.compression,
         ply_dir: a.ply_dir.clone(),
         progress: !a.no_progress,
         max_frames: a.max_frames,

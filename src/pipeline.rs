@@ -31,6 +31,7 @@ pub struct RunOptions {
     pub rerun: Option<sinks::rerun::RerunTarget>,
     pub out_mcap: Option<PathBuf>,
     pub out_prefix: String,
+    pub compression: crate::log::ChunkCompression,
     pub ply_dir: Option<PathBuf>,
     pub progress: bool,
     pub max_frames: Option<u64>,
@@ -112,7 +113,11 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     if let Some(p) = &opts.out_mcap {
         outputs.push((
             "mcap",
-            Box::new(sinks::mcap::McapSink::create(p, &opts.out_prefix)?),
+            Box::new(sinks::mcap::McapSink::create(
+                p,
+                &opts.out_prefix,
+                opts.compression,
+            )?),
         ));
     }
     if let Some(d) = &opts.ply_dir {

@@ -340,3 +340,47 @@ fn the_recording_merges_frames_into_chunks_and_logs_the_camera_once() {
     );
     assert_eq!(field("/world/camera:"), 1, "{text}");
 }
+
+#[test]
+fn the_output_log_can_use_lz4_or_no_chunk_compression_and_stays_readable() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("street.mcap");
+    run_ok(
+        bin()
+            .args([
+                "synth", "--frames", "3", "--width", "96", "--height", "48", "--out",
+            ])
+            .arg(&log),
+    );
+    for (flag, expect) in [("lz4", "lz4"), ("none", "")] {
+        let out = dir.path().join(format!("out_{flag}.mcap"));
+        run_ok(
+            bin()
+                .args([
+                    "run",
+                    "--inpainter",
+                    "classical:row",
+                    "--no-rerun",
+                    "--no-progress",
+                ])
+                .args(["--compression", flag, "--out"])
+                .arg(&out)
+                .arg(&log),
+        );
+        let read = json(&run_ok(
+            std::process::Command::new(&py)
+                .arg(root().join("tests/python/read_output.py"))
+                .arg(&out),
+        ));
+        assert_eq!(
+            read["chunk_compression"],
+            serde_json::json!([expect]),
+            "{flag}"
+        );
+        let clouds = read["topics"]["/depthfill/points"]["stamps"]
+            .as_array()
+            .unwrap();
+        assert_eq!(clouds.len(), 3, "{flag}: one cloud per frame");
+    }
+}

@@ -10,4 +10,4 @@ pub mod writer;
 
 pub use assemble::{Assembler, AssemblerConfig, TopicFlags};
 pub use reader::LogReader;
-pub use writer::Ros2Writer;
+pub use writer::{ChunkCompression, Ros2Writer};

@@ -8,6 +8,16 @@ use std::path::{Path, PathBuf};
 use super::ros2;
 use crate::error::{Error, Result};
 
+/// Chunk compression of a written log. zstd is the ROS 2 default; lz4 compresses about
+/// three times faster into larger files; every MCAP reader handles all three.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ChunkCompression {
+    #[default]
+    Zstd,
+    Lz4,
+    None,
+}
+
 pub struct Ros2Writer {
     path: PathBuf,
     writer: Option<mcap::Writer<BufWriter<File>>>,
@@ -17,9 +27,17 @@ pub struct Ros2Writer {
 
 impl Ros2Writer {
     pub fn create(path: &Path, library: &str) -> Result<Self> {
+        Self::create_with(path, library, ChunkCompression::Zstd)
+    }
+
+    pub fn create_with(path: &Path, library: &str, compression: ChunkCompression) -> Result<Self> {
         let file = File::create(path).map_err(|e| Error::io(path, e))?;
         let writer = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
+            .compression(match compression {
+                ChunkCompression::Zstd => Some(mcap::Compression::Zstd),
+                ChunkCompression::Lz4 => Some(mcap::Compression::Lz4),
+                ChunkCompression::None => None,
+            })
             // Level 1: point clouds of floats barely compress further at higher levels,
             // and the default level made compression the costliest output step.
             .compression_level(1)

@@ -7,7 +7,7 @@ use std::path::Path;
 use super::{Processed, Sink};
 use crate::error::Result;
 use crate::log::ros2::{self, Header, Time};
-use crate::log::Ros2Writer;
+use crate::log::{ChunkCompression, Ros2Writer};
 
 pub struct McapSink {
     writer: Ros2Writer,
@@ -21,9 +21,12 @@ pub const POINT_STEP: usize = 16;
 
 impl McapSink {
     /// Topics are `<prefix>/points`, `<prefix>/disparity`, `<prefix>/camera_info`.
-    pub fn create(path: &Path, prefix: &str) -> Result<Self> {
-        let mut writer =
-            Ros2Writer::create(path, concat!("depthfill ", env!("CARGO_PKG_VERSION")))?;
+    pub fn create(path: &Path, prefix: &str, compression: ChunkCompression) -> Result<Self> {
+        let mut writer = Ros2Writer::create_with(
+            path,
+            concat!("depthfill ", env!("CARGO_PKG_VERSION")),
+            compression,
+        )?;
         let points = writer.channel(ros2::POINTCLOUD2_NAME, &format!("{prefix}/points"))?;
         let disparity = writer.channel(ros2::DISPARITY_NAME, &format!("{prefix}/disparity"))?;
         let camera_info =
