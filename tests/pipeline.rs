@@ -283,15 +283,9 @@ fn bench_writes_every_stage_and_pipeline_figure_as_json() {
     assert!(num(&["memory_320x160", "rerun_and_mcap", "long_over_short"]) > 0.0);
 }
 
-/// The Rerun file sink holds an index entry per chunk in memory until the recording closes, so
-/// a long log must not cost a chunk per entity per frame: frames are merged into chunks, and
-/// the camera, which does not change, is logged once.
-#[test]
-fn the_recording_merges_frames_into_chunks_and_logs_the_camera_once() {
-    let Some(py) = python() else { return };
-    let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("street.mcap");
-    let frames = 24;
+/// A small synth street log of `frames` frames (96×48) in `dir`.
+fn small_street(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
+    let log = dir.join("street.mcap");
     run_ok(
         bin()
             .args([
@@ -302,10 +296,22 @@ fn the_recording_merges_frames_into_chunks_and_logs_the_camera_once() {
                 "96",
                 "--height",
                 "48",
-                "--out",
             ])
+            .arg("--out")
             .arg(&log),
     );
+    log
+}
+
+/// The Rerun file sink holds an index entry per chunk in memory until the recording closes, so
+/// a long log must not cost a chunk per entity per frame: frames are merged into chunks, and
+/// the camera, which does not change, is logged once.
+#[test]
+fn the_recording_merges_frames_into_chunks_and_logs_the_camera_once() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let frames = 24;
+    let log = small_street(dir.path(), frames);
     let rrd = dir.path().join("out.rrd");
     run_ok(
         bin()
@@ -345,14 +351,7 @@ fn the_recording_merges_frames_into_chunks_and_logs_the_camera_once() {
 fn the_output_log_can_use_lz4_or_no_chunk_compression_and_stays_readable() {
     let Some(py) = python() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("street.mcap");
-    run_ok(
-        bin()
-            .args([
-                "synth", "--frames", "3", "--width", "96", "--height", "48", "--out",
-            ])
-            .arg(&log),
-    );
+    let log = small_street(dir.path(), 3);
     for (flag, expect) in [("lz4", "lz4"), ("none", "")] {
         let out = dir.path().join(format!("out_{flag}.mcap"));
         run_ok(
