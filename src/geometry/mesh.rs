@@ -82,29 +82,34 @@ struct Surface<'a> {
     bridged: Vec<bool>,
     fb: f32,
     doffs: f32,
-    max_depth: f32,
+    /// fb / max_depth: the smallest d + doffs whose depth is within range.
+    min_den: f32,
 }
 
 impl<'a> Surface<'a> {
     fn new(d: &'a Disparity, cam: &StereoCamera, max_depth: f32) -> Self {
+        let fb = (cam.fx * cam.baseline) as f32;
         Surface {
             d,
             bridged: Vec::new(),
-            fb: (cam.fx * cam.baseline) as f32,
+            fb,
             doffs: cam.doffs as f32,
-            max_depth,
+            min_den: fb / max_depth,
         }
     }
 
     #[inline]
     fn depth(&self, i: usize) -> Option<f32> {
         let disp = self.d.data[i];
+        self.valid(disp).then(|| self.fb / (disp + self.doffs))
+    }
+
+    /// A measurement: positive disparity and a depth within `max_depth`, tested as
+    /// d + doffs ≥ fb / max_depth so that scans need no division per pixel.
+    #[inline]
+    fn valid(&self, disp: f32) -> bool {
         let den = disp + self.doffs;
-        if disp <= 0.0 || den <= 0.0 {
-            return None;
-        }
-        let z = self.fb / den;
-        (z <= self.max_depth).then_some(z)
+        disp > 0.0 && den > 0.0 && den >= self.min_den
     }
 }
 
@@ -300,7 +305,8 @@ pub fn adaptive_mesh(
     let kept: Vec<Option<(Coverage, [f32; 3])>> = faces
         .par_iter()
         .map(|&t| {
-            let z = t.map(|i| s.depth(i).expect("vertices are valid pixels"));
+            // Vertices are valid pixels, whose depths the seed pass computed.
+            let z = t.map(|i| depth[i]);
             let len = |a: usize, b: usize| {
                 let (ua, va, ub, vb) = (
                     (t[a] % w) as f32,
@@ -553,9 +559,6 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
         (p[2].1 - p[0].1) / det,
         -((p[1].1 - p[2].1) + (p[2].1 - p[0].1)) / det,
     ];
-    // A valid pixel has d > 0 and a depth within max_depth: d + doffs ≥ fb / max_depth.
-    let min_den = (s.fb / s.max_depth).max(0.0);
-    let valid = |d: f32| d > 0.0 && d + s.doffs > 0.0 && d + s.doffs >= min_den;
     let mut worst_dev = tolerance;
     let mut mixed_candidate = None;
     let cov = &mut scan.coverage;
@@ -595,7 +598,7 @@ fn scan_triangle(s: &Surface, w: usize, t: [usize; 3], tolerance: f32, noise_px:
             if t.contains(&i) {
                 continue;
             }
-            if !valid(d) {
+            if !s.valid(d) {
                 cov.invalid += !s.bridged[i] as usize;
                 continue;
             }

@@ -139,16 +139,13 @@ impl Sink for RerunSink {
         rec.set_time_sequence("frame", f.index as i64);
         let (w, h) = (f.disparity.width, f.disparity.height);
         let cam = &f.camera;
-        let pinhole = [cam.fx, cam.fy, cam.cx, cam.cy].map(|v| v as f32);
-        let pinhole = [
-            pinhole[0], pinhole[1], pinhole[2], pinhole[3], w as f32, h as f32,
-        ];
+        let pinhole = [cam.fx, cam.fy, cam.cx, cam.cy, w as f64, h as f64].map(|v| v as f32);
         if self.pinhole != Some(pinhole) {
             rec.log(
                 "world/camera",
                 &rerun::Pinhole::from_focal_length_and_resolution(
                     [pinhole[0], pinhole[1]],
-                    [w as f32, h as f32],
+                    [pinhole[4], pinhole[5]],
                 )
                 .with_principal_point([pinhole[2], pinhole[3]])
                 .with_image_plane_distance(2.0),
@@ -157,13 +154,11 @@ impl Sink for RerunSink {
             self.pinhole = Some(pinhole);
         }
         // The input as the inpainter saw it: obstacle pixels removed.
-        let mut input = f.disparity.clone();
+        let input = match &f.mask {
+            Some(m) => f.disparity.without(m),
+            None => f.disparity.clone(),
+        };
         if let Some(m) = &f.mask {
-            for (v, mv) in input.data.iter_mut().zip(&m.data) {
-                if *mv != 0 {
-                    *v = 0.0;
-                }
-            }
             let seg: Vec<u8> = m.data.iter().map(|&v| (v != 0) as u8).collect();
             rec.log(
                 "world/camera/mask",
