@@ -42,25 +42,28 @@ def rows(results):
     return [(label(r["method"]), r) for r in sorted(results, key=key)]
 
 
+def table(data, title, columns, cells):
+    """One table per dataset: `columns` after the variant, `cells(result)` their texts."""
+    print(f"### {title}\n")
+    for name, results in sorted(data.items()):
+        print(f"**{name}**\n")
+        print("| variant | " + " | ".join(columns) + " |")
+        print("|---" * (len(columns) + 1) + "|")
+        for lab, r in rows(results):
+            print(f"| {lab} | " + " | ".join(cells(r)) + " |")
+        print()
+
+
 def main():
     data = json.load(open(sys.argv[1]))
-    print("### Table 1 analogue: reconstruction error in the holes\n")
-    for name, results in sorted(data.items()):
-        print(f"**{name}**\n")
-        print("| variant | MSE (0–255) | MSE px² | MAE px | VE |")
-        print("|---|---|---|---|---|")
-        for lab, r in rows(results):
-            print(f"| {lab} | {r['mse_255']:.2f} | {r['mse_px2']:.3f} | {r['mae_px']:.3f} | {r['ve']:.4f} |")
-        print()
-    print("### Table 2 analogue: surface-normal distributions, generated vs ground truth\n")
-    for name, results in sorted(data.items()):
-        print(f"**{name}**\n")
-        print("| variant | JS ↓ | KL ↓ | W1 ↓ | HI ↑ | corr ↑ |")
-        print("|---|---|---|---|---|---|")
-        for lab, r in rows(results):
-            s = r["surface"]
-            print(f"| {lab} | {s['js']:.4f} | {s['kl']:.4f} | {s['wasserstein']:.4f} | {s['intersection']:.3f} | {s['correlation']:.3f} |")
-        print()
+    table(data, "Table 1 analogue: reconstruction error in the holes",
+          ["MSE (0–255)", "MSE px²", "MAE px", "VE"],
+          lambda r: [f"{r['mse_255']:.2f}", f"{r['mse_px2']:.3f}", f"{r['mae_px']:.3f}", f"{r['ve']:.4f}"])
+    table(data, "Table 2 analogue: surface-normal distributions, generated vs ground truth",
+          ["JS ↓", "KL ↓", "W1 ↓", "HI ↑", "corr ↑"],
+          lambda r: [f"{r['surface']['js']:.4f}", f"{r['surface']['kl']:.4f}",
+                     f"{r['surface']['wasserstein']:.4f}", f"{r['surface']['intersection']:.3f}",
+                     f"{r['surface']['correlation']:.3f}"])
 
 
 if __name__ == "__main__":
