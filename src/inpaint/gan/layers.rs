@@ -1,5 +1,7 @@
 //! Small building blocks shared by the generator and the critics.
 
+use std::sync::OnceLock;
+
 use candle_core::{CpuStorage, InplaceOp1, Layout, Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
@@ -14,9 +16,76 @@ pub struct Conv {
     k: usize,
     stride: usize,
     dilation: usize,
+    /// Inference only: the weights as a [k·k·in, out] matrix for channels-last products.
+    last_weight: OnceLock<Tensor>,
 }
 
 pub use super::im2col::unfold;
+use super::im2col::unfold_nhwc;
+
+/// Memory order of the feature maps in one forward pass. Training runs channel planes
+/// ([B, C, H, W]), whose ops all have backward passes. Inference runs channels last
+/// ([B, H, W, C]): each pixel's patch is then contiguous, and the matrix kernel multiplies
+/// pixels × patch by patch × channels 2–2.5× faster than channels × patch by patch × pixels
+/// for the generator's 8- and 16-channel layers (18.6 against 7.5 GFLOP/s on one core at
+/// 128×128), while channels-last im2col copies whole runs as planes do.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Order {
+    Planes,
+    Last,
+}
+
+impl Order {
+    /// Channels last when nothing needs gradients and the fused CPU kernels apply.
+    pub fn for_inference(x: &Tensor, weights: &Conv) -> Order {
+        if x.track_op()
+            || weights.weight.track_op()
+            || x.dtype() != candle_core::DType::F32
+            || !x.device().is_cpu()
+        {
+            Order::Planes
+        } else {
+            Order::Last
+        }
+    }
+    fn channel_axis(self) -> usize {
+        match self {
+            Order::Planes => 1,
+            Order::Last => 3,
+        }
+    }
+    /// Concatenation along the channel axis.
+    pub fn cat(self, xs: &[&Tensor]) -> Result<Tensor> {
+        Tensor::cat(xs, self.channel_axis())
+    }
+    /// A [B, C, H, W] tensor in this order.
+    pub fn from_planes(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Order::Planes => Ok(x.clone()),
+            Order::Last => x.permute((0, 2, 3, 1))?.contiguous(),
+        }
+    }
+    /// A tensor of this order as [B, C, H, W], for the ops that exist only in that form.
+    pub fn to_planes(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Order::Planes => Ok(x.clone()),
+            Order::Last => x.permute((0, 3, 1, 2))?.contiguous(),
+        }
+    }
+    /// Nearest-neighbour ×2 up-sampling.
+    pub fn up2(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Order::Planes => up2(x),
+            Order::Last => {
+                let (b, h, w, c) = x.dims4()?;
+                x.reshape((b, h, 1, w, 1, c))?
+                    .broadcast_as((b, h, 2, w, 2, c))?
+                    .contiguous()?
+                    .reshape((b, 2 * h, 2 * w, c))
+            }
+        }
+    }
+}
 
 impl Conv {
     pub fn new(
@@ -48,6 +117,7 @@ impl Conv {
             k,
             stride,
             dilation,
+            last_weight: OnceLock::new(),
         })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -61,7 +131,7 @@ impl Conv {
     /// Two convolutions of the same input and geometry as one product (stacked weights): the
     /// input is unfolded once, and the taller weight matrix fills the matrix kernel's rows.
     /// Returns (ELU(a ∗ x), ELU(b ∗ x)).
-    pub fn elu_pair(a: &Conv, b: &Conv, x: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub fn elu_pair(a: &Conv, b: &Conv, x: &Tensor, order: Order) -> Result<(Tensor, Tensor)> {
         if (a.k, a.stride, a.dilation) != (b.k, b.stride, b.dilation)
             || a.weight.dims()[1..] != b.weight.dims()[1..]
         {
@@ -73,15 +143,57 @@ impl Conv {
             k: a.k,
             stride: a.stride,
             dilation: a.dilation,
+            last_weight: OnceLock::new(),
         };
-        let y = both.conv(x, true)?;
+        let y = both.apply(x, true, order)?;
         let ca = a.weight.dims()[0];
         let cb = b.weight.dims()[0];
-        // Contiguous already for a batch of one (no copy); batches of several are copied.
+        // Planes: contiguous already for a batch of one (no copy).
+        let axis = order.channel_axis();
         Ok((
-            y.narrow(1, 0, ca)?.contiguous()?,
-            y.narrow(1, ca, cb)?.contiguous()?,
+            y.narrow(axis, 0, ca)?.contiguous()?,
+            y.narrow(axis, ca, cb)?.contiguous()?,
         ))
+    }
+
+    /// This convolution (then ELU when `elu`) of `x` in memory order `order`.
+    pub fn apply(&self, x: &Tensor, elu: bool, order: Order) -> Result<Tensor> {
+        match order {
+            Order::Planes => self.conv(x, elu),
+            Order::Last => self.conv_last(x, elu),
+        }
+    }
+
+    /// Inference in channels-last order: [B, H, W, in] → [B, Ho, Wo, out].
+    fn conv_last(&self, x: &Tensor, elu: bool) -> Result<Tensor> {
+        let (b, h, w, _) = x.dims4()?;
+        let (cout, cin, k, _) = self.weight.dims4()?;
+        let pad = self.dilation * (k - 1) / 2;
+        let (ho, wo) = (
+            (h + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1,
+            (w + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1,
+        );
+        let wt = match self.last_weight.get() {
+            Some(wt) => wt.clone(),
+            None => {
+                // [out, in, ky, kx] → [(ky, kx, in), out], the patch order of unfold_nhwc.
+                let wt = self
+                    .weight
+                    .permute((2, 3, 1, 0))?
+                    .contiguous()?
+                    .reshape((k * k * cin, cout))?;
+                let _ = self.last_weight.set(wt.clone());
+                wt
+            }
+        };
+        let rows = unfold_nhwc(x, self.k, self.stride, self.dilation, pad)?;
+        let y = rows.broadcast_matmul(&wt)?.reshape((b, ho, wo, cout))?;
+        y.inplace_op1(&BiasElu {
+            bias: self.bias.to_vec1()?,
+            plane: 1,
+            elu,
+        })?;
+        Ok(y)
     }
 
     fn conv(&self, x: &Tensor, elu: bool) -> Result<Tensor> {
@@ -112,11 +224,40 @@ impl Conv {
 }
 
 /// `y[b, c, ·] += bias[c]`, then ELU (α = 1) when `elu`; the same arithmetic as candle's
-/// `broadcast_add` + `elu`.
+/// `broadcast_add` + `elu`. `plane` is the number of elements one channel has in a row
+/// (H·W for channel planes, 1 for channels last).
 struct BiasElu {
     bias: Vec<f32>,
     plane: usize,
     elu: bool,
+}
+
+/// e^x for x ≤ 0, branch-free so that loops over it vectorise (libm's expf was a tenth of
+/// inference): x = n·ln 2 + r with |r| ≤ ln 2 / 2, e^r by its degree-6 Taylor polynomial
+/// (relative error below 2e-7), 2^n from the exponent bits.
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Adding and subtracting 1.5·2^23 rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.max(-87.0);
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (1.0 / 2.0
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// ELU (α = 1) in place.
+fn elu_in_place(v: &mut [f32]) {
+    for y in v {
+        let t = *y;
+        let e = exp_nonpositive(t.min(0.0)) - 1.0;
+        *y = if t < 0.0 { e } else { t };
+    }
 }
 
 impl InplaceOp1 for BiasElu {
@@ -128,18 +269,30 @@ impl InplaceOp1 for BiasElu {
             candle_core::bail!("bias-elu: needs a contiguous f32 tensor");
         };
         let cout = self.bias.len();
+        if self.plane == 1 {
+            // Channels last: runs of `cout` values, one per channel.
+            v[a..e].par_chunks_mut(cout * 256).for_each(|block| {
+                for px in block.chunks_exact_mut(cout) {
+                    for (y, b) in px.iter_mut().zip(&self.bias) {
+                        *y += b;
+                    }
+                }
+                if self.elu {
+                    elu_in_place(block);
+                }
+            });
+            return Ok(());
+        }
         v[a..e]
             .par_chunks_mut(self.plane)
             .enumerate()
             .for_each(|(i, plane)| {
                 let bias = self.bias[i % cout];
-                for y in plane {
-                    let t = *y + bias;
-                    *y = if self.elu && t < 0.0 {
-                        t.exp() - 1.0
-                    } else {
-                        t
-                    };
+                for y in plane.iter_mut() {
+                    *y += bias;
+                }
+                if self.elu {
+                    elu_in_place(plane);
                 }
             });
         Ok(())
@@ -168,25 +321,39 @@ pub fn down2_max(x: &Tensor) -> Result<Tensor> {
     x.reshape((b, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
 }
 
+/// The weights of `vm` as plain tensors, as inference loads them (no autograd tracking).
+#[cfg(test)]
+pub(crate) fn frozen(vm: &candle_nn::VarMap, dev: &candle_core::Device) -> VarBuilder<'static> {
+    let map = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_detached_tensor()))
+        .collect();
+    VarBuilder::from_tensors(map, candle_core::DType::F32, dev)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{DType, Device};
 
-    /// The same weights as plain tensors, as inference loads them (no autograd tracking).
-    fn frozen(vm: &candle_nn::VarMap, dev: &Device) -> VarBuilder<'static> {
-        let map = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_detached_tensor()))
-            .collect();
-        VarBuilder::from_tensors(map, DType::F32, dev)
+    #[test]
+    fn the_vectorised_exponential_matches_libm_on_the_non_positive_axis() {
+        let mut worst = 0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let (ours, want) = (exp_nonpositive(x) as f64, (x as f64).exp());
+            worst = worst.max((ours - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(exp_nonpositive(-1e4) >= 0.0 && exp_nonpositive(-1e4) < 1e-37);
     }
 
     #[test]
-    fn im2col_convolution_equals_candles_conv2d_in_training_and_inference() {
+    fn im2col_convolution_equals_candles_conv2d_in_training_inference_and_channels_last() {
         let dev = Device::Cpu;
         let vm = candle_nn::VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
@@ -211,11 +378,18 @@ mod tests {
                 .broadcast_add(&trained.bias.reshape((1, 4, 1, 1)).unwrap())
                 .unwrap();
             let want_elu = want.elu(1.0).unwrap();
+            let last = Order::Last;
+            let xl = last.from_planes(&x).unwrap();
+            let in_last = |elu| last.to_planes(&inference.apply(&xl, elu, last).unwrap());
+            let mut cases = Vec::new();
             for (conv, path) in [(&trained, "autograd"), (&inference, "fused")] {
-                for (ours, want, act) in [
-                    (conv.forward(&x).unwrap(), &want, "linear"),
-                    (conv.elu(&x).unwrap(), &want_elu, "elu"),
-                ] {
+                cases.push((path, conv.forward(&x).unwrap(), &want, "linear"));
+                cases.push((path, conv.elu(&x).unwrap(), &want_elu, "elu"));
+            }
+            cases.push(("channels last", in_last(false).unwrap(), &want, "linear"));
+            cases.push(("channels last", in_last(true).unwrap(), &want_elu, "elu"));
+            {
+                for (path, ours, want, act) in cases {
                     assert_eq!(ours.dims(), want.dims());
                     let diff = (ours - want)
                         .unwrap()

@@ -226,6 +226,7 @@ impl Inpainter for GanInpainter {
             let side =
                 (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
             let (cw, ch) = (side.min(w), side.min(h));
+            tracing::debug!(side, cw, ch, pixels = pixels.len(), "GAN region");
             let cx = (bb[0] + bb[2]) / 2;
             let cy = (bb[1] + bb[3]) / 2;
             let x0 = cx.saturating_sub(cw / 2).min(w - cw);

@@ -5,7 +5,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::attention::contextual_attention;
-use super::layers::{up2, Conv};
+use super::layers::{Conv, Order};
 use super::normals::{normals, NORMAL_GAIN};
 
 /// Model configuration, stored in the weights file's metadata.
@@ -182,34 +182,42 @@ impl Generator {
 
     /// `x`: normalised disparity [B, 1, H, W] in [−1, 1] (hole values ignored); `mask`:
     /// [B, 1, H, W], 1 = unknown. Returns (coarse, refined), both [B, 1, H, W] in [−1, 1].
+    ///
+    /// The feature maps run channels last at inference and in channel planes when training
+    /// (see [`Order`]); inputs, outputs and the attention's matching are planes either way.
     pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+        let cv = &self.coarse.convs;
+        let o = Order::for_inference(x, &cv[0]);
         let known = (1.0 - mask)?;
         let xm = x.mul(&known)?;
         // Coarse network.
-        let cv = &self.coarse.convs;
-        let mut y = self.inputs(&xm, mask)?;
+        let mut y = o.from_planes(&self.inputs(&xm, mask)?)?;
         for conv in &cv[..12] {
-            y = conv.elu(&y)?;
+            y = conv.apply(&y, true, o)?;
         }
-        y = cv[12].elu(&up2(&y)?)?;
-        y = cv[13].elu(&y)?;
-        y = cv[14].elu(&up2(&y)?)?;
-        y = cv[15].elu(&y)?;
-        let coarse = cv[16].forward(&y)?.clamp(-1f32, 1f32)?;
+        y = cv[12].apply(&o.up2(&y)?, true, o)?;
+        y = cv[13].apply(&y, true, o)?;
+        y = cv[14].apply(&o.up2(&y)?, true, o)?;
+        y = cv[15].apply(&y, true, o)?;
+        let coarse = o
+            .to_planes(&cv[16].apply(&y, false, o)?)?
+            .clamp(-1f32, 1f32)?;
 
         // Refinement on the coarse result pasted into the hole.
         let xr = (coarse.mul(mask)? + &xm)?;
-        let inp = self.inputs(&xr, mask)?;
+        let inp = o.from_planes(&self.inputs(&xr, mask)?)?;
         // Both branches open with a 5×5 convolution of the same input.
         let enc = &self.refine.attn_enc;
-        let (mut hb, mut a) = Conv::elu_pair(&self.refine.hallu[0], &enc[0], &inp)?;
+        let (mut hb, mut a) = Conv::elu_pair(&self.refine.hallu[0], &enc[0], &inp, o)?;
         for conv in &self.refine.hallu[1..] {
-            hb = conv.elu(&hb)?;
+            hb = conv.apply(&hb, true, o)?;
         }
         for conv in &enc[1..enc.len() - 1] {
-            a = conv.elu(&a)?;
+            a = conv.apply(&a, true, o)?;
         }
-        a = enc[enc.len() - 1].forward(&a)?.relu()?;
+        let a = o
+            .to_planes(&enc[enc.len() - 1].apply(&a, false, o)?)?
+            .relu()?;
         let (_, _, fh, fw) = a.dims4()?;
         let (_, _, h, _) = mask.dims4()?;
         let step = h / fh;
@@ -223,19 +231,67 @@ impl Generator {
         };
         debug_assert_eq!(mask_f.dims4()?.2, fh);
         debug_assert_eq!(mask_f.dims4()?.3, fw);
-        let mut a = contextual_attention(&a, &matching, &mask_f)?;
+        let mut a = o.from_planes(&contextual_attention(&a, &matching, &mask_f)?)?;
         for conv in &self.refine.attn_dec {
-            a = conv.elu(&a)?;
+            a = conv.apply(&a, true, o)?;
         }
         let m = &self.refine.merge;
-        let mut y = Tensor::cat(&[&hb, &a], 1)?;
-        y = m[0].elu(&y)?;
-        y = m[1].elu(&y)?;
-        y = m[2].elu(&up2(&y)?)?;
-        y = m[3].elu(&y)?;
-        y = m[4].elu(&up2(&y)?)?;
-        y = m[5].elu(&y)?;
-        let fine = m[6].forward(&y)?.clamp(-1f32, 1f32)?;
+        let mut y = o.cat(&[&hb, &a])?;
+        y = m[0].apply(&y, true, o)?;
+        y = m[1].apply(&y, true, o)?;
+        y = m[2].apply(&o.up2(&y)?, true, o)?;
+        y = m[3].apply(&y, true, o)?;
+        y = m[4].apply(&o.up2(&y)?, true, o)?;
+        y = m[5].apply(&y, true, o)?;
+        let fine = o
+            .to_planes(&m[6].apply(&y, false, o)?)?
+            .clamp(-1f32, 1f32)?;
         Ok((coarse, fine))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn inference_in_channels_last_order_equals_the_training_forward() {
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let cfg = Config::variant("full", 4, 32).unwrap();
+        let trained = Generator::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+        let frozen = Generator::new(cfg, super::super::layers::frozen(&vm, &dev)).unwrap();
+        let x = Tensor::randn(0f32, 0.5, (2, 1, 32, 32), &dev).unwrap();
+        let mut m = vec![0f32; 2 * 32 * 32];
+        for y in 8..20 {
+            for xx in 10..24 {
+                m[y * 32 + xx] = 1.0;
+                m[32 * 32 + (y + 4) * 32 + xx - 6] = 1.0;
+            }
+        }
+        let mask = Tensor::from_vec(m, (2, 1, 32, 32), &dev).unwrap();
+        assert_eq!(
+            Order::for_inference(&x, &trained.coarse.convs[0]),
+            Order::Planes
+        );
+        assert_eq!(
+            Order::for_inference(&x, &frozen.coarse.convs[0]),
+            Order::Last
+        );
+        let (c0, f0) = trained.forward(&x, &mask).unwrap();
+        let (c1, f1) = frozen.forward(&x, &mask).unwrap();
+        for (a, b, what) in [(&c0, &c1, "coarse"), (&f0, &f1, "refined")] {
+            assert_eq!(a.dims(), b.dims());
+            let diff = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-4, "{what}: {diff}");
+        }
     }
 }

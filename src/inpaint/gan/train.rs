@@ -1026,8 +1026,13 @@ mod tests {
             super::super::load_generator(&dir.path().join("generator.safetensors"), &Device::Cpu)
                 .unwrap();
         assert_eq!(step, 1);
-        let a = t
-            .gen
+        // The trainer's own weights, frozen, run the same inference path as the loaded file.
+        let live = Generator::new(
+            cfg.model,
+            super::super::layers::frozen(&t.gvars, &Device::Cpu),
+        )
+        .unwrap();
+        let a = live
             .forward(&bt.x, &bt.mask)
             .unwrap()
             .1
