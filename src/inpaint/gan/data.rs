@@ -110,25 +110,47 @@ impl Normaliser {
     }
 }
 
-/// Bilinear resize of a dense `n`×`m` grid to `w`×`h`.
-pub fn resize_dense(src: &[f32], n: usize, m: usize, w: usize, h: usize) -> Vec<f32> {
-    let mut out = vec![0f32; w * h];
-    for y in 0..h {
-        let (ya, yb, ty) = taps(y, h, m);
-        for x in 0..w {
-            let (xa, xb, tx) = taps(x, w, n);
-            out[y * w + x] = src[ya * n + xa] * (1.0 - tx) * (1.0 - ty)
-                + src[ya * n + xb] * tx * (1.0 - ty)
-                + src[yb * n + xa] * (1.0 - tx) * ty
-                + src[yb * n + xb] * tx * ty;
-        }
-    }
-    out
+/// Pixel (`x`, `y`) of the dense `n`×`m` grid `src` bilinearly resized to `w`×`h` (the
+/// network's output read back at a crop's resolution, one pixel at a time).
+#[inline]
+pub fn sample_dense(
+    src: &[f32],
+    n: usize,
+    m: usize,
+    w: usize,
+    h: usize,
+    x: usize,
+    y: usize,
+) -> f32 {
+    let (ya, yb, ty) = taps(y, h, m);
+    let (xa, xb, tx) = taps(x, w, n);
+    src[ya * n + xa] * (1.0 - tx) * (1.0 - ty)
+        + src[ya * n + xb] * tx * (1.0 - ty)
+        + src[yb * n + xa] * (1.0 - tx) * ty
+        + src[yb * n + xb] * tx * ty
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sampling_a_grid_at_another_resolution_keeps_a_linear_ramp() {
+        let (n, m) = (16usize, 8usize);
+        let src: Vec<f32> = (0..n * m)
+            .map(|i| (i % n) as f32 * 2.0 + (i / n) as f32)
+            .collect();
+        let (w, h) = (40usize, 20usize);
+        // Inside the outermost half-cells a resize of a ramp is the ramp at the sample centre.
+        for y in 2..h - 2 {
+            for x in 2..w - 2 {
+                let sx = (x as f32 + 0.5) * n as f32 / w as f32 - 0.5;
+                let sy = (y as f32 + 0.5) * m as f32 / h as f32 - 0.5;
+                let v = sample_dense(&src, n, m, w, h, x, y);
+                assert!((v - (sx * 2.0 + sy)).abs() < 1e-4, "({x}, {y}): {v}");
+            }
+        }
+    }
 
     #[test]
     fn resizing_keeps_a_linear_ramp_and_ignores_invalid_pixels() {

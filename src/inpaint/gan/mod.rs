@@ -176,24 +176,38 @@ pub fn components(m: &Mask) -> Vec<(Vec<usize>, [usize; 4])> {
     out
 }
 
-/// Square dilation by `r` pixels.
+/// Square dilation by `r` pixels: a row pass then a column pass, each testing its window
+/// with a running count of set pixels.
 pub fn dilate(m: &Mask, r: usize) -> Mask {
     let (w, h) = (m.width, m.height);
-    let mut rows = m.clone();
-    for y in 0..h {
-        for x in 0..w {
-            if (x.saturating_sub(r)..(x + r + 1).min(w)).any(|xx| m.data[y * w + xx] != 0) {
-                rows.data[y * w + x] = 255;
+    // One line of `n` pixels: `set(i)` reads a flag, `out(i)` marks a dilated one.
+    fn pass(n: usize, r: usize, set: impl Fn(usize) -> bool, mut out: impl FnMut(usize)) {
+        let mut prefix = vec![0u32; n + 1];
+        for i in 0..n {
+            prefix[i + 1] = prefix[i] + set(i) as u32;
+        }
+        for i in 0..n {
+            if prefix[(i + r + 1).min(n)] > prefix[i.saturating_sub(r)] {
+                out(i);
             }
         }
     }
-    let mut out = rows.clone();
+    let mut rows = Mask::new(w, h);
     for y in 0..h {
-        for x in 0..w {
-            if (y.saturating_sub(r)..(y + r + 1).min(h)).any(|yy| rows.data[yy * w + x] != 0) {
-                out.data[y * w + x] = 255;
-            }
-        }
+        let (src, dst) = (
+            &m.data[y * w..(y + 1) * w],
+            &mut rows.data[y * w..(y + 1) * w],
+        );
+        pass(w, r, |x| src[x] != 0, |x| dst[x] = 255);
+    }
+    let mut out = Mask::new(w, h);
+    for x in 0..w {
+        pass(
+            h,
+            r,
+            |y| rows.data[y * w + x] != 0,
+            |y| out.data[y * w + x] = 255,
+        );
     }
     out
 }
@@ -282,13 +296,14 @@ impl Inpainter for GanInpainter {
         for (&(i, b), y) in batches.iter().zip(&outputs) {
             for (k, r) in regions[i..i + b].iter().enumerate() {
                 let net = &y[k * n * n..(k + 1) * n * n];
-                let up = data::resize_dense(net, n, n, r.cw, r.ch);
+                // Only the hole's pixels of the crop are needed at full resolution.
                 for &p in &r.pixels {
                     if hole.data[p] == 0 {
                         continue;
                     }
                     let (px, py) = (p % w - r.x0, p / w - r.y0);
-                    out.data[p] = r.norm.inverse(up[py * r.cw + px]).max(0.0);
+                    let v = data::sample_dense(net, n, n, r.cw, r.ch, px, py);
+                    out.data[p] = r.norm.inverse(v).max(0.0);
                 }
             }
         }
@@ -388,5 +403,24 @@ mod tests {
         let d = dilate(&m, 1);
         // Two overlapping 3×3 blocks (9 + 9 − 4) and one separate 3×3 block.
         assert_eq!(d.count(), 14 + 9);
+        // Against the definition (any set pixel within r in both axes), borders included.
+        let (w, h, r) = (37usize, 23usize, 3usize);
+        let mut m = Mask::new(w, h);
+        for i in 0..w * h {
+            if (i * 7919) % 61 == 0 {
+                m.data[i] = 255;
+            }
+        }
+        m.set(0, 0, 255);
+        m.set(w - 1, h - 1, 255);
+        let d = dilate(&m, r);
+        for y in 0..h {
+            for x in 0..w {
+                let near = (y.saturating_sub(r)..(y + r + 1).min(h)).any(|yy| {
+                    (x.saturating_sub(r)..(x + r + 1).min(w)).any(|xx| m.data[yy * w + xx] != 0)
+                });
+                assert_eq!(d.data[y * w + x] != 0, near, "({x}, {y})");
+            }
+        }
     }
 }
