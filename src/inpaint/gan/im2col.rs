@@ -111,57 +111,49 @@ fn unfold_impl<T: WithDType + Send + Sync>(g: &Geometry, x: &[T], b: usize) -> V
     out
 }
 
-/// im2col of a channels-last image for inference: [B, H, W, C] → [B, Ho·Wo, k·k·C], row
-/// `oy·Wo + ox` holding that output pixel's patch in (ky, kx, channel) order. In this order a
-/// patch row is one contiguous run of the input (k·C values at dilation 1, else C per tap),
-/// and the product with the weights has the pixels as its long, contiguous side.
-fn unfold_nhwc_impl(g: &Geometry, x: &[f32], b: usize) -> Vec<f32> {
-    let (ho, wo) = g.out_hw();
+/// Channels-last im2col for inference, the patch rows of output rows `oys` of one image `xb`
+/// ([H, W, C]) into `o` ((oys.len() · Wo) × k·k·C): row `oy·Wo + ox` holds that output pixel's
+/// patch in (ky, kx, channel) order. In this order a patch row is one contiguous run of the
+/// input (k·C values at dilation 1, else C per tap), and the product with the weights has the
+/// pixels as its long, contiguous side.
+pub fn patch_rows_nhwc(
+    g: &Geometry,
+    xb: &[f32],
+    oys: std::ops::Range<usize>,
+    o: &mut [std::mem::MaybeUninit<f32>],
+) {
+    let wo = g.out_hw().1;
     let (c, k, s, d) = (g.c, g.k, g.stride, g.dilation);
     let pad = g.pad as isize;
     let patch = k * k * c;
-    let row_len = wo * patch;
-    let (line, img) = (g.w * c, g.h * g.w * c);
-    let len = b * ho * row_len;
-    let copy = |o: &mut [std::mem::MaybeUninit<f32>], src: &[f32]| {
-        o.write_copy_of_slice(src);
-    };
-    let mut out: Vec<f32> = Vec::with_capacity(len);
-    out.spare_capacity_mut()[..len]
-        .par_chunks_mut(row_len)
-        .enumerate()
-        .for_each(|(r, o)| {
-            let (bi, oy) = (r / ho, r % ho);
-            let xb = &x[bi * img..(bi + 1) * img];
-            for (ox, o) in o.chunks_exact_mut(patch).enumerate() {
-                let x0 = (ox * s) as isize - pad;
-                let whole = d == 1 && x0 >= 0 && x0 as usize + k <= g.w;
-                for (ky, o) in o.chunks_exact_mut(k * c).enumerate() {
-                    let iy = (oy * s + ky * d) as isize - pad;
-                    if iy < 0 || iy >= g.h as isize {
-                        o.fill(std::mem::MaybeUninit::new(0.0));
-                        continue;
-                    }
-                    let row = &xb[iy as usize * line..][..line];
-                    if whole {
-                        copy(o, &row[x0 as usize * c..][..k * c]);
-                        continue;
-                    }
-                    for (kx, o) in o.chunks_exact_mut(c).enumerate() {
-                        let ix = x0 + (kx * d) as isize;
-                        if ix >= 0 && (ix as usize) < g.w {
-                            copy(o, &row[ix as usize * c..][..c]);
-                        } else {
-                            o.fill(std::mem::MaybeUninit::new(0.0));
-                        }
+    let line = g.w * c;
+    let zero = std::mem::MaybeUninit::new(0.0);
+    for (oy, o) in oys.zip(o.chunks_exact_mut(wo * patch)) {
+        for (ox, o) in o.chunks_exact_mut(patch).enumerate() {
+            let x0 = (ox * s) as isize - pad;
+            let whole = d == 1 && x0 >= 0 && x0 as usize + k <= g.w;
+            for (ky, o) in o.chunks_exact_mut(k * c).enumerate() {
+                let iy = (oy * s + ky * d) as isize - pad;
+                if iy < 0 || iy >= g.h as isize {
+                    o.fill(zero);
+                    continue;
+                }
+                let row = &xb[iy as usize * line..][..line];
+                if whole {
+                    o.write_copy_of_slice(&row[x0 as usize * c..][..k * c]);
+                    continue;
+                }
+                for (kx, o) in o.chunks_exact_mut(c).enumerate() {
+                    let ix = x0 + (kx * d) as isize;
+                    if ix >= 0 && (ix as usize) < g.w {
+                        o.write_copy_of_slice(&row[ix as usize * c..][..c]);
+                    } else {
+                        o.fill(zero);
                     }
                 }
             }
-        });
-    // SAFETY: each output pixel's patch is k rows of k·C elements, and every row is written
-    // in full above (zeros, one run, or C elements per tap).
-    unsafe { out.set_len(len) };
-    out
+        }
+    }
 }
 
 fn fold_impl<T: WithDType + Send + Sync>(g: &Geometry, cols: &[T], b: usize) -> Vec<T> {
@@ -212,31 +204,6 @@ impl CustomOp1 for Unfold {
     }
 }
 
-/// [B, H, W, C] → [B, Ho·Wo, k·k·C] (f32, inference only: no backward). `Geometry::c` is the
-/// channel count, the last axis here.
-pub struct UnfoldNhwc(pub Geometry);
-
-impl CustomOp1 for UnfoldNhwc {
-    fn name(&self) -> &'static str {
-        "unfold-nhwc"
-    }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = &self.0;
-        let (b, h, w, c) = l.shape().dims4()?;
-        if (c, h, w) != (g.c, g.h, g.w) {
-            candle_core::bail!("unfold-nhwc: input {:?} does not match {g:?}", l.shape());
-        }
-        let CpuStorage::F32(v) = s else {
-            candle_core::bail!("unfold-nhwc: only f32");
-        };
-        let (ho, wo) = g.out_hw();
-        Ok((
-            CpuStorage::F32(unfold_nhwc_impl(g, contiguous(v, l)?, b)),
-            Shape::from((b, ho * wo, g.k * g.k * c)),
-        ))
-    }
-}
-
 impl CustomOp1 for Fold {
     fn name(&self) -> &'static str {
         "fold"
@@ -264,26 +231,6 @@ impl CustomOp1 for Fold {
 pub fn unfold(x: &Tensor, k: usize, stride: usize, dilation: usize, pad: usize) -> Result<Tensor> {
     let (_, c, h, w) = x.dims4()?;
     x.contiguous()?.apply_op1(Unfold(Geometry {
-        c,
-        h,
-        w,
-        k,
-        stride,
-        dilation,
-        pad,
-    }))
-}
-
-/// Channels-last im2col ([`UnfoldNhwc`]) of an f32 CPU tensor [B, H, W, C].
-pub fn unfold_nhwc(
-    x: &Tensor,
-    k: usize,
-    stride: usize,
-    dilation: usize,
-    pad: usize,
-) -> Result<Tensor> {
-    let (_, h, w, c) = x.dims4()?;
-    x.contiguous()?.apply_op1(UnfoldNhwc(Geometry {
         c,
         h,
         w,

@@ -21,7 +21,7 @@ pub struct Conv {
 }
 
 pub use super::im2col::unfold;
-use super::im2col::unfold_nhwc;
+use super::im2col::{patch_rows_nhwc, Geometry};
 
 /// Memory order of the feature maps in one forward pass. Training runs channel planes
 /// ([B, C, H, W]), whose ops all have backward passes. Inference runs channels last
@@ -166,17 +166,12 @@ impl Conv {
 
     /// Inference in channels-last order: [B, H, W, in] → [B, Ho, Wo, out].
     fn conv_last(&self, x: &Tensor, elu: bool) -> Result<Tensor> {
-        let (b, h, w, _) = x.dims4()?;
-        let (cout, cin, k, _) = self.weight.dims4()?;
-        let pad = self.dilation * (k - 1) / 2;
-        let (ho, wo) = (
-            (h + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1,
-            (w + 2 * pad - self.dilation * (k - 1) - 1) / self.stride + 1,
-        );
+        let (_, h, w, cin) = x.dims4()?;
+        let (cout, _, k, _) = self.weight.dims4()?;
         let wt = match self.last_weight.get() {
             Some(wt) => wt.clone(),
             None => {
-                // [out, in, ky, kx] → [(ky, kx, in), out], the patch order of unfold_nhwc.
+                // [out, in, ky, kx] → [(ky, kx, in), out], the patch order of patch_rows_nhwc.
                 let wt = self
                     .weight
                     .permute((2, 3, 1, 0))?
@@ -186,14 +181,23 @@ impl Conv {
                 wt
             }
         };
-        let rows = unfold_nhwc(x, self.k, self.stride, self.dilation, pad)?;
-        let y = rows.broadcast_matmul(&wt)?.reshape((b, ho, wo, cout))?;
-        y.inplace_op1(&BiasElu {
-            bias: self.bias.to_vec1()?,
-            plane: 1,
-            elu,
-        })?;
-        Ok(y)
+        let geometry = Geometry {
+            c: cin,
+            h,
+            w,
+            k,
+            stride: self.stride,
+            dilation: self.dilation,
+            pad: self.dilation * (k - 1) / 2,
+        };
+        x.contiguous()?.apply_op2(
+            &wt,
+            ConvLast {
+                geometry,
+                bias: self.bias.to_vec1()?,
+                elu,
+            },
+        )
     }
 
     fn conv(&self, x: &Tensor, elu: bool) -> Result<Tensor> {
@@ -220,6 +224,114 @@ impl Conv {
             elu,
         })?;
         Ok(y)
+    }
+}
+
+/// Patch-matrix floats per band of [`ConvLast`]: a band's patches stay in the core's L2 cache
+/// between im2col and the product instead of going through memory (a 128×128 5×5 layer's
+/// whole matrix is 9.8 MB).
+const BAND_FLOATS: usize = 48 * 1024;
+
+thread_local! {
+    /// Each worker's patch buffer, reused across bands and layers.
+    static PATCHES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Channels-last convolution for inference, fused: for each band of output rows, im2col of
+/// the band, its product with the [k·k·in, out] weights (single-threaded gemm; bands run in
+/// parallel), then bias and ELU. Input [B, H, W, in] → [B, Ho, Wo, out].
+struct ConvLast {
+    geometry: Geometry,
+    bias: Vec<f32>,
+    elu: bool,
+}
+
+impl candle_core::CustomOp2 for ConvLast {
+    fn name(&self) -> &'static str {
+        "conv-last"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, candle_core::Shape)> {
+        let g = &self.geometry;
+        let (CpuStorage::F32(x), Some((x0, x1)), CpuStorage::F32(wt), Some((w0, w1))) =
+            (s1, l1.contiguous_offsets(), s2, l2.contiguous_offsets())
+        else {
+            candle_core::bail!("conv-last: needs contiguous f32 tensors");
+        };
+        let (b, h, w, c) = l1.shape().dims4()?;
+        let (kk, cout) = l2.shape().dims2()?;
+        if (h, w, c) != (g.h, g.w, g.c) || kk != g.k * g.k * c || cout != self.bias.len() {
+            candle_core::bail!(
+                "conv-last: input {:?}, weights {:?}, {} biases, {g:?}",
+                l1.shape(),
+                l2.shape(),
+                self.bias.len()
+            );
+        }
+        let (x, wt) = (&x[x0..x1], &wt[w0..w1]);
+        let (ho, wo) = g.out_hw();
+        let band = (BAND_FLOATS / (kk * wo)).clamp(1, ho);
+        let mut out = vec![0f32; b * ho * wo * cout];
+        for (xb, ob) in x
+            .chunks_exact(h * w * c)
+            .zip(out.chunks_exact_mut(ho * wo * cout))
+        {
+            ob.par_chunks_mut(band * wo * cout)
+                .enumerate()
+                .for_each(|(i, o)| {
+                    let oys = i * band..((i + 1) * band).min(ho);
+                    let m = oys.len() * wo;
+                    PATCHES.with_borrow_mut(|patches| {
+                        patches.clear();
+                        patches.reserve(m * kk);
+                        patch_rows_nhwc(g, xb, oys, &mut patches.spare_capacity_mut()[..m * kk]);
+                        // SAFETY: patch_rows_nhwc wrote all m·kk elements.
+                        unsafe { patches.set_len(m * kk) };
+                        // SAFETY: `patches` is m×kk, `wt` kk×cout and `o` m×cout, all
+                        // row-major and in bounds.
+                        unsafe {
+                            gemm::gemm(
+                                m,
+                                cout,
+                                kk,
+                                o.as_mut_ptr(),
+                                1,
+                                cout as isize,
+                                false,
+                                patches.as_ptr(),
+                                1,
+                                kk as isize,
+                                wt.as_ptr(),
+                                1,
+                                cout as isize,
+                                0.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                gemm::Parallelism::None,
+                            );
+                        }
+                    });
+                    for px in o.chunks_exact_mut(cout) {
+                        for (y, bias) in px.iter_mut().zip(&self.bias) {
+                            *y += bias;
+                        }
+                    }
+                    if self.elu {
+                        elu_in_place(o);
+                    }
+                });
+        }
+        Ok((
+            CpuStorage::F32(out),
+            candle_core::Shape::from((b, ho, wo, cout)),
+        ))
     }
 }
 
