@@ -465,6 +465,52 @@ mod tests {
     }
 
     #[test]
+    fn channels_last_convolution_has_no_seams_between_its_bands() {
+        // Wide enough that each image splits into many bands of output rows, with a partial
+        // last band, in a batch of two.
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let x = Tensor::randn(0f32, 1.0, (2, 4, 61, 203), &dev).unwrap();
+        for (i, &(k, s, d)) in [(5usize, 1usize, 1usize), (3, 2, 1), (3, 1, 4)]
+            .iter()
+            .enumerate()
+        {
+            let conv = Conv::new(vb.pp(format!("b{i}")), 4, 16, k, s, d).unwrap();
+            let (ho, wo) = ((61 + s - 1) / s, (203 + s - 1) / s);
+            assert!(
+                BAND_FLOATS / (16 * k * k * wo) < ho,
+                "one band would cover the image"
+            );
+            let want = x
+                .conv2d(&conv.weight, d * (k - 1) / 2, s, d, 1)
+                .unwrap()
+                .broadcast_add(&conv.bias.reshape((1, 16, 1, 1)).unwrap())
+                .unwrap()
+                .elu(1.0)
+                .unwrap();
+            let frozen = Conv::new(frozen(&vm, &dev).pp(format!("b{i}")), 4, 16, k, s, d).unwrap();
+            let last = Order::Last;
+            let got = last
+                .to_planes(
+                    &frozen
+                        .apply(&last.from_planes(&x).unwrap(), true, last)
+                        .unwrap(),
+                )
+                .unwrap();
+            let diff = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-4, "k {k} s {s} d {d}: {diff}");
+        }
+    }
+
+    #[test]
     fn im2col_convolution_equals_candles_conv2d_in_training_inference_and_channels_last() {
         let dev = Device::Cpu;
         let vm = candle_nn::VarMap::new();
