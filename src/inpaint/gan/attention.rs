@@ -148,14 +148,7 @@ mod tests {
             .unwrap()
             .squeeze(0)
             .unwrap();
-        let diff = (ours - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = super::super::layers::max_abs_diff(&ours, &want);
         assert!(diff < 1e-4, "{diff}");
     }
 

@@ -446,6 +446,19 @@ pub(crate) fn frozen(vm: &candle_nn::VarMap, dev: &candle_core::Device) -> VarBu
     VarBuilder::from_tensors(map, candle_core::DType::F32, dev)
 }
 
+/// Largest absolute element-wise difference of two tensors of one shape.
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -479,7 +492,7 @@ mod tests {
             let conv = Conv::new(vb.pp(format!("b{i}")), 4, 16, k, s, d).unwrap();
             let (ho, wo) = ((61 + s - 1) / s, (203 + s - 1) / s);
             assert!(
-                BAND_FLOATS / (16 * k * k * wo) < ho,
+                BAND_FLOATS / (4 * k * k * wo) < ho,
                 "one band would cover the image"
             );
             let want = x
@@ -498,14 +511,7 @@ mod tests {
                         .unwrap(),
                 )
                 .unwrap();
-            let diff = (got - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = max_abs_diff(&got, &want);
             assert!(diff < 1e-4, "k {k} s {s} d {d}: {diff}");
         }
     }
@@ -549,14 +555,7 @@ mod tests {
             {
                 for (path, ours, want, act) in cases {
                     assert_eq!(ours.dims(), want.dims());
-                    let diff = (ours - want)
-                        .unwrap()
-                        .abs()
-                        .unwrap()
-                        .max_all()
-                        .unwrap()
-                        .to_scalar::<f32>()
-                        .unwrap();
+                    let diff = max_abs_diff(&ours, want);
                     assert!(diff < 1e-4, "{path} {act} k {k} s {s} d {d}: {diff}");
                 }
             }
