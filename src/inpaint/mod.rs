@@ -51,7 +51,8 @@ pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
 }
 
 /// A relative model path is looked up in the working directory, then in the source tree the
-/// binary was built from (where `models/` ships), so the default works from any directory.
+/// binary was built from (where `models/` ships). Without either, the shipped model's name
+/// still loads: its weights are compiled in (see `gan::SHIPPED_MODEL`).
 pub fn resolve_model(path: &str) -> std::path::PathBuf {
     let p = std::path::Path::new(path);
     let in_tree = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(p);

@@ -72,9 +72,35 @@ pub fn read_config(path: &Path, bytes: &[u8]) -> Result<(Config, usize)> {
     Ok((cfg, step))
 }
 
+/// The shipped model's path relative to the repository (and the default `--inpainter`).
+pub const SHIPPED_MODEL: &str = "models/depthfill-urban-v1.safetensors";
+
+/// The shipped model, compiled in so that an installed binary needs no source tree.
+static SHIPPED_WEIGHTS: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/models/depthfill-urban-v1.safetensors"
+));
+
+/// A weights file's bytes. A file that is not there but is named as the shipped model
+/// (`…/models/depthfill-urban-v1.safetensors`) is the copy compiled into the binary; a file
+/// that is there always wins, so a retrained model in its place is used.
+fn read_weights(path: &Path) -> Result<Vec<u8>> {
+    match std::fs::read(path) {
+        Ok(bytes) => Ok(bytes),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && path.ends_with(SHIPPED_MODEL) => {
+            tracing::info!(
+                "{} not found: using the shipped model built into this binary",
+                path.display()
+            );
+            Ok(SHIPPED_WEIGHTS.to_vec())
+        }
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
 /// Loads a generator; corrupt files and tensors of the wrong shape are clear errors.
 pub fn load_generator(path: &Path, device: &Device) -> Result<(Generator, usize)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = read_weights(path)?;
     let (cfg, step) = read_config(path, &bytes)?;
     let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, device)
         .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
@@ -372,6 +398,27 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_shipped_model_loads_without_the_source_tree() {
+        let here = Path::new(env!("CARGO_MANIFEST_DIR")).join(SHIPPED_MODEL);
+        assert_eq!(
+            std::fs::read(&here).unwrap(),
+            SHIPPED_WEIGHTS,
+            "the compiled-in copy is the file in models/"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let elsewhere = dir.path().join(SHIPPED_MODEL);
+        let (_, step) = load_generator(&elsewhere, &Device::Cpu).unwrap();
+        assert_eq!(step, load_generator(&here, &Device::Cpu).unwrap().1);
+        // Any other missing file is an error that names it.
+        let other = dir.path().join("models/other.safetensors");
+        let e = load_generator(&other, &Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("other.safetensors"), "{e}");
     }
 
     #[test]
