@@ -142,9 +142,18 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         .spawn(move || inpaint_stage(rx_frames, tx_filled, inpainter, fill_invalid))
         .map_err(|e| Error::Invalid(format!("cannot start inpaint thread: {e}")))?;
     let (mesh_mode, mesh_cfg) = (opts.mesh, opts.mesh_config);
+    // Geometry's parallel loops get their own pool of half the workers: in the shared pool
+    // they queued behind GAN regions, and the stages already overlap one another. On 2 cores
+    // (one geometry worker) a 40-frame 1242×375 run took 9.0 instead of 9.3 s with the GAN,
+    // and 3.8 instead of 4.3 s with `--inpainter none`.
+    let geo_pool = rayon::ThreadPoolBuilder::new()
+        .num_threads((rayon::current_num_threads() / 2).max(1))
+        .thread_name(|i| format!("geometry-{i}"))
+        .build()
+        .map_err(|e| Error::Invalid(format!("cannot start geometry workers: {e}")))?;
     let geo_thread = std::thread::Builder::new()
         .name("geometry".into())
-        .spawn(move || geometry_stage(rx_filled, tx_geo, mesh_mode, mesh_cfg))
+        .spawn(move || geo_pool.install(|| geometry_stage(rx_filled, tx_geo, mesh_mode, mesh_cfg)))
         .map_err(|e| Error::Invalid(format!("cannot start geometry thread: {e}")))?;
 
     let bar = progress_bar(opts.progress, expected);
