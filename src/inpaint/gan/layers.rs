@@ -346,7 +346,7 @@ struct BiasElu {
 
 /// e^x for x ≤ 0, branch-free so that loops over it vectorise (libm's expf was a tenth of
 /// inference): x = n·ln 2 + r with |r| ≤ ln 2 / 2, e^r by its degree-6 Taylor polynomial
-/// (relative error below 2e-7), 2^n from the exponent bits.
+/// (relative error below 3e-7 on [−87, 0]), 2^n from the exponent bits.
 #[inline(always)]
 fn exp_nonpositive(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
