@@ -145,7 +145,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     // Geometry's parallel loops get their own pool of half the workers: in the shared pool
     // they queued behind GAN regions, and the stages already overlap one another. On 2 cores
     // (one geometry worker) a 40-frame 1242×375 run took 9.0 instead of 9.3 s with the GAN,
-    // and 3.8 instead of 4.3 s with `--inpainter none`.
+    // and 3.6 instead of 4.3 s with `--inpainter none`.
     let geo_pool = rayon::ThreadPoolBuilder::new()
         .num_threads((rayon::current_num_threads() / 2).max(1))
         .thread_name(|i| format!("geometry-{i}"))

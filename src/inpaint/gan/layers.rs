@@ -336,8 +336,7 @@ impl candle_core::CustomOp2 for ConvLast {
 }
 
 /// `y[b, c, ·] += bias[c]`, then ELU (α = 1) when `elu`; the same arithmetic as candle's
-/// `broadcast_add` + `elu`. `plane` is the number of elements one channel has in a row
-/// (H·W for channel planes, 1 for channels last).
+/// `broadcast_add` + `elu`.
 struct BiasElu {
     bias: Vec<f32>,
     plane: usize,
@@ -381,20 +380,6 @@ impl InplaceOp1 for BiasElu {
             candle_core::bail!("bias-elu: needs a contiguous f32 tensor");
         };
         let cout = self.bias.len();
-        if self.plane == 1 {
-            // Channels last: runs of `cout` values, one per channel.
-            v[a..e].par_chunks_mut(cout * 256).for_each(|block| {
-                for px in block.chunks_exact_mut(cout) {
-                    for (y, b) in px.iter_mut().zip(&self.bias) {
-                        *y += b;
-                    }
-                }
-                if self.elu {
-                    elu_in_place(block);
-                }
-            });
-            return Ok(());
-        }
         v[a..e]
             .par_chunks_mut(self.plane)
             .enumerate()
