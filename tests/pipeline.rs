@@ -303,6 +303,17 @@ fn small_street(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
     log
 }
 
+/// `depthfill run LOG` with row fill, no progress bar, and the output log at `out`; the caller
+/// adds the Rerun choice and any other flags.
+fn row_fill_run(log: &std::path::Path, out: &std::path::Path) -> std::process::Command {
+    let mut cmd = bin();
+    cmd.arg("run")
+        .arg(log)
+        .args(["--inpainter", "classical:row", "--no-progress", "--out"])
+        .arg(out);
+    cmd
+}
+
 /// The Rerun file sink holds an index entry per chunk in memory until the recording closes, so
 /// a long log must not cost a chunk per entity per frame: frames are merged into chunks, and
 /// the camera, which does not change, is logged once.
@@ -314,18 +325,9 @@ fn the_recording_merges_frames_into_chunks_and_logs_the_camera_once() {
     let log = small_street(dir.path(), frames);
     let rrd = dir.path().join("out.rrd");
     run_ok(
-        bin()
-            .args([
-                "run",
-                "--inpainter",
-                "classical:row",
-                "--no-progress",
-                "--out",
-            ])
-            .arg(dir.path().join("out.mcap"))
+        row_fill_run(&log, &dir.path().join("out.mcap"))
             .arg("--rrd")
-            .arg(&rrd)
-            .arg(&log),
+            .arg(&rrd),
     );
     let stats = run_ok(
         std::process::Command::new(rerun_cli(&py))
@@ -354,19 +356,7 @@ fn the_output_log_can_use_lz4_or_no_chunk_compression_and_stays_readable() {
     let log = small_street(dir.path(), 3);
     for (flag, expect) in [("lz4", "lz4"), ("none", "")] {
         let out = dir.path().join(format!("out_{flag}.mcap"));
-        run_ok(
-            bin()
-                .args([
-                    "run",
-                    "--inpainter",
-                    "classical:row",
-                    "--no-rerun",
-                    "--no-progress",
-                ])
-                .args(["--compression", flag, "--out"])
-                .arg(&out)
-                .arg(&log),
-        );
+        run_ok(row_fill_run(&log, &out).args(["--no-rerun", "--compression", flag]));
         let read = json(&run_ok(
             std::process::Command::new(&py)
                 .arg(root().join("tests/python/read_output.py"))
