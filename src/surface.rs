@@ -25,15 +25,14 @@ pub fn normals(d: &[f32], width: usize, height: usize) -> Vec<[f32; 3]> {
 
 /// RGB visualisation: each component mapped from [−1, 1] to [0, 255]; `valid` false → black.
 pub fn normals_rgb(n: &[[f32; 3]], valid: impl Fn(usize) -> bool) -> Vec<u8> {
-    let mut out = Vec::with_capacity(n.len() * 3);
-    for (i, v) in n.iter().enumerate() {
+    let mut out = vec![0u8; n.len() * 3];
+    for (i, (px, v)) in out.chunks_exact_mut(3).zip(n).enumerate() {
         if valid(i) {
-            out.extend(
-                v.iter()
-                    .map(|c| ((c * 0.5 + 0.5) * 255.0).round().clamp(0.0, 255.0) as u8),
-            );
-        } else {
-            out.extend([0, 0, 0]);
+            // Rounding as floor(x + 0.5): the value is non-negative here, and `as` saturates
+            // (NaN gives 0), so this is round-and-clamp without a libm call per channel.
+            for (o, c) in px.iter_mut().zip(v) {
+                *o = ((c * 0.5 + 0.5) * 255.0 + 0.5) as u8;
+            }
         }
     }
     out
@@ -42,6 +41,26 @@ pub fn normals_rgb(n: &[[f32; 3]], valid: impl Fn(usize) -> bool) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_normals_picture_maps_each_component_to_a_rounded_byte_and_invalid_to_black() {
+        let n = [
+            [-1.0, 0.0, 1.0],
+            [0.2, -0.6, 0.77],
+            [1.5, f32::NAN, -2.0],
+            [0.0; 3],
+        ];
+        let rgb = normals_rgb(&n, |i| i != 3);
+        let want = |c: f32| ((c * 0.5 + 0.5) * 255.0).round().clamp(0.0, 255.0) as u8;
+        assert_eq!(&rgb[..3], &[0, 128, 255]);
+        assert_eq!(&rgb[3..6], &[want(0.2), want(-0.6), want(0.77)]);
+        assert_eq!(
+            &rgb[6..9],
+            &[255, 0, 0],
+            "out of range clamps, NaN is black"
+        );
+        assert_eq!(&rgb[9..], &[0, 0, 0], "invalid pixels are black");
+    }
 
     #[test]
     fn a_plane_has_one_normal_everywhere() {

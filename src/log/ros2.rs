@@ -147,8 +147,16 @@ pub fn decode<'a, T: Deserialize<'a>>(data: &'a [u8]) -> Result<T, String> {
 
 /// Encodes as little-endian CDR with its encapsulation header.
 pub fn encode<T: Serialize>(v: &T) -> Vec<u8> {
-    let mut out = vec![0u8, 1, 0, 0];
-    out.extend(cdr_encoding::to_vec::<T, LittleEndian>(v).expect("CDR encoding of plain data"));
+    encode_with_capacity(v, 256)
+}
+
+/// [`encode`] into a buffer sized for `capacity` bytes of message: for image and point-cloud
+/// messages, which would otherwise be copied as the buffer grows.
+pub fn encode_with_capacity<T: Serialize>(v: &T, capacity: usize) -> Vec<u8> {
+    let mut out = Vec::with_capacity(4 + capacity);
+    out.extend([0u8, 1, 0, 0]);
+    // CDR aligns relative to the start of its own output, which follows the 4-byte header.
+    cdr_encoding::to_writer::<T, LittleEndian, _>(&mut out, v).expect("CDR encoding of plain data");
     out
 }
 

@@ -82,11 +82,14 @@ impl Sink for McapSink {
             data: &data,
             is_dense: true,
         };
-        self.writer
-            .write(self.points, f.log_time, &ros2::encode(&cloud))?;
+        let msg = ros2::encode_with_capacity(&cloud, data.len() + 256);
+        self.writer.write(self.points, f.log_time, &msg)?;
 
         let d = &p.filled.filled;
-        let bytes: Vec<u8> = d.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let mut bytes = vec![0u8; d.data.len() * 4];
+        for (b, v) in bytes.chunks_exact_mut(4).zip(&d.data) {
+            b.copy_from_slice(&v.to_le_bytes());
+        }
         let (lo, hi) = d.valid_range().unwrap_or((0.0, 0.0));
         let disp = ros2::DisparityImage {
             header: header.clone(),
@@ -112,8 +115,8 @@ impl Sink for McapSink {
             max_disparity: hi,
             delta_d: 1.0 / 256.0,
         };
-        self.writer
-            .write(self.disparity, f.log_time, &ros2::encode(&disp))?;
+        let msg = ros2::encode_with_capacity(&disp, bytes.len() + 256);
+        self.writer.write(self.disparity, f.log_time, &msg)?;
         let info = ros2::camera_info_for(&f.camera, d.width, d.height, header, false);
         self.writer
             .write(self.camera_info, f.log_time, &ros2::encode(&info))

@@ -99,11 +99,10 @@ impl RerunSink {
     }
 
     fn depth_image(d: &Disparity, cam: &StereoCamera) -> rerun::DepthImage {
-        let bytes: Vec<u8> = d
-            .data
-            .iter()
-            .flat_map(|&v| cam.depth(v).unwrap_or(0.0).to_le_bytes())
-            .collect();
+        let mut bytes = vec![0u8; d.data.len() * 4];
+        for (b, &v) in bytes.chunks_exact_mut(4).zip(&d.data) {
+            b.copy_from_slice(&cam.depth(v).unwrap_or(0.0).to_le_bytes());
+        }
         rerun::DepthImage::from_data_type_and_bytes(
             bytes,
             [d.width as u32, d.height as u32],
