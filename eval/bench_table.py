@@ -42,6 +42,23 @@ def main():
     print(f"| everything but inpainting, over inpainting (stage seconds) | {p['other_stages_over_inpaint']:.2f} | ≤ 0.10: {ok(p['other_stages_over_inpaint'] <= 0.10)} |")
     if "other_cpu_over_inpaint_cpu" in p:
         print(f"| everything but inpainting, over inpainting (CPU time: the `none` run against the GAN run's extra) | {p['other_cpu_over_inpaint_cpu']:.2f} | ≤ 0.10: {ok(p['other_cpu_over_inpaint_cpu'] <= 0.10)} |")
+    cum = p.get("other_cpu_cumulative")
+    if cum:
+        names = {"read_reproject": "read + decode + reprojection, no outputs",
+                 "mcap_uncompressed": "+ MCAP output, uncompressed",
+                 "mcap_zstd": "+ zstd chunk compression",
+                 "rerun": "+ Rerun recording",
+                 "adaptive_mesh": "+ adaptive mesh (the default run)"}
+        inp = p["inpaint_cpu_ms_per_frame"]
+        print()
+        print(f"Where the CPU outside inpainting goes (`--inpainter none` runs, one stage added per row; inpainting itself costs {inp:.0f} ms a frame, so the 10 % budget is {0.1 * inp:.0f} ms):\n")
+        print("| run | CPU ms/frame | stage adds | total over inpainting |")
+        print("|---|---|---|---|")
+        prev = 0.0
+        for c in cum:
+            v = c["cpu_ms_per_frame"]
+            print(f"| {names.get(c['adds'], c['adds'])} | {v:.0f} | {v - prev:+.0f} | {v / inp:.2f} |")
+            prev = v
     print()
     print("Per-stage milliseconds per frame (work done in each stage's thread, not waits):\n")
     print("| run | read | inpaint | geometry | sinks | wall s | CPU ms/frame | peak RSS MiB |")

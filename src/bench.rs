@@ -162,12 +162,34 @@ fn children_cpu_s() -> f64 {
 
 /// One `depthfill run` as a child process, on `cores` CPUs, with the Rerun file and MCAP
 /// outputs on; returns its summary.
+/// Which outputs a benchmarked run writes.
+#[derive(Clone, Copy)]
+struct Outputs {
+    mcap: bool,
+    rerun: bool,
+}
+
+impl Outputs {
+    const ALL: Outputs = Outputs {
+        mcap: true,
+        rerun: true,
+    };
+    const MCAP: Outputs = Outputs {
+        mcap: true,
+        rerun: false,
+    };
+    const NONE: Outputs = Outputs {
+        mcap: false,
+        rerun: false,
+    };
+}
+
 fn pipeline_run(
     cfg: &BenchConfig,
     log: &Path,
     inpainter: &str,
     cores: usize,
-    rerun: bool,
+    outputs: Outputs,
     extra: &[&str],
     tag: &str,
 ) -> Result<Run> {
@@ -179,10 +201,13 @@ fn pipeline_run(
         .arg(cores.to_string())
         .arg("run")
         .arg(log);
-    cmd.args(["--inpainter", inpainter, "--no-progress", "--out"]);
-    cmd.arg(&out).arg("--summary-json").arg(&summary);
+    cmd.args(["--inpainter", inpainter, "--no-progress"]);
+    cmd.arg("--summary-json").arg(&summary);
+    if outputs.mcap {
+        cmd.arg("--out").arg(&out);
+    }
     cmd.args(extra);
-    if rerun {
+    if outputs.rerun {
         cmd.arg("--rrd").arg(&rrd);
     } else {
         cmd.arg("--no-rerun");
@@ -408,21 +433,41 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     let model = format!("gan:{}", cfg.model.display());
     let mut p = Map::new();
     progress("pipeline: shipped model, Rerun + MCAP, all cores");
-    let full = pipeline_run(cfg, &log, &model, cores, true, &[], "full")?;
+    let full = pipeline_run(cfg, &log, &model, cores, Outputs::ALL, &[], "full")?;
     progress("pipeline: shipped model, Rerun + MCAP, one core");
-    let one = pipeline_run(cfg, &log, &model, 1, true, &[], "one_core")?;
+    let one = pipeline_run(cfg, &log, &model, 1, Outputs::ALL, &[], "one_core")?;
     progress("pipeline: without the inpainting stage");
-    let bare = pipeline_run(cfg, &log, "none", cores, true, &[], "no_inpaint")?;
+    let bare = pipeline_run(cfg, &log, "none", cores, Outputs::ALL, &[], "no_inpaint")?;
     progress("pipeline: shipped model, Rerun + MCAP, no meshing");
     let no_mesh = pipeline_run(
         cfg,
         &log,
         &model,
         cores,
-        true,
+        Outputs::ALL,
         &["--mesh", "none"],
         "no_mesh",
     )?;
+    // Where the work outside inpainting goes: runs without it, adding one output stage at a
+    // time, so each stage's CPU cost is the difference to the previous run.
+    progress("pipeline: without inpainting, one output stage at a time");
+    let steps: [(&str, Outputs, &[&str]); 4] = [
+        ("read_reproject", Outputs::NONE, &["--mesh", "none"]),
+        (
+            "mcap_uncompressed",
+            Outputs::MCAP,
+            &["--mesh", "none", "--compression", "none"],
+        ),
+        ("mcap_zstd", Outputs::MCAP, &["--mesh", "none"]),
+        ("rerun", Outputs::ALL, &["--mesh", "none"]),
+    ];
+    let mut breakdown = Vec::new();
+    for (tag, outputs, extra) in steps {
+        breakdown.push((
+            tag,
+            pipeline_run(cfg, &log, "none", cores, outputs, extra, tag)?,
+        ));
+    }
     let fps = |r: &Run| r.s.frames_written as f64 / r.s.seconds.get("wall").copied().unwrap_or(1.0);
     let inpaint_s = full.s.seconds.get("inpaint").copied().unwrap_or(0.0);
     let others: f64 = ["read", "geometry", "sinks"]
@@ -455,17 +500,32 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
         "other_cpu_over_inpaint_cpu".into(),
         (cpu_other / cpu_inpaint.max(1e-9)).into(),
     );
+    p.insert(
+        "inpaint_cpu_ms_per_frame".into(),
+        (1e3 * cpu_inpaint).into(),
+    );
+    // Cumulative: each entry adds one stage to the one before; the last adds adaptive meshing
+    // and is the full `none` run.
+    let mut cumulative: Vec<Value> = breakdown
+        .iter()
+        .map(|(tag, r)| json!({ "adds": tag, "cpu_ms_per_frame": 1e3 * per_frame(r) }))
+        .collect();
+    cumulative.push(json!({ "adds": "adaptive_mesh", "cpu_ms_per_frame": 1e3 * cpu_other }));
+    p.insert("other_cpu_cumulative".into(), Value::Array(cumulative));
     out.insert("pipeline_1242x375".into(), Value::Object(p));
 
     progress("memory against log length");
     let mut mem = Map::new();
-    for (rerun, name) in [(false, "mcap_only"), (true, "rerun_and_mcap")] {
+    for (outputs, name) in [
+        (Outputs::MCAP, "mcap_only"),
+        (Outputs::ALL, "rerun_and_mcap"),
+    ] {
         let a = pipeline_run(
             cfg,
             &log_short,
             "classical:row",
             cores,
-            rerun,
+            outputs,
             &[],
             "rss_short",
         )?;
@@ -474,7 +534,7 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
             &log_long,
             "classical:row",
             cores,
-            rerun,
+            outputs,
             &[],
             "rss_long",
         )?;
