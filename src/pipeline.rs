@@ -108,7 +108,10 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     // Sinks are created before any work so an unwritable output fails at once.
     let mut outputs: Vec<(&'static str, Box<dyn Sink>)> = Vec::new();
     if let Some(t) = &opts.rerun {
-        outputs.push(("rerun", Box::new(sinks::rerun::RerunSink::new(t)?)));
+        outputs.push((
+            "rerun",
+            Box::new(sinks::rerun::RerunSink::new(t, opts.mesh_config.max_depth)?),
+        ));
     }
     if let Some(p) = &opts.out_mcap {
         outputs.push((

@@ -91,6 +91,21 @@ fn round_trip(kind: &str) {
         "rerun rrd verify: {}",
         String::from_utf8_lossy(&verify.stderr)
     );
+
+    // The recording carries its layout: the 3-D scene and one 2-D view per picture, so the
+    // viewer does not stack every image under the pinhole into one view.
+    let print = std::process::Command::new(rerun_cli(&py))
+        .args(["rrd", "print"])
+        .arg(&rrd)
+        .output()
+        .expect("rerun CLI runs");
+    let text = String::from_utf8_lossy(&print.stdout);
+    let views = text
+        .lines()
+        .filter(|l| l.contains(" - /view/") && l.contains("ViewBlueprint:space_origin"))
+        .count();
+    assert_eq!(views, 4, "one 3-D and three 2-D views in the blueprint");
+    assert!(text.contains("BlueprintActivationCommand"));
 }
 
 #[test]

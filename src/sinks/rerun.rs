@@ -13,6 +13,8 @@
 //! world/mesh                 triangulated surface
 //! ```
 //!
+//! The recording opens in the layout of [`default_layout`].
+//!
 //! The measured points are not logged a second time as `Points3D`: the depth image already
 //! carries them at 4 bytes a pixel against 12 + colour, and the viewer back-projects it
 //! through the pinhole.
@@ -39,6 +41,9 @@ pub struct RerunSink {
     frames: u64,
     /// The last pinhole logged, as (fx, fy, cx, cy, width, height).
     pinhole: Option<[f32; 6]>,
+    /// Depths beyond this (m) are left out of the pictures, as they are of the points and meshes;
+    /// both depth pictures share the colour range [0, max_depth] so they compare pixel by pixel.
+    max_depth: f32,
 }
 
 /// Frames between blocking flushes: the recording stream queues data for its sink without
@@ -58,6 +63,33 @@ fn batcher() -> rerun::log::ChunkBatcherConfig {
     }
 }
 
+/// The viewer's layout: the 3-D scene beside one 2-D view per picture. The viewer's own
+/// heuristic stacks every image under the pinhole into one view, where the top layer hides
+/// the rest.
+fn default_layout() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{Blueprint, Horizontal, Spatial2DView, Spatial3DView, Vertical};
+    let picture = |name: &str, contents: &[&str]| {
+        Spatial2DView::new(name)
+            .with_origin("world/camera")
+            .with_contents(contents.iter().map(|c| format!("+ /world/camera/{c}")))
+            .into()
+    };
+    Blueprint::new(
+        Horizontal::new([
+            Spatial3DView::new("scene: measured depth, filled points, mesh")
+                .with_origin("world")
+                .into(),
+            Vertical::new([
+                picture("input depth and obstacle mask", &["depth/input", "mask"]),
+                picture("filled depth", &["depth/filled"]),
+                picture("surface normals of the filled disparity", &["normals"]),
+            ])
+            .into(),
+        ])
+        .with_column_shares([3.0, 2.0]),
+    )
+}
+
 const NORMALS_VIEW_GAIN: f32 = 8.0;
 const FILLED_COLOR: [u8; 3] = [255, 140, 0];
 
@@ -66,7 +98,7 @@ fn rerr(e: impl std::fmt::Display) -> Error {
 }
 
 impl RerunSink {
-    pub fn new(target: &RerunTarget) -> Result<Self> {
+    pub fn new(target: &RerunTarget, max_depth: f32) -> Result<Self> {
         let b = rerun::RecordingStreamBuilder::new("depthfill");
         let rec = match target {
             RerunTarget::File(p) => {
@@ -77,6 +109,9 @@ impl RerunSink {
             RerunTarget::Spawn => b.spawn().map_err(rerr)?,
             RerunTarget::Connect(url) => b.connect_grpc_opts(url.clone()).map_err(rerr)?,
         };
+        default_layout()
+            .send(&rec, rerun::blueprint::BlueprintActivation::default())
+            .map_err(rerr)?;
         rec.log_static("world", &rerun::ViewCoordinates::RDF())
             .map_err(rerr)?;
         rec.log_static(
@@ -95,13 +130,15 @@ impl RerunSink {
             rec,
             frames: 0,
             pinhole: None,
+            max_depth,
         })
     }
 
-    fn depth_image(d: &Disparity, cam: &StereoCamera) -> rerun::DepthImage {
+    fn depth_image(&self, d: &Disparity, cam: &StereoCamera) -> rerun::DepthImage {
         let mut bytes = vec![0u8; d.data.len() * 4];
         for (b, &v) in bytes.chunks_exact_mut(4).zip(&d.data) {
-            b.copy_from_slice(&cam.depth(v).unwrap_or(0.0).to_le_bytes());
+            let z = cam.depth(v).filter(|&z| z <= self.max_depth);
+            b.copy_from_slice(&z.unwrap_or(0.0).to_le_bytes());
         }
         rerun::DepthImage::from_data_type_and_bytes(
             bytes,
@@ -110,6 +147,7 @@ impl RerunSink {
         )
         .with_meter(1.0)
         .with_colormap(rerun::components::Colormap::Turbo)
+        .with_depth_range([0.0, self.max_depth as f64])
     }
 }
 
@@ -172,11 +210,11 @@ impl Sink for RerunSink {
             )
             .map_err(rerr)?;
         }
-        rec.log("world/camera/depth/input", &Self::depth_image(&input, cam))
+        rec.log("world/camera/depth/input", &self.depth_image(&input, cam))
             .map_err(rerr)?;
         rec.log(
             "world/camera/depth/filled",
-            &Self::depth_image(&p.filled.filled, cam),
+            &self.depth_image(&p.filled.filled, cam),
         )
         .map_err(rerr)?;
         let d = &p.filled.filled;
