@@ -157,6 +157,9 @@ struct TrainArgs {
     /// Continue from OUT/latest.
     #[arg(long)]
     resume: bool,
+    /// Mirror half of the training crops left to right.
+    #[arg(long)]
+    hflip: bool,
     /// Training data folder (default: synth scenes rendered on the fly).
     #[arg(long)]
     data: Option<PathBuf>,
@@ -702,6 +705,7 @@ fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
     cfg.seed = a.seed;
     cfg.checkpoint_every = a.checkpoint_every.max(1);
     cfg.resume = a.resume;
+    cfg.hflip = a.hflip;
     cfg.rrd = a.rrd.clone();
     let bar = frame_bar(a.steps, "train");
     let t = std::time::Instant::now();

@@ -53,6 +53,10 @@ pub struct TrainConfig {
     pub gp_weight: f64,
     pub discount_gamma: f32,
     pub resume: bool,
+    /// Mirror half of the training examples left to right. A mirrored disparity map is the
+    /// disparity of the mirrored scene, so this is free data; it also keeps the network from
+    /// learning the synth scenes' left-right asymmetry as a horizontal slope in every fill.
+    pub hflip: bool,
     /// Rerun recording of validation reconstructions at each checkpoint.
     pub rrd: Option<PathBuf>,
 }
@@ -74,6 +78,7 @@ impl TrainConfig {
             gp_weight: 10.0,
             discount_gamma: 0.9,
             resume: false,
+            hflip: false,
             rrd: None,
         }
     }
@@ -178,6 +183,27 @@ pub struct Example {
     pub known: Vec<f32>,
     pub local: (usize, usize),
     pub norm: Normaliser,
+}
+
+impl Example {
+    /// The same example mirrored left to right (`n`×`n` planes).
+    pub fn mirrored(mut self, n: usize) -> Self {
+        for plane in [
+            &mut self.x,
+            &mut self.mask,
+            &mut self.target,
+            &mut self.hole_w,
+            &mut self.hole,
+            &mut self.known,
+        ] {
+            for row in plane.chunks_exact_mut(n) {
+                row.reverse();
+            }
+        }
+        // The local critic's box is n/2 wide.
+        self.local.0 = n - n / 2 - self.local.0;
+        self
+    }
 }
 
 fn stroke_hole(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
@@ -782,7 +808,14 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
                 .wrapping_add(trainer.step as u64),
         );
         let ex: Vec<Example> = (0..cfg.batch)
-            .map(|_| make_example(&samples, &mut rng, n, cfg.discount_gamma))
+            .map(|_| {
+                let e = make_example(&samples, &mut rng, n, cfg.discount_gamma);
+                if cfg.hflip && rng.random_bool(0.5) {
+                    e.mirrored(n)
+                } else {
+                    e
+                }
+            })
             .collect();
         let bt = batch_tensors(&ex, n, &trainer.device)?;
         let losses = trainer.train_step(&bt)?;
@@ -968,6 +1001,34 @@ mod tests {
             checked += 1;
         }
         assert_eq!(checked, 4);
+    }
+
+    #[test]
+    fn a_mirrored_example_is_the_same_example_seen_in_a_mirror() {
+        let cfg = tiny(true, true);
+        let samples = load_samples(&cfg.source, 10).unwrap();
+        let n = 32;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let e = make_example(&samples, &mut rng, n, 0.9);
+        let (x, hole, local) = (e.x.clone(), e.hole.clone(), e.local);
+        let m = e.mirrored(n);
+        for y in 0..n {
+            for u in 0..n {
+                assert_eq!(m.x[y * n + u], x[y * n + n - 1 - u]);
+                assert_eq!(m.hole[y * n + u], hole[y * n + n - 1 - u]);
+            }
+        }
+        // The local critic's box still covers the same hole pixels, mirrored.
+        let l = n / 2;
+        assert_eq!(m.local.1, local.1);
+        let inside = |h: &[f32], lx: usize| {
+            (local.1..local.1 + l)
+                .flat_map(|y| (lx..lx + l).map(move |u| y * n + u))
+                .map(|i| h[i])
+                .sum::<f32>()
+        };
+        assert_eq!(inside(&m.hole, m.local.0), inside(&hole, local.0));
+        assert!(m.local.0 + l <= n);
     }
 
     #[test]
