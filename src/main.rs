@@ -686,7 +686,7 @@ fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
             a.variant
         )
     })?;
-    if a.size % 16 != 0 || a.width < 2 {
+    if !a.size.is_multiple_of(16) || a.width < 2 {
         bail!("--size must be a multiple of 16 and --width at least 2");
     }
     let source = match &a.data {

@@ -238,7 +238,7 @@ fn progress_bar(enabled: bool, total: Option<u64>) -> indicatif::ProgressBar {
     if !enabled || !std::io::stderr().is_terminal() {
         return indicatif::ProgressBar::hidden();
     }
-    let bar = match total {
+    match total {
         Some(n) => indicatif::ProgressBar::new(n).with_style(
             indicatif::ProgressStyle::with_template(
                 "{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}",
@@ -249,8 +249,7 @@ fn progress_bar(enabled: bool, total: Option<u64>) -> indicatif::ProgressBar {
             indicatif::ProgressStyle::with_template("{spinner} {pos} frames  {per_sec}")
                 .expect("valid template"),
         ),
-    };
-    bar
+    }
 }
 
 fn read_stage(

@@ -427,10 +427,11 @@ fn a_chunk_with_an_unknown_compression_is_skipped_with_its_name() {
 fn degenerate_sizes_and_masks_are_processed_or_refused_before_allocating() {
     let dir = tempfile::tempdir().unwrap();
     let plane: Vec<f32> = (0..W * H).map(|i| 10.0 + (i % W) as f32 * 0.1).collect();
-    let mut msgs = Vec::new();
-    // 1×1 frame: processed (nothing to mesh).
-    msgs.push(disparity_sized(1_000, 1, 1, "32FC1", &[12.0], 4));
-    msgs.push(mask_with(1_000, 1, 1, vec![0]));
+    let mut msgs = vec![
+        // 1×1 frame: processed (nothing to mesh).
+        disparity_sized(1_000, 1, 1, "32FC1", &[12.0], 4),
+        mask_with(1_000, 1, 1, vec![0]),
+    ];
     // A 20000×20000 header with a few bytes of data: refused by its size, not by allocating.
     msgs.push(disparity_sized(
         2_000, 20_000, 20_000, "32FC1", &[1.0; 4], 80_000,

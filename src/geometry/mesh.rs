@@ -517,9 +517,10 @@ pub fn disparity_noise(d: &Disparity) -> f32 {
         .chunks_exact(w.max(1))
         .step_by(2)
         .flat_map(|row| {
-            row.windows(3).step_by(2).filter_map(|t| {
-                (t[0] > 0.0 && t[1] > 0.0 && t[2] > 0.0).then(|| (t[1] - 0.5 * (t[0] + t[2])).abs())
-            })
+            row.windows(3)
+                .step_by(2)
+                .filter(|&t| t[0] > 0.0 && t[1] > 0.0 && t[2] > 0.0)
+                .map(|t| (t[1] - 0.5 * (t[0] + t[2])).abs())
         })
         .filter(|v| v.is_finite())
         .collect();

@@ -264,7 +264,7 @@ impl Sink for RerunSink {
             .map_err(rerr)?;
         }
         self.frames += 1;
-        if self.frames % FLUSH_EVERY == 0 {
+        if self.frames.is_multiple_of(FLUSH_EVERY) {
             self.rec.flush_blocking().map_err(rerr)?;
         }
         Ok(())

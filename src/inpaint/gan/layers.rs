@@ -475,7 +475,7 @@ mod tests {
             .enumerate()
         {
             let conv = Conv::new(vb.pp(format!("b{i}")), 4, 16, k, s, d).unwrap();
-            let (ho, wo) = ((61 + s - 1) / s, (203 + s - 1) / s);
+            let (ho, wo) = (61_usize.div_ceil(s), 203_usize.div_ceil(s));
             assert!(
                 BAND_FLOATS / (4 * k * k * wo) < ho,
                 "one band would cover the image"

@@ -62,7 +62,7 @@ pub fn read_config(path: &Path, bytes: &[u8]) -> Result<(Config, usize)> {
         .ok_or_else(|| bad(format!("metadata lacks {META_CONFIG}")))?;
     let cfg: Config =
         serde_json::from_str(cfg).map_err(|e| bad(format!("bad {META_CONFIG}: {e}")))?;
-    if cfg.width < 2 || cfg.size < 16 || cfg.size % 16 != 0 {
+    if cfg.width < 2 || cfg.size < 16 || !cfg.size.is_multiple_of(16) {
         return Err(bad(format!("implausible configuration {cfg:?}")));
     }
     let step = info

@@ -283,7 +283,7 @@ mod tests {
         let (c1, f1) = frozen.forward(&x, &mask).unwrap();
         for (a, b, what) in [(&c0, &c1, "coarse"), (&f0, &f1, "refined")] {
             assert_eq!(a.dims(), b.dims());
-            let diff = super::super::layers::max_abs_diff(&a, &b);
+            let diff = super::super::layers::max_abs_diff(a, b);
             assert!(diff < 1e-4, "{what}: {diff}");
         }
     }
