@@ -2,7 +2,9 @@
 //! the histogram correlation of the x and y components separately (the eval's "surface corr"
 //! concatenates them), the concatenated correlation again with 65 bins (so that 0 is a bin's
 //! centre rather than an edge between two bins), and the mean horizontal disparity slope the
-//! method puts where the true surface is flat left to right.
+//! method puts where the true surface is flat left to right. Each GAN also runs on the mirrored
+//! frames (result mirrored back), to tell a left-right preference of the network from a slope
+//! that the scenes' content causes.
 //!
 //! `cargo run --release --example normal_bias [MODEL.safetensors ...]`
 use std::path::Path;
@@ -13,6 +15,29 @@ use depthfill::inpaint::classical::{RowBackground, Telea};
 use depthfill::inpaint::gan::GanInpainter;
 use depthfill::inpaint::Inpainter;
 use depthfill::synth::Split;
+use depthfill::{Disparity, Mask};
+
+/// A method run on the mirrored frame, its result mirrored back: a method without a
+/// left-right preference gives the same slopes either way.
+struct Mirrored(Box<dyn Inpainter>);
+
+fn mirror<T: Clone>(mut g: depthfill::disparity::Grid<T>) -> depthfill::disparity::Grid<T> {
+    for row in g.data.chunks_exact_mut(g.width.max(1)) {
+        row.reverse();
+    }
+    g
+}
+
+impl Inpainter for Mirrored {
+    fn name(&self) -> String {
+        format!("mirrored {}", self.0.name())
+    }
+    fn inpaint(&self, d: &Disparity, hole: &Mask) -> depthfill::Result<Disparity> {
+        Ok(mirror(
+            self.0.inpaint(&mirror(d.clone()), &mirror(hole.clone()))?,
+        ))
+    }
+}
 
 fn main() -> anyhow::Result<()> {
     let cases = synth_cases(Split::Val, 8, 2, 512, 256)?;
@@ -23,6 +48,9 @@ fn main() -> anyhow::Result<()> {
     let mut methods: Vec<Box<dyn Inpainter>> = Vec::new();
     for m in &models {
         methods.push(Box::new(GanInpainter::load(Path::new(m))?));
+        methods.push(Box::new(Mirrored(Box::new(GanInpainter::load(
+            Path::new(m),
+        )?))));
     }
     methods.push(Box::new(Telea::default()));
     methods.push(Box::new(RowBackground));
