@@ -350,23 +350,28 @@ struct BiasElu {
 fn exp_nonpositive(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    // Adding and subtracting 1.5·2^23 rounds to the nearest integer.
+    // Adding 1.5·2^23 rounds to the nearest integer and leaves it in the low mantissa bits.
     const ROUND: f32 = 12_582_912.0;
-    let x = x.max(-87.0);
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    // Plain selects and integer bit arithmetic: `f32::max` (NaN-aware) and the saturating
+    // `as i32` kept the loop scalar.
+    let x = if x > -87.0 { x } else { -87.0 };
+    let k = x * std::f32::consts::LOG2_E + ROUND;
+    let n = k - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (1.0 / 2.0
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    let n_int = k.to_bits().wrapping_sub(ROUND.to_bits());
+    p * f32::from_bits(n_int.wrapping_add(127) << 23)
 }
 
 /// ELU (α = 1) in place.
 fn elu_in_place(v: &mut [f32]) {
     for y in v {
         let t = *y;
-        let e = exp_nonpositive(t.min(0.0)) - 1.0;
+        let neg = if t < 0.0 { t } else { 0.0 };
+        let e = exp_nonpositive(neg) - 1.0;
         *y = if t < 0.0 { e } else { t };
     }
 }
