@@ -157,7 +157,7 @@ struct TrainArgs {
     /// Continue from OUT/latest.
     #[arg(long)]
     resume: bool,
-    /// Mirror half of the training crops left to right.
+    /// Mirror half of the training crops left to right (data augmentation; off by default).
     #[arg(long)]
     hflip: bool,
     /// Training data folder (default: synth scenes rendered on the fly).

@@ -54,8 +54,9 @@ pub struct TrainConfig {
     pub discount_gamma: f32,
     pub resume: bool,
     /// Mirror half of the training examples left to right. A mirrored disparity map is the
-    /// disparity of the mirrored scene, so this is free data; it also keeps the network from
-    /// learning the synth scenes' left-right asymmetry as a horizontal slope in every fill.
+    /// disparity of the mirrored scene, so this is free data. (Tried on urban-v1 from step
+    /// 8800: it did not change the fills' horizontal slope, which is not a left-right
+    /// preference, and the val surface measures got worse; see models/README.md.)
     pub hflip: bool,
     /// Rerun recording of validation reconstructions at each checkpoint.
     pub rrd: Option<PathBuf>,
