@@ -214,6 +214,52 @@ pub fn schema_text(name: &str) -> Option<String> {
     })
 }
 
+/// Little-endian bytes of `32FC1` pixels, as `Image::data` carries them.
+pub fn f32_le_bytes(v: &[f32]) -> Vec<u8> {
+    let mut bytes = vec![0u8; v.len() * 4];
+    for (b, x) in bytes.chunks_exact_mut(4).zip(v) {
+        b.copy_from_slice(&x.to_le_bytes());
+    }
+    bytes
+}
+
+/// The `stereo_msgs/msg/DisparityImage` this crate writes for `d`, whose `32FC1` bytes
+/// ([`f32_le_bytes`]) are `data`: the whole image valid, the disparity range its valid
+/// values span, 1/256 px steps, and `cam`'s focal length and baseline.
+pub fn disparity_message<'a>(
+    header: Header,
+    d: &crate::Disparity,
+    data: &'a [u8],
+    cam: &crate::StereoCamera,
+) -> DisparityImage<'a> {
+    let (width, height) = (d.width as u32, d.height as u32);
+    let (lo, hi) = d.valid_range().unwrap_or((0.0, 0.0));
+    DisparityImage {
+        header: header.clone(),
+        image: Image {
+            header,
+            height,
+            width,
+            encoding: "32FC1".into(),
+            is_bigendian: 0,
+            step: width * 4,
+            data,
+        },
+        f: cam.fx as f32,
+        t: cam.baseline as f32,
+        valid_window: RegionOfInterest {
+            x_offset: 0,
+            y_offset: 0,
+            height,
+            width,
+            do_rectify: false,
+        },
+        min_disparity: lo,
+        max_disparity: hi,
+        delta_d: 1.0 / 256.0,
+    }
+}
+
 /// Camera info for a rectified stereo camera: the left (`right = false`) or right camera.
 pub fn camera_info_for(
     cam: &crate::StereoCamera,

@@ -86,35 +86,8 @@ impl Sink for McapSink {
         self.writer.write(self.points, f.log_time, &msg)?;
 
         let d = &p.filled.filled;
-        let mut bytes = vec![0u8; d.data.len() * 4];
-        for (b, v) in bytes.chunks_exact_mut(4).zip(&d.data) {
-            b.copy_from_slice(&v.to_le_bytes());
-        }
-        let (lo, hi) = d.valid_range().unwrap_or((0.0, 0.0));
-        let disp = ros2::DisparityImage {
-            header: header.clone(),
-            image: ros2::Image {
-                header: header.clone(),
-                height: d.height as u32,
-                width: d.width as u32,
-                encoding: "32FC1".into(),
-                is_bigendian: 0,
-                step: (d.width * 4) as u32,
-                data: &bytes,
-            },
-            f: f.camera.fx as f32,
-            t: f.camera.baseline as f32,
-            valid_window: ros2::RegionOfInterest {
-                x_offset: 0,
-                y_offset: 0,
-                height: d.height as u32,
-                width: d.width as u32,
-                do_rectify: false,
-            },
-            min_disparity: lo,
-            max_disparity: hi,
-            delta_d: 1.0 / 256.0,
-        };
+        let bytes = ros2::f32_le_bytes(&d.data);
+        let disp = ros2::disparity_message(header.clone(), d, &bytes, &f.camera);
         let msg = ros2::encode_with_capacity(&disp, bytes.len() + 256);
         self.writer.write(self.disparity, f.log_time, &msg)?;
         let info = ros2::camera_info_for(&f.camera, d.width, d.height, header, false);

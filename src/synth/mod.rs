@@ -214,8 +214,6 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
             frame_id: "stereo_left_optical".into(),
         };
         let (wd, ht) = (f.disparity.width as u32, f.disparity.height as u32);
-        let f32_bytes =
-            |d: &Disparity| -> Vec<u8> { d.data.iter().flat_map(|v| v.to_le_bytes()).collect() };
         let image = |enc: &str, step: u32, data: &'_ [u8]| -> Vec<u8> {
             ros2::encode(&ros2::Image {
                 header: header.clone(),
@@ -227,39 +225,20 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
                 data,
             })
         };
-        let disp_bytes = f32_bytes(&f.disparity);
-        let (lo, hi) = f.disparity.valid_range().unwrap_or((0.0, 0.0));
-        let disp_msg = ros2::encode(&ros2::DisparityImage {
-            header: header.clone(),
-            image: ros2::Image {
-                header: header.clone(),
-                height: ht,
-                width: wd,
-                encoding: "32FC1".into(),
-                is_bigendian: 0,
-                step: wd * 4,
-                data: &disp_bytes,
-            },
-            f: f.camera.fx as f32,
-            t: f.camera.baseline as f32,
-            valid_window: ros2::RegionOfInterest {
-                x_offset: 0,
-                y_offset: 0,
-                height: ht,
-                width: wd,
-                do_rectify: false,
-            },
-            min_disparity: lo,
-            max_disparity: hi,
-            delta_d: 1.0 / 256.0,
-        });
+        let disp_bytes = ros2::f32_le_bytes(&f.disparity.data);
+        let disp_msg = ros2::encode(&ros2::disparity_message(
+            header.clone(),
+            &f.disparity,
+            &disp_bytes,
+            &f.camera,
+        ));
         let inst_bytes: Vec<u8> = f
             .instances
             .data
             .iter()
             .flat_map(|v| v.to_le_bytes())
             .collect();
-        let gt_bytes = f32_bytes(&f.ground_truth);
+        let gt_bytes = ros2::f32_le_bytes(&f.ground_truth.data);
         let msgs: [(u16, Vec<u8>); 6] = [
             (
                 ch_left,
