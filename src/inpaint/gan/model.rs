@@ -195,13 +195,7 @@ impl Generator {
         for conv in &cv[..12] {
             y = conv.apply(&y, true, o)?;
         }
-        y = cv[12].apply(&o.up2(&y)?, true, o)?;
-        y = cv[13].apply(&y, true, o)?;
-        y = cv[14].apply(&o.up2(&y)?, true, o)?;
-        y = cv[15].apply(&y, true, o)?;
-        let coarse = o
-            .to_planes(&cv[16].apply(&y, false, o)?)?
-            .clamp(-1f32, 1f32)?;
+        let coarse = upsampling_head(&cv[12..17], y, o)?;
 
         // Refinement on the coarse result pasted into the hole.
         let xr = (coarse.mul(mask)? + &xm)?;
@@ -239,15 +233,22 @@ impl Generator {
         let mut y = o.cat(&[&hb, &a])?;
         y = m[0].apply(&y, true, o)?;
         y = m[1].apply(&y, true, o)?;
-        y = m[2].apply(&o.up2(&y)?, true, o)?;
-        y = m[3].apply(&y, true, o)?;
-        y = m[4].apply(&o.up2(&y)?, true, o)?;
-        y = m[5].apply(&y, true, o)?;
-        let fine = o
-            .to_planes(&m[6].apply(&y, false, o)?)?
-            .clamp(-1f32, 1f32)?;
+        let fine = upsampling_head(&m[2..7], y, o)?;
         Ok((coarse, fine))
     }
+}
+
+/// The tail both networks end with, from ¼ resolution: (×2, conv, conv) twice, then the
+/// linear output convolution, clamped to [−1, 1] and returned as planes [B, 1, H, W].
+fn upsampling_head(convs: &[Conv], mut y: Tensor, o: Order) -> Result<Tensor> {
+    let [up1, c1, up2, c2, out] = convs else {
+        candle_core::bail!("upsampling head: {} convolutions, not 5", convs.len());
+    };
+    y = up1.apply(&o.up2(&y)?, true, o)?;
+    y = c1.apply(&y, true, o)?;
+    y = up2.apply(&o.up2(&y)?, true, o)?;
+    y = c2.apply(&y, true, o)?;
+    o.to_planes(&out.apply(&y, false, o)?)?.clamp(-1f32, 1f32)
 }
 
 #[cfg(test)]
