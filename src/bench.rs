@@ -160,8 +160,6 @@ fn children_cpu_s() -> f64 {
     f64::NAN
 }
 
-/// One `depthfill run` as a child process, on `cores` CPUs, with the Rerun file and MCAP
-/// outputs on; returns its summary.
 /// Which outputs a benchmarked run writes.
 #[derive(Clone, Copy)]
 struct Outputs {
@@ -184,6 +182,8 @@ impl Outputs {
     };
 }
 
+/// One `depthfill run` as a child process, on `cores` CPUs, writing `outputs`; returns its
+/// summary and CPU time.
 fn pipeline_run(
     cfg: &BenchConfig,
     log: &Path,

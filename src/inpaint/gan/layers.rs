@@ -542,12 +542,10 @@ mod tests {
             }
             cases.push(("channels last", in_last(false).unwrap(), &want, "linear"));
             cases.push(("channels last", in_last(true).unwrap(), &want_elu, "elu"));
-            {
-                for (path, ours, want, act) in cases {
-                    assert_eq!(ours.dims(), want.dims());
-                    let diff = max_abs_diff(&ours, want);
-                    assert!(diff < 1e-4, "{path} {act} k {k} s {s} d {d}: {diff}");
-                }
+            for (path, ours, want, act) in cases {
+                assert_eq!(ours.dims(), want.dims());
+                let diff = max_abs_diff(&ours, want);
+                assert!(diff < 1e-4, "{path} {act} k {k} s {s} d {d}: {diff}");
             }
         }
     }
