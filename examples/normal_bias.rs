@@ -9,7 +9,7 @@
 //! `cargo run --release --example normal_bias [MODEL.safetensors ...]`
 use std::path::Path;
 
-use depthfill::eval::metrics::{distances, NORMAL_BINS};
+use depthfill::eval::metrics::{bin_of, distances, NORMAL_BINS};
 use depthfill::eval::synth_cases;
 use depthfill::inpaint::classical::{RowBackground, Telea};
 use depthfill::inpaint::gan::GanInpainter;
@@ -54,10 +54,8 @@ fn main() -> anyhow::Result<()> {
     }
     methods.push(Box::new(Telea::default()));
     methods.push(Box::new(RowBackground));
-    let bin_of = |v: f32, bins: usize| {
-        ((((v as f64) + 1.0) / 2.0 * bins as f64).floor().max(0.0) as usize).min(bins - 1)
-    };
-    let bin = |v: f32| bin_of(v, NORMAL_BINS);
+    let normal_bin = |v: f32, bins: usize| bin_of(v as f64, -1.0, 1.0, bins);
+    let bin = |v: f32| normal_bin(v, NORMAL_BINS);
     const CENTRED: usize = NORMAL_BINS + 1;
     println!("| method | corr x | corr y | corr (x, y concatenated) | the same, 0 at a bin centre | mean ∂d/∂u where the truth's is 0 | share > 0 |");
     println!("|---|---|---|---|---|---|---|");
@@ -77,8 +75,8 @@ fn main() -> anyhow::Result<()> {
                 for k in 0..2 {
                     hg[k * NORMAL_BINS + bin(ng[i][k])] += 1.0;
                     ht[k * NORMAL_BINS + bin(nt[i][k])] += 1.0;
-                    cg[k * CENTRED + bin_of(ng[i][k], CENTRED)] += 1.0;
-                    ct[k * CENTRED + bin_of(nt[i][k], CENTRED)] += 1.0;
+                    cg[k * CENTRED + normal_bin(ng[i][k], CENTRED)] += 1.0;
+                    ct[k * CENTRED + normal_bin(nt[i][k], CENTRED)] += 1.0;
                 }
                 let (x, y) = (i % w, i / w);
                 if x == 0 || x + 1 == w || c.truth.get(x + 1, y) != c.truth.get(x - 1, y) {

@@ -74,7 +74,8 @@ pub fn distances(p: &[f64], q: &[f64], bin: f64) -> Distances {
     }
 }
 
-fn bin_of(v: f64, lo: f64, hi: f64, bins: usize) -> usize {
+/// The bin of `v` among `bins` equal bins over [`lo`, `hi`); values outside go to the end bins.
+pub fn bin_of(v: f64, lo: f64, hi: f64, bins: usize) -> usize {
     (((v - lo) / (hi - lo) * bins as f64).floor().max(0.0) as usize).min(bins - 1)
 }
 
