@@ -75,10 +75,12 @@ impl<T: Copy + Default> Grid<T> {
 }
 
 impl Grid<f32> {
-    /// Maps NaN, ±inf and non-positive values to the invalid marker 0.
+    /// Maps NaN, ±inf, non-positive values and values beyond the image width (no match can
+    /// lie farther than the other image reaches) to the invalid marker 0.
     pub fn sanitize(&mut self) {
+        let max = self.width as f32;
         for d in &mut self.data {
-            if !d.is_finite() || *d <= 0.0 {
+            if !d.is_finite() || *d <= 0.0 || *d > max {
                 *d = 0.0;
             }
         }
@@ -372,7 +374,7 @@ mod tests {
         let p = dir.path().join("a.pfm");
         let mut d = Disparity::new(3, 2);
         d.set(0, 0, 1.0);
-        d.set(2, 1, 5.5);
+        d.set(2, 1, 2.5);
         write_pfm(&p, &d).unwrap();
         let back = read_pfm(&p).unwrap();
         assert_eq!(back, d);
@@ -389,8 +391,13 @@ mod tests {
 
     #[test]
     fn sanitize_maps_nan_inf_negative_to_invalid() {
-        let mut d = Disparity::from_vec(4, 1, vec![f32::NAN, f32::INFINITY, -2.0, 3.0]).unwrap();
+        let mut d = Disparity::from_vec(
+            6,
+            1,
+            vec![f32::NAN, f32::INFINITY, -2.0, 3.0, f32::MAX, 6.5],
+        )
+        .unwrap();
         d.sanitize();
-        assert_eq!(d.data, vec![0.0, 0.0, 0.0, 3.0]);
+        assert_eq!(d.data, vec![0.0, 0.0, 0.0, 3.0, 0.0, 0.0]);
     }
 }

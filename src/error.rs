@@ -20,7 +20,7 @@ pub enum Error {
         stamp_ns: u64,
         msg: String,
     },
-    #[error("{}: MCAP: {err}", path.display())]
+    #[error("{}: MCAP: {}", path.display(), with_cause(err))]
     Mcap { path: PathBuf, err: mcap::McapError },
     #[error("calibration: {0}")]
     Calib(String),
@@ -28,8 +28,52 @@ pub enum Error {
     Model(String),
     #[error("rerun: {0}")]
     Rerun(String),
+    /// An input that is a folder, FIFO, device or socket.
+    #[error("{}: not a regular file ({kind})", path.display())]
+    NotRegularFile { path: PathBuf, kind: &'static str },
+    #[error("{}: the file is empty", .0.display())]
+    EmptyFile(PathBuf),
+    /// Two paths of a run (input or outputs) that are the same file.
+    #[error("{second} {} is the same file as {first} ({})", path.display(), resolved.display())]
+    PathConflict {
+        first: String,
+        second: String,
+        path: PathBuf,
+        resolved: PathBuf,
+    },
+    /// `--no-clobber` and the output exists.
+    #[error("{}: exists (--no-clobber)", .0.display())]
+    OutputExists(PathBuf),
+    #[error("{}: in use by another depthfill run (pid {pid}; lock file {})", dir.display(), lock.display())]
+    FolderInUse {
+        dir: PathBuf,
+        pid: u32,
+        lock: PathBuf,
+    },
+    /// An output that failed during the run; the run stops.
+    #[error("{name} output {}: {err}", path.display())]
+    Output {
+        name: &'static str,
+        path: PathBuf,
+        err: Box<Error>,
+    },
     #[error("{0}")]
     Invalid(String),
+}
+
+/// An error's message followed by its causes (the mcap crate's I/O errors keep "No space
+/// left on device" in their source).
+fn with_cause(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let c_text = c.to_string();
+        if !s.contains(&c_text) {
+            s = format!("{s}: {c_text}");
+        }
+        cause = c.source();
+    }
+    s
 }
 
 impl Error {

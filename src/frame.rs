@@ -18,6 +18,9 @@ pub struct Frame {
     pub disparity: Disparity,
     /// Obstacle pixels to reconstruct; None when no mask matched this frame.
     pub mask: Option<Mask>,
+    /// Whether the log has a mask topic, so that a frame without a mask is one whose mask
+    /// went missing (counted and reported), not one of a log without segmentation.
+    pub mask_expected: bool,
     pub camera: StereoCamera,
 }
 
@@ -29,6 +32,9 @@ pub struct FilledFrame {
     pub filled: Disparity,
     /// Pixels whose value came from the inpainter (non-zero).
     pub filled_px: Mask,
+    /// Why the frame was not inpainted (see `pipeline::UNPAIRED_MASK` and its siblings), or
+    /// None when it was.
+    pub unfilled: Option<&'static str>,
 }
 
 impl Frame {

@@ -14,6 +14,7 @@ pub mod fuzz;
 pub mod geometry;
 pub mod inpaint;
 pub mod log;
+pub mod output;
 pub mod pipeline;
 pub mod sinks;
 pub mod surface;

@@ -258,8 +258,8 @@ struct CommonArgs {
     /// ROS camera_info YAML); overrides calibration in the log.
     #[arg(long)]
     calib: Option<PathBuf>,
-    /// Points farther than this (metres) are dropped.
-    #[arg(long, default_value_t = 80.0)]
+    /// Points farther than this (metres) are dropped; finite and > 0.
+    #[arg(long, default_value_t = 80.0, value_parser = parse_max_depth)]
     max_depth: f32,
 }
 
@@ -278,9 +278,18 @@ struct RunArgs {
     /// Camera info topics (left and/or right); repeat for both.
     #[arg(long)]
     camera_info_topic: Vec<String>,
-    /// Largest header-stamp difference for a mask to pair with a disparity (e.g. 5ms, 0.01s).
+    /// Largest header-stamp difference for a mask to pair with a disparity, inclusive (e.g.
+    /// 5ms, 0.01s).
     #[arg(long, default_value = "5ms", value_parser = parse_duration_ns)]
     stamp_tolerance: u64,
+    /// How long (log time) a frame waits for its mask, and a mask for its frame (e.g. 2s,
+    /// 500ms); masks recorded later than this after their frame are not paired.
+    #[arg(long, default_value = "2s", value_parser = parse_duration_ns)]
+    pair_window: u64,
+    /// Exit 0 even when frames of a log with a mask topic got no mask (segmentation at a
+    /// lower rate than disparity); they are written unfilled and counted either way.
+    #[arg(long)]
+    allow_unmasked: bool,
     /// Meshing: none, grid (two triangles per pixel quad) or adaptive (spade, few vertices).
     #[arg(long, value_enum, default_value = "adaptive")]
     mesh: MeshMode,
@@ -299,8 +308,8 @@ struct RunArgs {
     /// Output MCAP with densified PointCloud2, inpainted DisparityImage and CameraInfo.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Topic prefix in the output MCAP.
-    #[arg(long, default_value = "/depthfill")]
+    /// Topic prefix in the output MCAP (normalised to a ROS 2 name: `/x/` → `/x`).
+    #[arg(long, default_value = "/depthfill", value_parser = parse_topic_prefix)]
     out_prefix: String,
     /// Chunk compression of the output MCAP (lz4: faster, larger files).
     #[arg(long, value_enum, default_value = "zstd")]
@@ -308,12 +317,15 @@ struct RunArgs {
     /// Folder for one PLY point cloud (and mesh) per frame.
     #[arg(long)]
     ply_dir: Option<PathBuf>,
-    /// Stop after this many frames.
-    #[arg(long)]
+    /// Stop after this many frames (at least 1).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     max_frames: Option<u64>,
     /// Write the run summary as JSON.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+    /// Refuse to replace existing outputs (by default a successful run replaces them).
+    #[arg(long)]
+    no_clobber: bool,
     /// No progress bar.
     #[arg(long)]
     no_progress: bool,
@@ -361,15 +373,58 @@ fn parse_duration_ns(s: &str) -> Result<u64, String> {
     Ok((v * scale).round() as u64)
 }
 
+fn parse_max_depth(s: &str) -> Result<f32, String> {
+    let v: f32 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("not a number: {s:?}"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("must be a finite depth > 0 m, got {s:?}"));
+    }
+    Ok(v)
+}
+
+/// A ROS 2 topic prefix: absolute, no empty or trailing components, tokens of letters,
+/// digits and underscores that do not start with a digit.
+fn parse_topic_prefix(s: &str) -> Result<String, String> {
+    let parts: Vec<&str> = s.split('/').filter(|p| !p.is_empty()).collect();
+    for p in &parts {
+        let ok = p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+            && !p.starts_with(|c: char| c.is_ascii_digit());
+        if !ok {
+            return Err(format!(
+                "{p:?} in {s:?} is not a ROS 2 name token (letters, digits, '_', not starting with a digit)"
+            ));
+        }
+    }
+    Ok(format!("/{}", parts.join("/")))
+}
+
 fn main() -> ExitCode {
+    use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("depthfill=info,warn"));
+    // Colour only for a person at a terminal (https://no-color.org).
+    let colour = std::io::stderr().is_terminal()
+        && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(colour)
         .with_target(false)
         .init();
-    let cli = Cli::parse();
+    // Usage errors exit 1 like every other fatal error: exit 2 means "some frames skipped".
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() {
+                ExitCode::FAILURE
+            } else {
+                ExitCode::SUCCESS
+            };
+        }
+    };
     if let Some(n) = cli.threads {
         // Read by rayon's pool and candle's matrix products when they first run.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
@@ -434,6 +489,7 @@ fn cmd_run(a: RunArgs) -> Result<ExitCode> {
                 camera_info: a.camera_info_topic,
             },
             stamp_tolerance_ns: a.stamp_tolerance,
+            pair_window_ns: a.pair_window,
             calib: load_calib(&a.common.calib)?,
             png_scale: a.common.png_scale,
             mask_labels: a.common.mask_labels.clone(),
@@ -450,25 +506,33 @@ fn cmd_run(a: RunArgs) -> Result<ExitCode> {
         out_prefix: a.out_prefix,
         compression: a.compression,
         ply_dir: a.ply_dir.clone(),
+        summary_json: a.summary_json.clone(),
+        no_clobber: a.no_clobber,
         progress: !a.no_progress,
         max_frames: a.max_frames,
         stop,
     };
     let summary = pipeline::run(opts).with_context(|| format!("processing {}", a.log.display()))?;
     report(&summary);
-    if let Some(p) = &a.summary_json {
-        std::fs::write(p, serde_json::to_string_pretty(&summary)?)
-            .with_context(|| format!("writing {}", p.display()))?;
+    for p in &summary.outputs {
+        eprintln!("written: {}", p.display());
     }
-    if let Some(RerunTarget::File(p)) = &rerun {
-        eprintln!("rerun recording: {}", p.display());
+    for p in &summary.partial_outputs {
+        eprintln!(
+            "nothing processed: earlier outputs untouched, this run's files are in {}",
+            p.display()
+        );
     }
-    if let Some(p) = &a.out {
-        eprintln!("output log: {}", p.display());
+    let unpaired = summary.unpaired_mask();
+    if unpaired > 0 && a.allow_unmasked {
+        tracing::info!("{unpaired} frames without a mask written unfilled (--allow-unmasked)");
     }
     Ok(if summary.frames_written == 0 {
         ExitCode::from(EXIT_NOTHING)
-    } else if summary.skipped_total() > 0 || summary.log_error.is_some() {
+    } else if summary.skipped_total() > 0
+        || summary.log_error.is_some()
+        || (unpaired > 0 && !a.allow_unmasked)
+    {
         ExitCode::from(EXIT_PARTIAL)
     } else {
         ExitCode::SUCCESS
@@ -478,12 +542,34 @@ fn cmd_run(a: RunArgs) -> Result<ExitCode> {
 fn report(s: &RunSummary) {
     let secs = |k: &str| s.seconds.get(k).copied().unwrap_or(0.0);
     eprintln!(
-        "frames: {} processed ({} inpainted, {} without mask), {} skipped",
+        "frames: {} read, {} written ({} inpainted, {} unfilled), {} skipped",
+        s.frames_read,
         s.frames_written,
         s.frames_filled,
-        s.frames_unmasked,
+        s.unfilled_total(),
         s.skipped_total()
     );
+    for (reason, n) in &s.frames_unfilled {
+        eprintln!("  unfilled {n} × {reason}");
+    }
+    if !s.unpaired_mask_stamps.is_empty() {
+        let stamps: Vec<String> = s
+            .unpaired_mask_stamps
+            .iter()
+            .map(|t| t.to_string())
+            .collect();
+        eprintln!(
+            "  no mask within --stamp-tolerance / --pair-window for the frames stamped {} ns{} (exit 2 unless --allow-unmasked)",
+            stamps.join(", "),
+            if s.unpaired_mask() > stamps.len() as u64 { ", ..." } else { "" }
+        );
+    }
+    if s.duplicate_stamps > 0 {
+        eprintln!(
+            "  {} frames repeat an earlier frame's stamp",
+            s.duplicate_stamps
+        );
+    }
     for (reason, n) in &s.skipped {
         eprintln!("  skipped {n} × {reason}");
     }
@@ -515,6 +601,30 @@ fn report(s: &RunSummary) {
 }
 
 fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
+    use depthfill::output::{self, Role};
+    let mut roles = vec![
+        Role {
+            role: "--disparity",
+            path: &a.disparity,
+        },
+        Role {
+            role: "--mask",
+            path: &a.mask,
+        },
+        Role {
+            role: "--out",
+            path: &a.out,
+        },
+    ];
+    if let Some(p) = &a.ply {
+        roles.push(Role {
+            role: "--ply",
+            path: p,
+        });
+    }
+    output::check_input(&a.disparity)?;
+    output::check_input(&a.mask)?;
+    output::check_distinct(&roles)?;
     let d = disparity::read_disparity(&a.disparity, a.common.png_scale)?;
     let mask = disparity::read_mask(&a.mask, &a.common.mask_labels)?;
     if !mask.same_size(&d) {
@@ -530,26 +640,9 @@ fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
     }
     let cam = load_calib(&a.common.calib)?;
     let inpainter = inpaint::from_spec(&a.common.inpainter)?;
-    let frame = depthfill::Frame {
-        index: 0,
-        log_time: 0,
-        stamp: 0,
-        topic: a.disparity.display().to_string(),
-        frame_id: String::new(),
-        disparity: d,
-        mask: Some(mask),
-        camera: cam.unwrap_or(StereoCamera {
-            fx: 1.0,
-            fy: 1.0,
-            cx: 0.0,
-            cy: 0.0,
-            baseline: 1.0,
-            doffs: 0.0,
-        }),
-    };
-    let hole = pipeline::hole_mask(&frame, a.common.fill_invalid).expect("mask given");
+    let hole = pipeline::hole_mask(&d, Some(&mask), a.common.fill_invalid).expect("mask given");
     let t = std::time::Instant::now();
-    let filled = inpainter.inpaint(&frame.disparity, &hole)?;
+    let (filled, filled_px) = pipeline::fill(inpainter.as_ref(), &d, &hole)?;
     let secs = t.elapsed().as_secs_f64();
     let unfilled = hole
         .data
@@ -557,7 +650,9 @@ fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
         .zip(&filled.data)
         .filter(|(h, v)| **h != 0 && **v <= 0.0)
         .count();
-    disparity::write_disparity(&a.out, &filled, a.common.png_scale)?;
+    let staged = output::StagedFile::new(&a.out, false)?;
+    disparity::write_disparity(staged.path(), &filled, a.common.png_scale)?;
+    staged.commit()?;
     eprintln!(
         "{}: filled {} of {} hole pixels in {:.3} s with {} → {}",
         a.disparity.display(),
@@ -568,14 +663,10 @@ fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
         a.out.display()
     );
     if let (Some(ply), Some(cam)) = (&a.ply, cam) {
-        let mut filled_px = hole.clone();
-        for (m, v) in filled_px.data.iter_mut().zip(&filled.data) {
-            if *v <= 0.0 {
-                *m = 0;
-            }
-        }
         let cloud = geometry::reproject(&filled, &cam, Some(&filled_px), a.common.max_depth);
-        depthfill::sinks::ply::write_cloud(ply, &cloud)?;
+        let staged = output::StagedFile::new(ply, false)?;
+        depthfill::sinks::ply::write_cloud(staged.path(), &cloud)?;
+        staged.commit()?;
         eprintln!(
             "{}: {} points ({} filled)",
             ply.display(),

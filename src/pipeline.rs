@@ -11,13 +11,14 @@ use std::time::Instant;
 
 use crossbeam_channel::{bounded, Receiver, Sender};
 
-use crate::disparity::Mask;
+use crate::disparity::{Disparity, Mask};
 use crate::error::{Error, Result};
 use crate::frame::{FilledFrame, Frame};
 use crate::geometry::{self, MeshConfig, MeshMode};
 use crate::inpaint::Inpainter;
 use crate::log::assemble::Event;
 use crate::log::{Assembler, AssemblerConfig, LogReader};
+use crate::output;
 use crate::sinks::{self, Processed, Sink};
 
 pub struct RunOptions {
@@ -33,6 +34,10 @@ pub struct RunOptions {
     pub out_prefix: String,
     pub compression: crate::log::ChunkCompression,
     pub ply_dir: Option<PathBuf>,
+    /// The run summary as JSON, written with the other outputs.
+    pub summary_json: Option<PathBuf>,
+    /// Refuse outputs that exist instead of replacing them.
+    pub no_clobber: bool,
     pub progress: bool,
     pub max_frames: Option<u64>,
     /// Set (by a signal handler) to stop reading; frames in flight are still finished.
@@ -40,18 +45,27 @@ pub struct RunOptions {
 }
 
 /// What a run did, for the final report and for tests.
+///
+/// Every frame read is accounted for: `frames_written = frames_filled + Σ frames_unfilled`,
+/// and frames that could not be written are in `skipped` with their reason.
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct RunSummary {
+    /// Frames that reached the outputs or were skipped on the way.
     pub frames_read: u64,
     /// Frames whose mask had pixels and that went through the inpainter.
     pub frames_filled: u64,
-    /// Frames without a matching mask (passed through unfilled).
-    pub frames_unmasked: u64,
+    /// Frames written without inpainting, by reason (`unpaired_mask`: the log has a mask
+    /// topic but no mask came within the stamp tolerance; `no_mask_topic`; `empty_mask`).
+    pub frames_unfilled: BTreeMap<String, u64>,
+    /// Stamps (ns) of the first frames counted as `unpaired_mask`.
+    pub unpaired_mask_stamps: Vec<u64>,
     pub frames_written: u64,
     /// Skipped frames/messages by reason.
     pub skipped: BTreeMap<String, u64>,
     /// The first messages of skipped items, with topic and stamp.
     pub errors: Vec<String>,
+    /// Frames that shared a header stamp with an earlier frame.
+    pub duplicate_stamps: u64,
     pub points: u64,
     pub filled_points: u64,
     pub triangles: u64,
@@ -65,13 +79,31 @@ pub struct RunSummary {
     /// Why reading stopped early (truncated or damaged log), if it did.
     pub log_error: Option<String>,
     pub interrupted: bool,
+    /// Outputs in place at the end of the run.
+    pub outputs: Vec<PathBuf>,
+    /// Outputs of a run that processed nothing, kept as `NAME.partial` beside their targets.
+    pub partial_outputs: Vec<PathBuf>,
     /// Peak resident memory of the process at the end of the run (MiB, Linux only).
     pub peak_rss_mib: Option<f64>,
 }
 
+/// Why a frame was written without inpainting.
+pub const UNPAIRED_MASK: &str = "unpaired_mask";
+pub const NO_MASK_TOPIC: &str = "no_mask_topic";
+pub const EMPTY_MASK: &str = "empty_mask";
+
 impl RunSummary {
     pub fn skipped_total(&self) -> u64 {
         self.skipped.values().sum()
+    }
+    pub fn unfilled_total(&self) -> u64 {
+        self.frames_unfilled.values().sum()
+    }
+    pub fn unpaired_mask(&self) -> u64 {
+        self.frames_unfilled
+            .get(UNPAIRED_MASK)
+            .copied()
+            .unwrap_or(0)
     }
     fn skip(&mut self, reason: &str, error: &Error) {
         *self.skipped.entry(reason.to_string()).or_default() += 1;
@@ -95,8 +127,154 @@ struct ReaderReport {
     interrupted: bool,
 }
 
+/// Where a sink's file goes: staged beside its target until the run ends.
+enum Staged {
+    File(output::StagedFile),
+    Dir(output::StagedDir),
+    /// A live viewer: nothing on disk.
+    None,
+}
+
+struct Output {
+    name: &'static str,
+    target: PathBuf,
+    staged: Staged,
+    /// None once closed (dropping a sink closes its file).
+    sink: Option<Box<dyn Sink>>,
+    failed: bool,
+}
+
+impl Output {
+    fn fail(&mut self, err: Error) -> Error {
+        self.failed = true;
+        Error::Output {
+            name: self.name,
+            path: self.target.clone(),
+            err: Box::new(err),
+        }
+    }
+}
+
+/// Resolves and stages every output before anything is opened: an output that is the input
+/// or another output is refused, and an unwritable folder fails before any work.
+fn stage_outputs(opts: &RunOptions) -> Result<(Vec<Output>, Option<output::StagedFile>)> {
+    use output::Role;
+    let mut roles = vec![Role {
+        role: "the input",
+        path: &opts.input,
+    }];
+    let rrd_file = match &opts.rerun {
+        Some(sinks::rerun::RerunTarget::File(p)) => Some(p),
+        _ => None,
+    };
+    for (role, p) in [
+        ("--rrd", rrd_file),
+        ("--out", opts.out_mcap.as_ref()),
+        ("--summary-json", opts.summary_json.as_ref()),
+        ("--ply-dir", opts.ply_dir.as_ref()),
+    ] {
+        if let Some(path) = p {
+            roles.push(Role { role, path });
+        }
+    }
+    output::check_distinct(&roles)?;
+    let nc = opts.no_clobber;
+    let summary = opts
+        .summary_json
+        .as_ref()
+        .map(|p| output::StagedFile::new(p, nc))
+        .transpose()?;
+    let mut outputs: Vec<Output> = Vec::new();
+    if let Some(t) = &opts.rerun {
+        let (staged, target, sink_target) = match t {
+            sinks::rerun::RerunTarget::File(p) => {
+                let s = output::StagedFile::new(p, nc)?;
+                let tmp = sinks::rerun::RerunTarget::File(s.path().to_path_buf());
+                (Staged::File(s), p.clone(), tmp)
+            }
+            other => (Staged::None, PathBuf::from("(viewer)"), other.clone()),
+        };
+        let sink = sinks::rerun::RerunSink::new(&sink_target, opts.mesh_config.max_depth).map_err(
+            |e| Error::Output {
+                name: "rerun",
+                path: target.clone(),
+                err: Box::new(e),
+            },
+        )?;
+        outputs.push(Output {
+            name: "rerun",
+            target,
+            staged,
+            sink: Some(Box::new(sink)),
+            failed: false,
+        });
+    }
+    if let Some(p) = &opts.out_mcap {
+        let s = output::StagedFile::new(p, nc)?;
+        let sink = sinks::mcap::McapSink::create(s.path(), &opts.out_prefix, opts.compression)
+            .map_err(|e| Error::Output {
+                name: "mcap",
+                path: p.clone(),
+                err: Box::new(e),
+            })?;
+        outputs.push(Output {
+            name: "mcap",
+            target: p.clone(),
+            staged: Staged::File(s),
+            sink: Some(Box::new(sink)),
+            failed: false,
+        });
+    }
+    if let Some(d) = &opts.ply_dir {
+        let s = output::StagedDir::new(d, nc)?;
+        let sink = sinks::ply::PlySink::new(s.staging());
+        outputs.push(Output {
+            name: "ply",
+            target: d.clone(),
+            staged: Staged::Dir(s),
+            sink: Some(Box::new(sink)),
+            failed: false,
+        });
+    }
+    Ok((outputs, summary))
+}
+
+/// Puts finished outputs in place (`keep` false: as `.partial`, or removed when they could
+/// not be closed validly). Returns the paths now in place.
+fn settle(outputs: Vec<Output>, keep: bool) -> (Vec<PathBuf>, Vec<PathBuf>, Option<Error>) {
+    let (mut placed, mut partial, mut first_err) = (Vec::new(), Vec::new(), None);
+    for o in outputs {
+        let r = match (o.staged, keep && !o.failed) {
+            (Staged::None, _) => continue,
+            (Staged::File(s), true) => s.commit().map(|p| placed.push(p)),
+            (Staged::Dir(s), true) => s.commit().map(|_| placed.push(o.target.clone())),
+            (Staged::File(s), false) if !o.failed => s.keep_partial().map(|p| partial.push(p)),
+            (Staged::Dir(s), false) => s.keep_partial().map(|p| partial.push(p)),
+            (Staged::File(s), false) => {
+                tracing::warn!(
+                    "{} output {}: could not be closed as a valid file; removed what it had written",
+                    o.name,
+                    o.target.display()
+                );
+                s.discard();
+                Ok(())
+            }
+        };
+        if let Err(e) = r {
+            tracing::error!("{e}");
+            first_err.get_or_insert(e);
+        }
+    }
+    for p in &partial {
+        tracing::warn!("kept what this run wrote as {}", p.display());
+    }
+    (placed, partial, first_err)
+}
+
 pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let wall = Instant::now();
+    output::check_input(&opts.input)?;
+    let (mut outputs, summary_file) = stage_outputs(&opts)?;
     let reader = LogReader::open(&opts.input)?;
     let channels = reader.channels();
     let assembler = Assembler::new(opts.assembler.clone(), channels.as_deref())
@@ -105,27 +283,6 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         let t = assembler.disparity_topic()?;
         chs.iter().find(|c| c.topic == t)?.message_count
     });
-    // Sinks are created before any work so an unwritable output fails at once.
-    let mut outputs: Vec<(&'static str, Box<dyn Sink>)> = Vec::new();
-    if let Some(t) = &opts.rerun {
-        outputs.push((
-            "rerun",
-            Box::new(sinks::rerun::RerunSink::new(t, opts.mesh_config.max_depth)?),
-        ));
-    }
-    if let Some(p) = &opts.out_mcap {
-        outputs.push((
-            "mcap",
-            Box::new(sinks::mcap::McapSink::create(
-                p,
-                &opts.out_prefix,
-                opts.compression,
-            )?),
-        ));
-    }
-    if let Some(d) = &opts.ply_dir {
-        outputs.push(("ply", Box::new(sinks::ply::PlySink::new(d)?)));
-    }
 
     let (tx_frames, rx_frames) = bounded::<Item<Frame>>(DEPTH);
     let (tx_filled, rx_filled) = bounded::<Item<FilledFrame>>(DEPTH);
@@ -134,21 +291,21 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let stop = opts.stop.clone();
     let max_frames = opts.max_frames;
     let path = opts.input.clone();
+    let spawn_err =
+        |what: &str, e: std::io::Error| Error::Invalid(format!("cannot start {what}: {e}"));
     let reader_thread = std::thread::Builder::new()
         .name("read".into())
         .spawn(move || read_stage(reader, assembler, tx_frames, stop, max_frames, path))
-        .map_err(|e| Error::Invalid(format!("cannot start reader thread: {e}")))?;
+        .map_err(|e| spawn_err("the reader thread", e))?;
     let inpainter = opts.inpainter.clone();
     let fill_invalid = opts.fill_invalid;
     let inpaint_thread = std::thread::Builder::new()
         .name("inpaint".into())
         .spawn(move || inpaint_stage(rx_frames, tx_filled, inpainter, fill_invalid))
-        .map_err(|e| Error::Invalid(format!("cannot start inpaint thread: {e}")))?;
+        .map_err(|e| spawn_err("the inpaint thread", e))?;
     let (mesh_mode, mesh_cfg) = (opts.mesh, opts.mesh_config);
     // Geometry's parallel loops get their own pool of half the workers: in the shared pool
-    // they queued behind GAN regions, and the stages already overlap one another. On 2 cores
-    // (one geometry worker) a 40-frame 1242×375 run took 9.0 instead of 9.3 s with the GAN,
-    // and 3.6 instead of 4.3 s with `--inpainter none`.
+    // they queued behind GAN regions, and the stages already overlap one another.
     let geo_pool = rayon::ThreadPoolBuilder::new()
         .num_threads((rayon::current_num_threads() / 2).max(1))
         .thread_name(|i| format!("geometry-{i}"))
@@ -157,34 +314,62 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let geo_thread = std::thread::Builder::new()
         .name("geometry".into())
         .spawn(move || geo_pool.install(|| geometry_stage(rx_filled, tx_geo, mesh_mode, mesh_cfg)))
-        .map_err(|e| Error::Invalid(format!("cannot start geometry thread: {e}")))?;
+        .map_err(|e| spawn_err("the geometry thread", e))?;
 
     let bar = progress_bar(opts.progress, expected);
     let mut summary = RunSummary::default();
     let mut sink_seconds = 0.0;
     let mut sink_error = None;
+    let mut seen_stamps = StampSet::default();
     for item in rx_geo.iter() {
+        summary.frames_read += 1;
         match item {
             Item::Skipped { reason, error } => {
                 tracing::warn!("skipped ({reason}): {error}");
                 summary.skip(reason, &error);
             }
             Item::Ok(p) => {
-                summary.frames_read += 1;
                 let t = Instant::now();
-                for (name, s) in outputs.iter_mut() {
-                    if let Err(e) = s.write(&p) {
-                        sink_error
-                            .get_or_insert_with(|| Error::Invalid(format!("{name} output: {e}")));
+                for o in outputs.iter_mut() {
+                    let Some(sink) = o.sink.as_mut() else {
+                        continue;
+                    };
+                    if let Err(e) = sink.write(&p) {
+                        let e = o.fail(e);
+                        tracing::error!("{e}");
+                        sink_error.get_or_insert(e);
+                        break;
                     }
                 }
                 sink_seconds += t.elapsed().as_secs_f64();
                 if sink_error.is_some() {
-                    // Output is broken: stop reading, drain, and report.
+                    // An output is broken: stop at once. Dropping the channel ends the
+                    // stages upstream without waiting for the frames in flight.
                     opts.stop.store(true, Ordering::SeqCst);
-                    continue;
+                    break;
+                }
+                let f = &p.filled.frame;
+                if seen_stamps.insert(f.stamp) {
+                    summary.duplicate_stamps += 1;
+                    tracing::warn!(
+                        "{}: a frame with this stamp was already written (frame {}); outputs keep both, numbered by frame",
+                        f.describe(),
+                        f.index
+                    );
                 }
                 summary.frames_written += 1;
+                match &p.filled.unfilled {
+                    None => summary.frames_filled += 1,
+                    Some(reason) => {
+                        *summary
+                            .frames_unfilled
+                            .entry(reason.to_string())
+                            .or_default() += 1;
+                        if *reason == UNPAIRED_MASK && summary.unpaired_mask_stamps.len() < 10 {
+                            summary.unpaired_mask_stamps.push(f.stamp);
+                        }
+                    }
+                }
                 summary.points += p.cloud.len() as u64;
                 summary.filled_points += p.cloud.filled_count() as u64;
                 summary.filled_pixels += p.filled.filled_px.count() as u64;
@@ -199,39 +384,103 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         }
         bar.inc(1);
     }
+    drop(rx_geo);
     bar.finish_and_clear();
     let reader_report = reader_thread
         .join()
-        .map_err(|_| Error::Invalid("reader thread panicked".into()))?;
-    let (inpaint_s, filled, unmasked) = inpaint_thread
+        .map_err(|_| thread_panicked("reader"))?;
+    let inpaint_s = inpaint_thread
         .join()
-        .map_err(|_| Error::Invalid("inpaint thread panicked".into()))?;
-    let geo_s = geo_thread
-        .join()
-        .map_err(|_| Error::Invalid("geometry thread panicked".into()))?;
-    for (name, s) in outputs.iter_mut() {
+        .map_err(|_| thread_panicked("inpaint"))?;
+    let geo_s = geo_thread.join().map_err(|_| thread_panicked("geometry"))?;
+    for o in outputs.iter_mut() {
         let t = Instant::now();
-        if let Err(e) = s.finish() {
-            sink_error.get_or_insert_with(|| Error::Invalid(format!("{name} output: {e}")));
+        let Some(sink) = o.sink.as_mut() else {
+            continue;
+        };
+        if let Err(e) = sink.finish() {
+            let e = o.fail(e);
+            tracing::error!("{e}");
+            sink_error.get_or_insert(e);
         }
         sink_seconds += t.elapsed().as_secs_f64();
     }
-    if let Some(e) = sink_error {
-        return Err(e);
+    // Sinks close their files when dropped; the files are complete before they move.
+    for o in outputs.iter_mut() {
+        o.sink = None;
     }
-    summary.frames_filled = filled;
-    summary.frames_unmasked = unmasked;
+    if let Some(e) = sink_error {
+        let (_, partial, _) = settle(outputs, false);
+        if let Some(s) = summary_file {
+            s.discard();
+        }
+        return Err(if partial.is_empty() {
+            e
+        } else {
+            Error::Invalid(format!(
+                "{e}; existing outputs are untouched, what this run wrote is in {}",
+                partial
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        });
+    }
     summary.log_error = reader_report.log_error;
     summary.interrupted = reader_report.interrupted;
     summary.seconds.insert("read".into(), reader_report.seconds);
     summary.seconds.insert("inpaint".into(), inpaint_s);
     summary.seconds.insert("geometry".into(), geo_s);
     summary.seconds.insert("sinks".into(), sink_seconds);
+    // A run that wrote no frame would replace earlier outputs with empty ones: it keeps its
+    // files as `.partial` instead.
+    let (placed, partial, err) = settle(outputs, summary.frames_written > 0);
+    summary.outputs = placed;
+    summary.partial_outputs = partial;
+    if let Some(e) = err {
+        return Err(e);
+    }
     summary
         .seconds
         .insert("wall".into(), wall.elapsed().as_secs_f64());
     summary.peak_rss_mib = crate::peak_rss_mib();
+    if let Some(s) = summary_file {
+        let json = serde_json::to_string_pretty(&summary)
+            .map_err(|e| Error::Invalid(format!("summary: {e}")))?;
+        std::fs::write(s.path(), json + "\n").map_err(|e| Error::io(s.target(), e))?;
+        s.commit()?;
+    }
     Ok(summary)
+}
+
+fn thread_panicked(stage: &str) -> Error {
+    Error::Invalid(format!(
+        "the {stage} stage panicked (a bug: please report it)"
+    ))
+}
+
+/// Recent header stamps, to notice duplicates; bounded, since a log's stamps mostly grow.
+#[derive(Default)]
+struct StampSet {
+    recent: std::collections::HashSet<u64>,
+    order: std::collections::VecDeque<u64>,
+}
+
+impl StampSet {
+    /// Records `stamp`; true when it was seen before.
+    fn insert(&mut self, stamp: u64) -> bool {
+        if !self.recent.insert(stamp) {
+            return true;
+        }
+        self.order.push_back(stamp);
+        if self.order.len() > 4096 {
+            if let Some(old) = self.order.pop_front() {
+                self.recent.remove(&old);
+            }
+        }
+        false
+    }
 }
 
 fn progress_bar(enabled: bool, total: Option<u64>) -> indicatif::ProgressBar {
@@ -341,12 +590,11 @@ fn read_stage(
 }
 
 /// Hole = obstacle mask, plus invalid pixels when `fill_invalid`.
-pub fn hole_mask(frame: &Frame, fill_invalid: bool) -> Option<Mask> {
-    let d = &frame.disparity;
-    match (&frame.mask, fill_invalid) {
+pub fn hole_mask(d: &Disparity, mask: Option<&Mask>, fill_invalid: bool) -> Option<Mask> {
+    match (mask, fill_invalid) {
         (Some(m), false) => Some(m.clone()),
         (m, true) => {
-            let mut hole = m.clone().unwrap_or_else(|| Mask::new(d.width, d.height));
+            let mut hole = m.cloned().unwrap_or_else(|| Mask::new(d.width, d.height));
             for (h, v) in hole.data.iter_mut().zip(&d.data) {
                 if *v <= 0.0 {
                     *h = 255;
@@ -358,50 +606,64 @@ pub fn hole_mask(frame: &Frame, fill_invalid: bool) -> Option<Mask> {
     }
 }
 
+/// Why a frame goes out without inpainting, or None when it has a hole to fill.
+fn unfilled_reason(frame: &Frame, hole: Option<&Mask>) -> Option<&'static str> {
+    match (hole, &frame.mask) {
+        (Some(h), _) if h.count() > 0 => None,
+        (_, Some(_)) => Some(EMPTY_MASK),
+        (_, None) if frame.mask_expected => Some(UNPAIRED_MASK),
+        (_, None) => Some(NO_MASK_TOPIC),
+    }
+}
+
+/// Inpaints `hole` of `d`; the result holds no non-finite or negative values whatever the
+/// inpainter returns, and `filled_px` marks the hole pixels that received a value.
+pub fn fill(inpainter: &dyn Inpainter, d: &Disparity, hole: &Mask) -> Result<(Disparity, Mask)> {
+    let mut filled = inpainter.inpaint(d, hole)?;
+    filled.sanitize();
+    let mut filled_px = hole.clone();
+    for (m, v) in filled_px.data.iter_mut().zip(&filled.data) {
+        if *v <= 0.0 {
+            *m = 0;
+        }
+    }
+    Ok((filled, filled_px))
+}
+
 fn inpaint_stage(
     rx: Receiver<Item<Frame>>,
     tx: Sender<Item<FilledFrame>>,
     inpainter: Arc<dyn Inpainter>,
     fill_invalid: bool,
-) -> (f64, u64, u64) {
-    let (mut seconds, mut filled_frames, mut unmasked) = (0.0, 0u64, 0u64);
+) -> f64 {
+    let mut seconds = 0.0;
     for item in rx.iter() {
         let out = match item {
             Item::Skipped { reason, error } => Item::Skipped { reason, error },
             Item::Ok(frame) => {
                 let t = Instant::now();
-                if frame.mask.is_none() {
-                    unmasked += 1;
-                }
-                let hole = hole_mask(&frame, fill_invalid).filter(|h| h.count() > 0);
-                let r = match &hole {
-                    None => Ok(FilledFrame {
-                        filled: frame.disparity.clone(),
-                        filled_px: Mask::new(frame.disparity.width, frame.disparity.height),
-                        frame,
-                    }),
-                    Some(h) => inpainter.inpaint(&frame.disparity, h).map(|filled| {
-                        let mut filled_px = h.clone();
-                        for (m, v) in filled_px.data.iter_mut().zip(&filled.data) {
-                            if *v <= 0.0 {
-                                *m = 0;
-                            }
-                        }
-                        FilledFrame {
+                let hole = hole_mask(&frame.disparity, frame.mask.as_ref(), fill_invalid);
+                let unfilled = unfilled_reason(&frame, hole.as_ref());
+                let r =
+                    match (&hole, unfilled) {
+                        (Some(h), None) => fill(inpainter.as_ref(), &frame.disparity, h).map(
+                            |(filled, filled_px)| FilledFrame {
+                                frame,
+                                filled,
+                                filled_px,
+                                unfilled: None,
+                            },
+                        ),
+                        _ => Ok(FilledFrame {
+                            filled: frame.disparity.clone(),
+                            filled_px: Mask::new(frame.disparity.width, frame.disparity.height),
                             frame,
-                            filled,
-                            filled_px,
-                        }
-                    }),
-                };
+                            unfilled,
+                        }),
+                    };
                 seconds += t.elapsed().as_secs_f64();
                 match r {
-                    Ok(f) => {
-                        if hole.is_some() {
-                            filled_frames += 1;
-                        }
-                        Item::Ok(f)
-                    }
+                    Ok(f) => Item::Ok(f),
                     Err(e) => Item::Skipped {
                         reason: "inpainting failed",
                         error: e,
@@ -413,7 +675,7 @@ fn inpaint_stage(
             break;
         }
     }
-    (seconds, filled_frames, unmasked)
+    seconds
 }
 
 fn geometry_stage(

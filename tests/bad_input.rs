@@ -159,7 +159,7 @@ fn bad_frames_are_skipped_with_topic_stamp_and_reason_and_the_rest_is_processed(
         "data length 400 does not match",
         "mask is 16×24, disparity is 32×24",
         "topic /disparity, stamp 2000 ns",
-        "3 processed",
+        "3 written",
     ] {
         assert!(err.contains(needle), "missing {needle:?} in:\n{err}");
     }
@@ -196,11 +196,18 @@ fn a_truncated_log_is_read_up_to_the_damage() {
         );
         assert!(!err.contains("panicked"), "{err}");
         assert!(
-            err.contains("log ended early") || err.contains("0 processed"),
+            err.contains("log ended early") || err.contains("0 written"),
             "cut at {frac}: {err}"
         );
-        // Whatever was processed is in a valid output.
-        assert!(depthfill::log::LogReader::open(&out)
+        // Whatever was processed is in a valid output; a run that processed nothing keeps
+        // its file as `.partial` and puts nothing in place.
+        let written = if code == Some(3) {
+            assert!(!out.exists(), "cut at {frac}: {err}");
+            depthfill::output::partial_name(&out)
+        } else {
+            out
+        };
+        assert!(depthfill::log::LogReader::open(&written)
             .unwrap()
             .channels()
             .is_some());
@@ -361,14 +368,11 @@ fn chunked_log(py: &Path, path: &Path, compression: &str) -> usize {
     made["stamps"].as_array().unwrap().len()
 }
 
+/// Frames written, from the run report's "frames: R read, W written (...)" line.
 fn processed(err: &str) -> u64 {
     let line = err.lines().find(|l| l.starts_with("frames: ")).unwrap();
-    line["frames: ".len()..]
-        .split(' ')
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap()
+    let (_, rest) = line.split_once(" read, ").unwrap();
+    rest.split(' ').next().unwrap().parse().unwrap()
 }
 
 #[test]

@@ -224,7 +224,7 @@ fn the_demo_writes_a_recording_and_an_output_log_with_the_shipped_model() {
             .arg(dir.path()),
     );
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("2 processed (2 inpainted"), "{err}");
+    assert!(err.contains("2 written (2 inpainted"), "{err}");
     for f in ["demo.mcap", "demo_filled.mcap", "demo.rrd"] {
         assert!(
             std::fs::metadata(dir.path().join(f)).unwrap().len() > 1000,

@@ -27,8 +27,10 @@ pub struct TopicFlags {
 #[derive(Clone, Debug)]
 pub struct AssemblerConfig {
     pub topics: TopicFlags,
-    /// Largest header-stamp difference for a disparity and a mask to pair, ns.
+    /// Largest header-stamp difference for a disparity and a mask to pair, ns (inclusive).
     pub stamp_tolerance_ns: u64,
+    /// How long (log time, ns) a frame waits for its mask and a mask for its frame.
+    pub pair_window_ns: u64,
     /// `--calib FILE`: overrides calibration from the log.
     pub calib: Option<StereoCamera>,
     /// Scale of 16UC1 disparity images.
@@ -42,6 +44,7 @@ impl Default for AssemblerConfig {
         AssemblerConfig {
             topics: TopicFlags::default(),
             stamp_tolerance_ns: 5_000_000,
+            pair_window_ns: 2_000_000_000,
             calib: None,
             png_scale: PngScale::Kitti,
             mask_labels: Vec::new(),
@@ -101,6 +104,29 @@ fn mask_score(c: &ChannelInfo) -> u8 {
     }
 }
 
+/// For an image topic of a type depthfill does not read (compressed images, say) whose name
+/// suggests a mask or disparity, the role it suggests.
+fn unreadable_image_role(c: &ChannelInfo) -> Option<&'static str> {
+    let schema = c.schema_name.to_ascii_lowercase();
+    if !schema.contains("image")
+        || c.schema_name == ros2::DISPARITY_NAME
+        || is_image_schema(&c.schema_name)
+    {
+        return None;
+    }
+    let t = c.topic.to_ascii_lowercase();
+    if ["mask", "instance", "label", "seg", "obstacle"]
+        .iter()
+        .any(|k| t.contains(k))
+    {
+        Some("mask")
+    } else if t.contains("disp") {
+        Some("disparity")
+    } else {
+        None
+    }
+}
+
 /// Picks the best-scoring channel; an error lists the candidates when two tie.
 fn pick(
     channels: &[ChannelInfo],
@@ -127,11 +153,61 @@ fn pick(
     Ok(Some(tops[0].to_string()))
 }
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 struct CameraRecord {
+    topic: String,
+    frame_id: String,
     p: [f64; 12],
     width: u32,
     height: u32,
+}
+
+impl CameraRecord {
+    /// The right camera of a pair: named so, or with the baseline term P[3] = −fx·B set.
+    fn is_right(&self) -> bool {
+        self.topic.to_ascii_lowercase().contains("right") || self.p[3] != 0.0
+    }
+}
+
+/// The rig a camera-info topic belongs to: the topic without its last component and
+/// without a `left`/`right` component before it (`/rig1/left/camera_info` → `/rig1`).
+fn rig_namespace(topic: &str) -> &str {
+    let base = topic.rsplit_once('/').map_or("", |(a, _)| a);
+    match base.rsplit_once('/') {
+        Some((ns, last)) => {
+            let l = last.to_ascii_lowercase();
+            if l.contains("left") || l.contains("right") {
+                ns
+            } else {
+                base
+            }
+        }
+        None => base,
+    }
+}
+
+/// The cameras whose rig namespace is the deepest one holding `topic`.
+fn deepest_namespace<'c>(cs: &[&'c CameraRecord], topic: &str) -> Vec<&'c CameraRecord> {
+    let depth = |c: &CameraRecord| {
+        let ns = rig_namespace(&c.topic);
+        namespace_contains(ns, topic).then_some(ns.len())
+    };
+    let Some(best) = cs.iter().filter_map(|c| depth(c)).max() else {
+        return Vec::new();
+    };
+    cs.iter()
+        .copied()
+        .filter(|c| depth(c) == Some(best))
+        .collect()
+}
+
+/// Whether `ns` is `topic`'s namespace or one above it, component by component.
+fn namespace_contains(ns: &str, topic: &str) -> bool {
+    let ns = ns.trim_end_matches('/');
+    ns.is_empty()
+        || topic
+            .strip_prefix(ns)
+            .is_some_and(|rest| rest.starts_with('/'))
 }
 
 struct Pending {
@@ -144,9 +220,15 @@ struct Pending {
     mask: Option<(u64, Mask)>,
 }
 
-/// Most frames held while waiting for their mask, and most masks held waiting for a frame.
-const PENDING_CAP: usize = 8;
-const MASK_CAP: usize = 16;
+struct WaitingMask {
+    stamp: u64,
+    log_time: u64,
+    mask: Mask,
+}
+
+/// Most bytes of frames and masks held for pairing. The window bounds them in time; this
+/// bounds them in memory whatever the frame size or rate.
+const PAIR_BUFFER_BYTES: usize = 512 << 20;
 
 pub struct Assembler {
     cfg: AssemblerConfig,
@@ -156,11 +238,14 @@ pub struct Assembler {
     roles: HashMap<u16, Option<Role>>,
     /// Whether topics were fixed up front (flags or summary) or are discovered as they come.
     discovered: bool,
-    left: Option<CameraRecord>,
-    right: Option<CameraRecord>,
+    /// The latest camera info of each topic.
+    cameras: Vec<CameraRecord>,
+    /// Frames waiting for their mask, in stamp order.
     pending: VecDeque<Pending>,
-    masks: VecDeque<(u64, Mask)>,
-    max_mask_stamp: Option<u64>,
+    masks: VecDeque<WaitingMask>,
+    /// Newest log time of a disparity or mask message: the pairing window's clock.
+    newest_log_time: u64,
+    warned_full: bool,
     next_index: u64,
     out: VecDeque<Event>,
 }
@@ -224,6 +309,14 @@ impl Assembler {
             if mask_topic.is_none() {
                 mask_topic = pick(chs, mask_score, "mask", "--mask-topic")?;
             }
+            for c in chs.iter().filter(|c| unreadable_image_role(c).is_some()) {
+                tracing::warn!(
+                    "topic {} looks like a {} but carries {}, which depthfill does not read; it is ignored",
+                    c.topic,
+                    unreadable_image_role(c).unwrap_or_default(),
+                    c.schema_name
+                );
+            }
             tracing::info!(
                 "topics: disparity {}, mask {}",
                 disparity_topic.as_deref().unwrap_or("-"),
@@ -238,11 +331,11 @@ impl Assembler {
             disparity_topic,
             mask_topic,
             roles: HashMap::new(),
-            left: None,
-            right: None,
+            cameras: Vec::new(),
             pending: VecDeque::new(),
             masks: VecDeque::new(),
-            max_mask_stamp: None,
+            newest_log_time: 0,
+            warned_full: false,
             next_index: 0,
             out: VecDeque::new(),
         })
@@ -305,6 +398,9 @@ impl Assembler {
             .as_ref()
             .map(|s| s.name.as_str())
             .unwrap_or("");
+        if role != Role::CameraInfo {
+            self.newest_log_time = self.newest_log_time.max(msg.log_time);
+        }
         let result = match role {
             Role::Disparity => self.on_disparity(msg, topic, encoding, schema),
             Role::Mask => self.on_mask(msg, topic, encoding, schema),
@@ -352,7 +448,8 @@ impl Assembler {
             ("cdr", ros2::DISPARITY_NAME) => {
                 let m: ros2::DisparityImage = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
                 let stamp = m.header.stamp.nanos();
-                let d = ros_image(&m.image).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
+                let mut d = ros_image(&m.image).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
+                honour_disparity_limits(&mut d, &m);
                 (stamp, m.header.frame_id, d, Some((m.f, m.t)))
             }
             ("cdr", ros2::IMAGE_NAME) => {
@@ -380,13 +477,16 @@ impl Assembler {
             mask: None,
         };
         if let Some(i) = closest(
-            self.masks.iter().map(|m| m.0),
+            self.masks.iter().map(|m| m.stamp),
             stamp,
             self.cfg.stamp_tolerance_ns,
         ) {
-            p.mask = self.masks.remove(i);
+            let m = self.masks.remove(i).expect("index from the buffer");
+            p.mask = Some((m.stamp, m.mask));
         }
-        self.pending.push_back(p);
+        // Kept in stamp order, so frames leave in stamp order whatever the file order.
+        let at = self.pending.partition_point(|q| q.stamp <= p.stamp);
+        self.pending.insert(at, p);
         Ok(())
     }
 
@@ -414,7 +514,6 @@ impl Assembler {
             _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!(
                 "schema {schema:?} with encoding {encoding:?} is not a mask image (expected sensor_msgs/msg/Image or foxglove.RawImage)"))))
         };
-        self.max_mask_stamp = Some(self.max_mask_stamp.map_or(stamp, |s| s.max(stamp)));
         // The closest waiting disparity takes it, also from a farther mask it was given
         // earlier (which goes back to the buffer).
         let tol = self.cfg.stamp_tolerance_ns;
@@ -435,11 +534,12 @@ impl Assembler {
             Some((i, _)) => self.pending[i].mask.replace((stamp, mask)),
             None => Some((stamp, mask)),
         };
-        if let Some(m) = unpaired {
-            if self.masks.len() == MASK_CAP {
-                self.masks.pop_front();
-            }
-            self.masks.push_back(m);
+        if let Some((stamp, mask)) = unpaired {
+            self.masks.push_back(WaitingMask {
+                stamp,
+                log_time: msg.log_time,
+                mask,
+            });
         }
         Ok(())
     }
@@ -461,6 +561,8 @@ impl Assembler {
             ("cdr", ros2::CAMERA_INFO_NAME) => {
                 let m: ros2::CameraInfo = ros2::decode(&msg.data).map_err(fail)?;
                 CameraRecord {
+                    topic: topic.to_string(),
+                    frame_id: m.header.frame_id,
                     p: m.p,
                     width: m.width,
                     height: m.height,
@@ -474,6 +576,8 @@ impl Assembler {
                         .try_into()
                         .map_err(|_| fail(format!("P has {} values, expected 12", m.p.len())))?;
                 CameraRecord {
+                    topic: topic.to_string(),
+                    frame_id: m.frame_id,
                     p,
                     width: m.width,
                     height: m.height,
@@ -493,12 +597,70 @@ impl Assembler {
         if rec.p.iter().any(|v| !v.is_finite()) {
             return Err(fail("non-finite projection matrix".into()));
         }
-        if topic.to_ascii_lowercase().contains("right") || rec.p[3] != 0.0 {
-            self.right = Some(rec);
-        } else {
-            self.left = Some(rec);
+        match self.cameras.iter_mut().find(|c| c.topic == rec.topic) {
+            Some(c) => *c = rec,
+            None => self.cameras.push(rec),
         }
         Ok(())
+    }
+
+    /// The left and right camera info of the rig that recorded `p`. With one rig in the log
+    /// it is that rig; with several, the left camera is the one with the frame's `frame_id`
+    /// (else the one whose namespace holds the disparity topic) and the right camera is the
+    /// one in the left camera's namespace. A choice that stays open is an error.
+    fn rig_for(&self, p: &Pending) -> Result<(Option<&CameraRecord>, Option<&CameraRecord>)> {
+        let (rights, lefts): (Vec<&CameraRecord>, Vec<&CameraRecord>) =
+            self.cameras.iter().partition(|c| c.is_right());
+        if lefts.len() <= 1 && rights.len() <= 1 {
+            return Ok((lefts.first().copied(), rights.first().copied()));
+        }
+        let list = |cs: &[&CameraRecord]| {
+            cs.iter()
+                .map(|c| format!("{} (frame_id {:?})", c.topic, c.frame_id))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let ambiguous = |what: &str, cs: &[&CameraRecord]| {
+            Error::Calib(format!(
+                "several {what} cameras could calibrate frame_id {:?}: {}; choose with --camera-info-topic or --calib",
+                p.frame_id,
+                list(cs)
+            ))
+        };
+        let left = if lefts.is_empty() {
+            None
+        } else {
+            let by_id: Vec<&CameraRecord> = lefts
+                .iter()
+                .copied()
+                .filter(|c| !p.frame_id.is_empty() && c.frame_id == p.frame_id)
+                .collect();
+            let cands = match by_id.len() {
+                1 => by_id,
+                0 => deepest_namespace(&lefts, &p.topic),
+                _ => deepest_namespace(&by_id, &p.topic),
+            };
+            match cands.as_slice() {
+                [one] => Some(*one),
+                [] => return Err(ambiguous("left", &lefts)),
+                many => return Err(ambiguous("left", many)),
+            }
+        };
+        let right_cands: Vec<&CameraRecord> = match left {
+            Some(l) => rights
+                .iter()
+                .copied()
+                .filter(|r| rig_namespace(&r.topic) == rig_namespace(&l.topic))
+                .collect(),
+            None => deepest_namespace(&rights, &p.topic),
+        };
+        let right = match right_cands.as_slice() {
+            [one] => Some(*one),
+            [] if left.is_some() => None,
+            [] => return Err(ambiguous("right", &rights)),
+            many => return Err(ambiguous("right", many)),
+        };
+        Ok((left, right))
     }
 
     fn camera_for(&self, p: &Pending) -> Result<StereoCamera> {
@@ -513,16 +675,17 @@ impl Assembler {
                 cam
             }
         };
-        if let Some(r) = &self.right {
-            let mut left = self.left.map(|l| l.p).unwrap_or(r.p);
-            left[3] = 0.0;
-            return Ok(scale(StereoCamera::from_projections(&left, &r.p)?, r));
+        let (left, right) = self.rig_for(p)?;
+        if let Some(r) = right {
+            let mut lp = left.map(|l| l.p).unwrap_or(r.p);
+            lp[3] = 0.0;
+            return Ok(scale(StereoCamera::from_projections(&lp, &r.p)?, r));
         }
-        match (&self.left, p.f_t) {
+        match (left, p.f_t) {
             (Some(l), Some((_, t))) => {
-                let mut right = l.p;
-                right[3] = -l.p[0] * t as f64;
-                Ok(scale(StereoCamera::from_projections(&l.p, &right)?, l))
+                let mut rp = l.p;
+                rp[3] = -l.p[0] * t as f64;
+                Ok(scale(StereoCamera::from_projections(&l.p, &rp)?, l))
             }
             (None, Some((f, t))) => StereoCamera::from_f_t(f as f64, t as f64, w, h),
             _ => Err(Error::Calib(
@@ -531,22 +694,49 @@ impl Assembler {
         }
     }
 
-    /// Emits pending frames, oldest first, once their mask is known or cannot come any more.
+    fn buffered_bytes(&self) -> usize {
+        let frames: usize = self
+            .pending
+            .iter()
+            .map(|p| p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len()))
+            .sum();
+        frames + self.masks.iter().map(|m| m.mask.data.len()).sum::<usize>()
+    }
+
+    /// Emits pending frames, in stamp order, once their mask is known or cannot come any more
+    /// (the pairing window has passed), and forgets masks no frame can take any more.
     fn release(&mut self, all: bool) {
-        let tol = self.cfg.stamp_tolerance_ns;
+        let window = self.cfg.pair_window_ns;
+        let now = self.newest_log_time;
+        let expired = |log_time: u64| now > log_time.saturating_add(window);
+        let no_masks = self.mask_topic.is_none() && !self.discovered;
         while let Some(front) = self.pending.front() {
-            // Paired and no closer mask can follow (mask stamps only grow), or unpairable.
-            let ready = all
-                || front.mask.is_some() && self.max_mask_stamp.is_some_and(|m| m >= front.stamp)
-                || self.mask_topic.is_none() && !self.discovered
-                || self.max_mask_stamp.is_some_and(|m| m > front.stamp + tol)
-                || self.pending.len() > PENDING_CAP;
-            if !ready {
+            // A mask with the very same stamp cannot be bettered.
+            let exact = front
+                .mask
+                .as_ref()
+                .is_some_and(|(ms, _)| *ms == front.stamp);
+            let full = self.buffered_bytes() > PAIR_BUFFER_BYTES;
+            if !(all || no_masks || exact || expired(front.log_time) || full) {
                 break;
+            }
+            if full && !all && !exact && !expired(front.log_time) && !self.warned_full {
+                self.warned_full = true;
+                tracing::warn!(
+                    "pairing buffer full ({} MiB) before the {} s window passed: frames go on without waiting longer for their masks",
+                    PAIR_BUFFER_BYTES >> 20,
+                    window as f64 / 1e9
+                );
             }
             let p = self.pending.pop_front().expect("front exists");
             let ev = self.make_frame(p);
             self.out.push_back(ev);
+        }
+        while let Some(m) = self.masks.front() {
+            if !(all || expired(m.log_time) || self.buffered_bytes() > PAIR_BUFFER_BYTES) {
+                break;
+            }
+            self.masks.pop_front();
         }
     }
 
@@ -585,8 +775,35 @@ impl Assembler {
             frame_id: p.frame_id,
             disparity: p.disparity,
             mask: p.mask.map(|m| m.1),
+            mask_expected: self.mask_topic.is_some(),
             camera,
         })
+    }
+}
+
+/// Applies what a `DisparityImage` says is invalid: values outside
+/// [`min_disparity`, `max_disparity`] (when the message gives a range) and pixels outside
+/// `valid_window` (when it gives one; zero width or height means the whole image).
+fn honour_disparity_limits(d: &mut Disparity, m: &ros2::DisparityImage) {
+    let (lo, hi) = (m.min_disparity, m.max_disparity);
+    if lo.is_finite() && hi.is_finite() && hi > lo {
+        for v in &mut d.data {
+            if *v > 0.0 && (*v < lo || *v > hi) {
+                *v = 0.0;
+            }
+        }
+    }
+    let r = &m.valid_window;
+    if r.width > 0 && r.height > 0 {
+        let (x0, y0) = (r.x_offset as usize, r.y_offset as usize);
+        let (x1, y1) = (x0 + r.width as usize, y0 + r.height as usize);
+        let w = d.width;
+        for (i, v) in d.data.iter_mut().enumerate() {
+            let (x, y) = (i % w, i / w);
+            if x < x0 || x >= x1 || y < y0 || y >= y1 {
+                *v = 0.0;
+            }
+        }
     }
 }
 

@@ -149,7 +149,7 @@ mod tests {
     fn padded_rows_and_big_endian_floats_decode() {
         // 2×2 32FC1 big-endian with 4 bytes of padding per row.
         let mut data = Vec::new();
-        for row in [[1.5f32, 2.0], [f32::NAN, 4.0]] {
+        for row in [[1.5f32, 2.0], [f32::NAN, 1.75]] {
             for v in row {
                 data.extend_from_slice(&v.to_be_bytes());
             }
@@ -158,7 +158,7 @@ mod tests {
         let d = img("32FC1", 2, 2, 12, true, &data)
             .to_disparity(PngScale::Kitti)
             .unwrap();
-        assert_eq!(d.data, vec![1.5, 2.0, 0.0, 4.0]);
+        assert_eq!(d.data, vec![1.5, 2.0, 0.0, 1.75]);
     }
 
     #[test]

@@ -1,12 +1,13 @@
 //! Streaming MCAP reading: the summary (when the file has one) for channel discovery and
-//! message counts, then messages in file order with memory bounded by the largest chunk.
+//! message counts, then messages in log-time order (file order for a log without a chunk
+//! index) with memory bounded by the chunks that overlap in time.
 //!
 //! A log with a chunk index is read chunk by chunk, so a damaged chunk (CRC mismatch,
 //! unknown compression, corrupt records) costs only its own messages. A log without one
 //! (cut off mid-write) is read linearly up to the damage.
 
 use std::borrow::Cow;
-use std::collections::VecDeque;
+use std::collections::{BinaryHeap, VecDeque};
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -48,8 +49,8 @@ impl std::fmt::Display for ReadFault {
     }
 }
 
-/// Messages in file order; a fault with `skipped_chunk` is followed by later messages, any
-/// other fault ends the stream.
+/// Messages; a fault with `skipped_chunk` is followed by later messages, any other fault
+/// ends the stream.
 pub type MessageStream =
     Box<dyn Iterator<Item = std::result::Result<mcap::Message<'static>, ReadFault>>>;
 
@@ -105,8 +106,8 @@ impl LogReader {
         Some(out)
     }
 
-    /// Messages in file order: chunk by chunk when the summary indexes the chunks, else a
-    /// linear read that ends at the first damage.
+    /// Messages in log-time order, chunk by chunk, when the summary indexes the chunks; else
+    /// in file order, a linear read that ends at the first damage.
     pub fn messages(&self) -> Result<MessageStream> {
         let file = File::open(&self.path).map_err(|e| Error::io(&self.path, e))?;
         if let Some(summary) = self
@@ -115,12 +116,13 @@ impl LogReader {
             .filter(|s| !s.chunk_indexes.is_empty())
         {
             let mut chunks = summary.chunk_indexes.clone();
-            chunks.sort_by_key(|c| c.chunk_start_offset);
+            chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
             return Ok(Box::new(ChunkedMessages {
                 file,
                 summary: summary.clone(),
                 chunks: chunks.into(),
-                ready: VecDeque::new(),
+                ready: BinaryHeap::new(),
+                loaded: 0,
             }));
         }
         let opts = mcap::sans_io::LinearReaderOptions::default()
@@ -139,12 +141,41 @@ impl LogReader {
     }
 }
 
-/// Reads one indexed chunk at a time; channels come from the summary.
+/// Reads indexed chunks in log-time order, merging chunks whose time ranges overlap, so
+/// messages come out in log-time order whatever their order in the file; only overlapping
+/// chunks are held at once. Channels come from the summary.
 struct ChunkedMessages {
     file: File,
     summary: Arc<mcap::Summary>,
+    /// Chunks not read yet, by their first message's log time.
     chunks: VecDeque<mcap::records::ChunkIndex>,
-    ready: VecDeque<mcap::Message<'static>>,
+    ready: BinaryHeap<Queued>,
+    /// Messages taken in so far: ties in log time keep file order.
+    loaded: u64,
+}
+
+struct Queued {
+    log_time: u64,
+    order: u64,
+    msg: mcap::Message<'static>,
+}
+
+impl PartialEq for Queued {
+    fn eq(&self, o: &Self) -> bool {
+        (self.log_time, self.order) == (o.log_time, o.order)
+    }
+}
+impl Eq for Queued {}
+impl PartialOrd for Queued {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Queued {
+    /// Reversed: the max-heap pops the earliest message first.
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        (o.log_time, o.order).cmp(&(self.log_time, self.order))
+    }
 }
 
 impl ChunkedMessages {
@@ -225,12 +256,27 @@ impl Iterator for ChunkedMessages {
 
     fn next(&mut self) -> Option<Self::Item> {
         loop {
-            if let Some(m) = self.ready.pop_front() {
-                return Some(Ok(m));
+            // A chunk starting at or before the earliest waiting message may hold earlier ones.
+            let load = match (self.ready.peek(), self.chunks.front()) {
+                (_, None) => false,
+                (None, Some(_)) => true,
+                (Some(q), Some(c)) => c.message_start_time <= q.log_time,
+            };
+            if !load {
+                return self.ready.pop().map(|q| Ok(q.msg));
             }
             let index = self.chunks.pop_front()?;
             match self.read_chunk(&index) {
-                Ok(msgs) => self.ready.extend(msgs),
+                Ok(msgs) => {
+                    for msg in msgs {
+                        self.loaded += 1;
+                        self.ready.push(Queued {
+                            log_time: msg.log_time,
+                            order: self.loaded,
+                            msg,
+                        });
+                    }
+                }
                 Err(err) => {
                     return Some(Err(ReadFault {
                         err,
@@ -286,6 +332,36 @@ mod tests {
             w.write_to_known_channel(&header, &[k + 1; 64]).unwrap();
         }
         w.finish().unwrap();
+    }
+
+    #[test]
+    fn indexed_messages_come_in_log_time_order_whatever_the_file_order() {
+        let dir = tempfile::tempdir().unwrap();
+        for chunk_size in [Some(16), None] {
+            let p = dir.path().join("reversed.mcap");
+            let mut w = mcap::WriteOptions::new()
+                .chunk_size(chunk_size)
+                .create(std::io::BufWriter::new(File::create(&p).unwrap()))
+                .unwrap();
+            let ch = w.add_channel(0, "/t", "raw", &BTreeMap::new()).unwrap();
+            for k in (0..6u8).rev() {
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: k as u32,
+                    log_time: 1000 + k as u64,
+                    publish_time: 0,
+                };
+                w.write_to_known_channel(&header, &[k; 8]).unwrap();
+            }
+            w.finish().unwrap();
+            let times: Vec<u64> = LogReader::open(&p)
+                .unwrap()
+                .messages()
+                .unwrap()
+                .map(|m| m.unwrap().log_time)
+                .collect();
+            assert_eq!(times, (1000..1006).collect::<Vec<_>>(), "{chunk_size:?}");
+        }
     }
 
     /// The first payload byte of every message read, and the one fault met.

@@ -59,26 +59,35 @@ pub fn write_mesh(path: &Path, m: &Mesh) -> Result<()> {
     f.flush().map_err(io)
 }
 
-/// One `cloud_<stamp>.ply` (and `mesh_<stamp>.ply`) per frame in a folder.
+/// One `cloud_<frame>_<stamp>.ply` (and `mesh_<frame>_<stamp>.ply`) per frame in a folder.
+/// The frame number keeps frames with the same stamp apart and sorts files in run order.
 pub struct PlySink {
     dir: PathBuf,
 }
 
 impl PlySink {
-    pub fn new(dir: &Path) -> Result<Self> {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        Ok(PlySink {
+    /// Writes into `dir`, which exists (the pipeline's staging folder, see `output::StagedDir`).
+    pub fn new(dir: &Path) -> Self {
+        PlySink {
             dir: dir.to_path_buf(),
-        })
+        }
     }
+}
+
+pub fn cloud_name(index: u64, stamp: u64) -> String {
+    format!("cloud_{index:06}_{stamp:020}.ply")
+}
+
+pub fn mesh_name(index: u64, stamp: u64) -> String {
+    format!("mesh_{index:06}_{stamp:020}.ply")
 }
 
 impl Sink for PlySink {
     fn write(&mut self, p: &Processed) -> Result<()> {
-        let stamp = p.filled.frame.stamp;
-        write_cloud(&self.dir.join(format!("cloud_{stamp:020}.ply")), &p.cloud)?;
+        let f = &p.filled.frame;
+        write_cloud(&self.dir.join(cloud_name(f.index, f.stamp)), &p.cloud)?;
         if let Some(m) = &p.mesh {
-            write_mesh(&self.dir.join(format!("mesh_{stamp:020}.ply")), m)?;
+            write_mesh(&self.dir.join(mesh_name(f.index, f.stamp)), m)?;
         }
         Ok(())
     }

@@ -19,8 +19,11 @@
 //! carries them at 4 bytes a pixel against 12 + colour, and the viewer back-projects it
 //! through the pinhole.
 
-use std::path::Path;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
+use rerun::external::re_log_encoding::{Encoder, EncodingOptions};
 use rerun::RecordingStream;
 
 use super::{Processed, Sink};
@@ -38,6 +41,12 @@ pub enum RerunTarget {
 
 pub struct RerunSink {
     rec: RecordingStream,
+    /// The recording file, when the target is one: finished explicitly, so that its errors
+    /// reach the run.
+    file: Option<Arc<Mutex<RrdState>>>,
+    /// Frames and estimated bytes logged since the last flush.
+    pending_frames: u64,
+    pending_bytes: usize,
     frames: u64,
     /// The last pinhole logged, as (fx, fy, cx, cy, width, height).
     pinhole: Option<[f32; 6]>,
@@ -46,9 +55,18 @@ pub struct RerunSink {
     max_depth: f32,
 }
 
-/// Frames between blocking flushes: the recording stream queues data for its sink without
-/// bound, so flushing now and then applies back-pressure and keeps memory flat.
+/// Blocking flushes: the recording stream queues data for its sink without bound, so
+/// flushing now and then applies back-pressure and keeps memory flat. A flush comes after at
+/// least `FLUSH_EVERY` frames once they hold `FLUSH_BYTES`, and after `FLUSH_MAX_FRAMES`
+/// frames in any case. Each flush ends a chunk per entity, and the file keeps a footer entry
+/// per chunk until it closes, so small frames are gathered into fewer, larger chunks.
 const FLUSH_EVERY: u64 = 4;
+const FLUSH_BYTES: usize = 8 << 20;
+const FLUSH_MAX_FRAMES: u64 = 256;
+
+/// Longest wait for the recording's writer: a writer that makes no progress for this long
+/// (a stalled disk or viewer) fails the run instead of hanging it.
+const FLUSH_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
 
 /// The file sink keeps a footer entry for every chunk until the recording closes, so memory
 /// grows with the number of chunks. The default batcher cuts a chunk every 200 ms, which is
@@ -97,13 +115,41 @@ fn rerr(e: impl std::fmt::Display) -> Error {
     Error::Rerun(e.to_string())
 }
 
+/// About the bytes one frame adds to the recording: two depth pictures, the mask, the
+/// normals, the filled points and the mesh.
+fn logged_bytes(p: &Processed) -> usize {
+    let px = p.filled.filled.data.len();
+    let mesh = p
+        .mesh
+        .as_ref()
+        .map_or(0, |m| m.vertices.len() * 16 + m.triangles.len() * 12);
+    px * (4 + 4 + 1 + 3) + p.cloud.filled_count() * 12 + mesh
+}
+
 impl RerunSink {
+    fn flush(&mut self) -> Result<()> {
+        self.pending_frames = 0;
+        self.pending_bytes = 0;
+        if let Some(f) = &self.file {
+            lock(f).check()?;
+        }
+        let r = self.rec.flush_with_timeout(FLUSH_TIMEOUT).map_err(rerr);
+        // A file error says more than the flush's own.
+        if let Some(f) = &self.file {
+            lock(f).check()?;
+        }
+        r
+    }
+
     pub fn new(target: &RerunTarget, max_depth: f32) -> Result<Self> {
         let b = rerun::RecordingStreamBuilder::new("depthfill");
+        let mut file = None;
         let rec = match target {
             RerunTarget::File(p) => {
-                check_writable(p)?;
-                b.batcher_config(batcher()).save(p).map_err(rerr)?
+                let sink = RrdFile::create(p)?;
+                file = Some(sink.0.clone());
+                let sinks: Vec<Box<dyn rerun::sink::LogSink>> = vec![Box::new(sink)];
+                b.batcher_config(batcher()).set_sinks(sinks).map_err(rerr)?
             }
             // A live viewer wants frames as they come: the default batcher.
             RerunTarget::Spawn => b.spawn().map_err(rerr)?,
@@ -128,6 +174,9 @@ impl RerunSink {
         .map_err(rerr)?;
         Ok(RerunSink {
             rec,
+            file,
+            pending_frames: 0,
+            pending_bytes: 0,
             frames: 0,
             pinhole: None,
             max_depth,
@@ -151,14 +200,96 @@ impl RerunSink {
     }
 }
 
-fn check_writable(p: &Path) -> Result<()> {
-    std::fs::OpenOptions::new()
-        .create(true)
-        .write(true)
-        .truncate(true)
-        .open(p)
-        .map_err(|e| Error::io(p, e))?;
-    Ok(())
+/// The recording file, encoded on the batcher's thread as chunks arrive. The SDK's own file
+/// sink ends its writer thread at the first I/O error, after which every flush waits for it
+/// forever; here the error is kept and returned by the next flush, so a full disk stops the
+/// run with its cause.
+struct RrdFile(Arc<Mutex<RrdState>>);
+
+struct RrdState {
+    path: PathBuf,
+    encoder: Option<Encoder<File>>,
+    error: Option<String>,
+}
+
+impl RrdState {
+    fn check(&self) -> Result<()> {
+        match &self.error {
+            Some(e) => Err(Error::io(&self.path, std::io::Error::other(e.clone()))),
+            None => Ok(()),
+        }
+    }
+
+    /// Writes the footer and closes the file.
+    fn finish(&mut self) -> Result<()> {
+        self.check()?;
+        if let Some(mut enc) = self.encoder.take() {
+            let r = enc.finish().and_then(|_| enc.flush_blocking());
+            if let Err(e) = r {
+                self.error = Some(e.to_string());
+            }
+            // Already finished: dropping it writes nothing more.
+            let _ = enc.into_inner();
+        }
+        self.check()
+    }
+}
+
+impl RrdFile {
+    fn create(path: &Path) -> Result<Self> {
+        let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        let encoder = Encoder::new_eager(
+            rerun::external::re_build_info::CrateVersion::LOCAL,
+            EncodingOptions::PROTOBUF_COMPRESSED,
+            file,
+        )
+        .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))?;
+        Ok(RrdFile(Arc::new(Mutex::new(RrdState {
+            path: path.to_path_buf(),
+            encoder: Some(encoder),
+            error: None,
+        }))))
+    }
+}
+
+fn lock(s: &Mutex<RrdState>) -> std::sync::MutexGuard<'_, RrdState> {
+    s.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl rerun::sink::LogSink for RrdFile {
+    fn send(&self, msg: rerun::log::LogMsg) {
+        let mut s = lock(&self.0);
+        if s.error.is_some() {
+            return;
+        }
+        if let Some(enc) = s.encoder.as_mut() {
+            if let Err(e) = enc.append(&msg) {
+                s.error = Some(e.to_string());
+            }
+        }
+    }
+
+    fn flush_blocking(
+        &self,
+        _timeout: std::time::Duration,
+    ) -> std::result::Result<(), rerun::sink::SinkFlushError> {
+        let mut s = lock(&self.0);
+        if let Some(e) = &s.error {
+            return Err(rerun::sink::SinkFlushError::failed(e.clone()));
+        }
+        if let Some(enc) = s.encoder.as_mut() {
+            if let Err(e) = enc.flush_blocking() {
+                let e = e.to_string();
+                s.error = Some(e.clone());
+                return Err(rerun::sink::SinkFlushError::failed(e));
+            }
+        }
+        Ok(())
+    }
+
+    fn defers_finalization_to_shutdown(&self) -> bool {
+        true
+    }
 }
 
 impl Sink for RerunSink {
@@ -264,13 +395,21 @@ impl Sink for RerunSink {
             .map_err(rerr)?;
         }
         self.frames += 1;
-        if self.frames.is_multiple_of(FLUSH_EVERY) {
-            self.rec.flush_blocking().map_err(rerr)?;
+        self.pending_frames += 1;
+        self.pending_bytes += logged_bytes(p);
+        if self.pending_frames >= FLUSH_MAX_FRAMES
+            || (self.pending_frames >= FLUSH_EVERY && self.pending_bytes >= FLUSH_BYTES)
+        {
+            self.flush()?;
         }
         Ok(())
     }
 
     fn finish(&mut self) -> Result<()> {
-        self.rec.flush_blocking().map_err(rerr)
+        self.flush()?;
+        match &self.file {
+            Some(f) => lock(f).finish(),
+            None => Ok(()),
+        }
     }
 }

@@ -4,6 +4,7 @@ prints a JSON summary per topic (stamps, PointCloud2 fields and point counts, fi
 usage: read_output.py OUT.mcap
 """
 import json
+import math
 import struct
 import sys
 
@@ -27,9 +28,16 @@ def main():
                 t.setdefault("filled", []).append(filled)
                 zs = [struct.unpack_from("<f", msg.data, k * step + 8)[0] for k in range(0, msg.width, max(1, msg.width // 50))]
                 t.setdefault("min_z", []).append(min(zs) if zs else None)
+                t.setdefault("max_z", []).append(max(zs) if zs else None)
             if schema.name == "stereo_msgs/msg/DisparityImage":
                 t.setdefault("encoding", msg.image.encoding)
                 t.setdefault("size", [msg.image.width, msg.image.height])
+                n = msg.image.width * msg.image.height
+                vals = struct.unpack_from("<%df" % n, bytes(msg.image.data))
+                t.setdefault("non_finite", []).append(sum(1 for v in vals if not math.isfinite(v)))
+                t.setdefault("max_disparity_value", []).append(max(vals) if vals else None)
+            if schema.name == "sensor_msgs/msg/CameraInfo":
+                t.setdefault("p", list(msg.p))
         summary = reader.get_summary()
         compressions = sorted({ci.compression for ci in summary.chunk_indexes}) if summary else []
     json.dump({"topics": out, "chunk_compression": compressions}, sys.stdout)
