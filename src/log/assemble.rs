@@ -398,8 +398,11 @@ impl Assembler {
             .as_ref()
             .map(|s| s.name.as_str())
             .unwrap_or("");
-        if role != Role::CameraInfo {
-            self.newest_log_time = self.newest_log_time.max(msg.log_time);
+        if role != Role::CameraInfo && msg.log_time > self.newest_log_time {
+            // What the window has passed by now goes first: a message later than the window
+            // pairs with nothing older.
+            self.newest_log_time = msg.log_time;
+            self.release(false);
         }
         let result = match role {
             Role::Disparity => self.on_disparity(msg, topic, encoding, schema),
@@ -963,6 +966,111 @@ mod tests {
             .collect();
         assert_eq!(frames.len(), 1);
         assert_eq!(frames[0].mask.as_ref().unwrap().data, vec![0, 255]);
+    }
+
+    /// A 16×1 mask with pixel `k` set, stamped `stamp`, logged at `log_time`.
+    fn numbered_mask(stamp: u64, log_time: u64, k: usize) -> mcap::Message<'static> {
+        let mut data = vec![0u8; 16];
+        data[k] = 255;
+        let img = ros2::Image {
+            header: header(stamp),
+            height: 1,
+            width: 16,
+            encoding: "mono8".into(),
+            is_bigendian: 0,
+            step: 16,
+            data: &data,
+        };
+        let mut m = message(2, "/mask", ros2::IMAGE_NAME, ros2::encode(&img));
+        m.log_time = log_time;
+        m
+    }
+
+    fn wide_disparity(stamp: u64, log_time: u64) -> mcap::Message<'static> {
+        let data: Vec<u8> = [10f32; 16].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let image = ros2::Image {
+            header: header(stamp),
+            height: 1,
+            width: 16,
+            encoding: "32FC1".into(),
+            is_bigendian: 0,
+            step: 64,
+            data: &data,
+        };
+        let m = ros2::DisparityImage::new(image, 400.0, 0.3, 15.0);
+        let mut m = message(1, "/disparity", ros2::DISPARITY_NAME, ros2::encode(&m));
+        m.log_time = log_time;
+        m
+    }
+
+    /// (frame stamp, number of the mask it took) for every frame, by stamp.
+    fn pairs(msgs: &[mcap::Message<'static>]) -> Vec<(u64, Option<usize>)> {
+        let chs = [
+            ch(1, "/disparity", ros2::DISPARITY_NAME),
+            ch(2, "/mask", ros2::IMAGE_NAME),
+        ];
+        let mut a = Assembler::new(AssemblerConfig::default(), Some(&chs)).unwrap();
+        let mut out = Vec::new();
+        let mut take = |a: &mut Assembler| {
+            while let Some(ev) = a.pop() {
+                if let Event::Frame(f) = ev {
+                    let k = f
+                        .mask
+                        .as_ref()
+                        .and_then(|m| m.data.iter().position(|&v| v != 0));
+                    out.push((f.stamp, k));
+                }
+            }
+        };
+        for m in msgs {
+            a.push(m);
+            take(&mut a);
+        }
+        a.finish();
+        take(&mut a);
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn any_reordering_of_messages_within_the_pair_window_gives_the_same_pairs() {
+        use rand::{Rng, SeedableRng};
+        // 16 frames at 10 Hz; mask k is stamped within ±4 ms of frame k (the tolerance is
+        // 5 ms) and logged 0–300 ms after it.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let t0 = 1_000_000_000_000u64;
+        let mut msgs = Vec::new();
+        for k in 0..16u64 {
+            let stamp = t0 + k * 100_000_000;
+            msgs.push(wide_disparity(stamp, stamp));
+            let jitter = rng.random_range(0..=8_000_000u64);
+            let delay = rng.random_range(0..300_000_000u64);
+            msgs.push(numbered_mask(
+                stamp + jitter - 4_000_000,
+                stamp + delay,
+                k as usize,
+            ));
+        }
+        let expected: Vec<(u64, Option<usize>)> = (0..16u64)
+            .map(|k| (t0 + k * 100_000_000, Some(k as usize)))
+            .collect();
+        msgs.sort_by_key(|m| m.log_time);
+        assert_eq!(pairs(&msgs), expected);
+        for _ in 0..200 {
+            // Each message moves by up to 1.5 s of log time (the window is 2 s).
+            let mut shuffled: Vec<(u64, mcap::Message<'static>)> = msgs
+                .iter()
+                .map(|m| {
+                    (
+                        m.log_time + rng.random_range(0..1_500_000_000u64),
+                        m.clone(),
+                    )
+                })
+                .collect();
+            shuffled.sort_by_key(|(k, _)| *k);
+            let order: Vec<mcap::Message<'static>> = shuffled.into_iter().map(|(_, m)| m).collect();
+            assert_eq!(pairs(&order), expected);
+        }
     }
 
     #[test]

@@ -14,6 +14,7 @@ cases:
   min-disparity DisparityImage min_disparity 25: the scene's pixels below it are invalid
   huge-values   a block of FLT_MAX and +inf disparities beside the obstacle
   compressed-mask  the mask is a sensor_msgs/msg/CompressedImage topic
+  duplicate-stamps frames 2k and 2k+1 share a header stamp (log times differ)
 Prints {"stamps": [...], "pixels": N} like make_logs.py.
 """
 import argparse
@@ -65,6 +66,8 @@ def main():
     msgs = []
     for i in range(a.frames):
         ns, st = stamp(i)
+        if case == "duplicate-stamps":
+            st = stamp(i // 2)[1]
         rig = "/rig1" if case == "two-rigs" else "/cam"
         frame_id = "rig1_left" if case == "two-rigs" else "left_optical"
         header = {"stamp": st, "frame_id": frame_id}
@@ -79,7 +82,7 @@ def main():
             "valid_window": {"x_offset": 0, "y_offset": 0, "height": h, "width": w, "do_rectify": False},
             "min_disparity": min_disparity, "max_disparity": 128.0, "delta_d": 1 / 16,
         }))
-        mns = ns
+        mns = st["sec"] * 10**9 + st["nanosec"]
         if case == "stamp-offset":
             mns = ns + a.offset_ns
         if case == "zero-stamps":
