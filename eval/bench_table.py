@@ -77,6 +77,13 @@ def main():
         v = mem[name]
         short, long_ = sorted((k for k in v if k.startswith("peak_rss")), key=lambda k: int(k.split("_")[3]))
         print(f"| {label} | {v[short]:.1f} MiB ({short.split('_')[3]} frames) | {v[long_]:.1f} MiB ({long_.split('_')[3]} frames) | {v['long_over_short']:.3f} | {ok(v['long_over_short'] <= 1.15)} |")
+    small = b.get("memory_16x8_rerun_and_mcap")
+    if small:
+        short, long_ = sorted((k for k in small if k.startswith("peak_rss")), key=lambda k: int(k.split("_")[3]))
+        print()
+        print("| outputs (16×8, `classical:row`) | peak RSS, short log | peak RSS, long log | long / short | target ≤ 1.3 | bytes kept per frame |")
+        print("|---|---|---|---|---|---|")
+        print(f"| Rerun file + MCAP | {small[short]:.1f} MiB ({short.split('_')[3]} frames) | {small[long_]:.1f} MiB ({long_.split('_')[3]} frames) | {small['long_over_short']:.3f} | {ok(small['long_over_short'] <= 1.3)} | {small['bytes_per_frame']:.0f} |")
 
 
 if __name__ == "__main__":

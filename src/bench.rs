@@ -47,6 +47,9 @@ pub struct BenchConfig {
     pub frames: usize,
     /// Frame counts of the short and the long log for the memory comparison.
     pub rss_frames: (usize, usize),
+    /// Frame counts of the short and the long log of tiny (16×8) frames, where per-frame
+    /// overheads (the recording's chunk index) dominate memory.
+    pub rss_small_frames: (usize, usize),
     /// Time spent repeating each micro-benchmark.
     pub budget: Duration,
 }
@@ -298,6 +301,11 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     let log_long = cfg.work_dir.join("bench_rss_long.mcap");
     synth_log(&log_short, 320, 160, short)?;
     synth_log(&log_long, 320, 160, long)?;
+    let (small_short, small_long) = cfg.rss_small_frames;
+    let log_small_short = cfg.work_dir.join("bench_rss_small_short.mcap");
+    let log_small_long = cfg.work_dir.join("bench_rss_small_long.mcap");
+    synth_log(&log_small_short, 16, 8, small_short)?;
+    synth_log(&log_small_long, 16, 8, small_long)?;
 
     progress("MCAP read + decode");
     let bytes = std::fs::metadata(&log)
@@ -549,6 +557,37 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
         );
     }
     out.insert("memory_320x160".into(), Value::Object(mem));
+
+    // Many tiny frames with the Rerun file sink on: what memory keeps per frame.
+    let a = pipeline_run(
+        cfg,
+        &log_small_short,
+        "classical:row",
+        cores,
+        Outputs::ALL,
+        &[],
+        "rss_small_short",
+    )?;
+    let b = pipeline_run(
+        cfg,
+        &log_small_long,
+        "classical:row",
+        cores,
+        Outputs::ALL,
+        &[],
+        "rss_small_long",
+    )?;
+    let (ra, rb) = (
+        a.s.peak_rss_mib.unwrap_or(0.0),
+        b.s.peak_rss_mib.unwrap_or(0.0),
+    );
+    out.insert(
+        "memory_16x8_rerun_and_mcap".into(),
+        json!({ format!("peak_rss_mib_{small_short}_frames"): ra,
+                format!("peak_rss_mib_{small_long}_frames"): rb,
+                "long_over_short": rb / ra.max(1e-9),
+                "bytes_per_frame": (rb - ra) * 1048576.0 / (small_long as f64 - small_short as f64).max(1.0) }),
+    );
     Ok(Value::Object(out))
 }
 

@@ -33,8 +33,10 @@ const EXIT_NOTHING: u8 = 3;
 disparity by inpainting the hidden background, reprojects to 3-D points, meshes them, and \
 writes Rerun recordings, MCAP logs and PLY files.\n\n\
 Logging: RUST_LOG=depthfill=debug for detail (default: info).\n\
-Exit status: 0 all frames processed; 2 some frames skipped or the log ended early; \
-3 nothing could be processed; 1 a fatal error (unreadable input, unwritable output)."
+Exit status: 0 all frames processed; 2 some frames skipped, frames without their mask \
+(unless --allow-unmasked) or the log ended early; 3 nothing could be processed; 1 a fatal \
+error (bad options, unreadable input, an output that is the input or another output, a \
+failing output)."
 )]
 struct Cli {
     /// Worker threads for the parallel parts (default: one per core).
@@ -52,7 +54,8 @@ depthfill run drive.mcap --out filled.mcap --rrd drive.rrd\n  \
 depthfill run drive.mcap --disparity-topic /stereo/disparity --mask-topic /seg/mask \\\n      \
 --camera-info-topic /stereo/left/camera_info --camera-info-topic /stereo/right/camera_info\n  \
 depthfill run kitti.mcap --calib calib/kitti_calib_cam_to_cam.txt --mesh grid --ply-dir ply/\n  \
-depthfill run drive.mcap --spawn --inpainter classical:row")]
+depthfill run drive.mcap --spawn --inpainter classical:row\n  \
+depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap")]
     Run(RunArgs),
     /// Inpaint one disparity image (PFM or PNG) with a mask image.
     #[command(after_help = "Examples:\n  \
@@ -81,7 +84,7 @@ Middlebury PFMs (random rectangle and stroke holes, original values as ground tr
     /// Compare inpainters on the same holes with the paper's metrics (JSON + Markdown).
     #[command(after_help = "Examples:\n  \
 depthfill eval --out eval/\n  \
-depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic --middlebury ../shared/data/middlebury2014-motorcycle-quarter\n\n\
+depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic --middlebury path/to/middlebury/Motorcycle\n\n\
 Datasets: the synth test split (obstacle masks, exact hidden background) and, with --middlebury, \
 seeded random 64×64 and 128×128 holes over valid ground truth.")]
     Eval(EvalArgs),
@@ -220,6 +223,10 @@ struct BenchArgs {
     /// Frames of the short and the long log compared for peak memory.
     #[arg(long, num_args = 2, value_names = ["SHORT", "LONG"], default_values_t = [20, 400])]
     rss_frames: Vec<usize>,
+    /// Frames of the short and the long log of 16×8 frames compared for peak memory with the
+    /// Rerun recording on (per-frame overheads dominate there).
+    #[arg(long, num_args = 2, value_names = ["SHORT", "LONG"], default_values_t = [2000, 20000])]
+    rss_small_frames: Vec<usize>,
 }
 
 #[derive(Args)]
@@ -900,6 +907,7 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
         model,
         frames: a.frames,
         rss_frames: (a.rss_frames[0], a.rss_frames[1]),
+        rss_small_frames: (a.rss_small_frames[0], a.rss_small_frames[1]),
         budget: std::time::Duration::from_secs_f64(a.budget),
     };
     let bar = indicatif::ProgressBar::new_spinner();

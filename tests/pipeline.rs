@@ -269,6 +269,9 @@ fn bench_writes_every_stage_and_pipeline_figure_as_json() {
                 "--rss-frames",
                 "2",
                 "4",
+                "--rss-small-frames",
+                "5",
+                "10",
                 "--budget",
                 "0.01",
             ])
@@ -296,6 +299,7 @@ fn bench_writes_every_stage_and_pipeline_figure_as_json() {
     }
     assert!(num(&["pipeline_1242x375", "speedup_all_cores_over_1"]) > 0.0);
     assert!(num(&["memory_320x160", "rerun_and_mcap", "long_over_short"]) > 0.0);
+    assert!(num(&["memory_16x8_rerun_and_mcap", "long_over_short"]) > 0.0);
 }
 
 /// A small synth street log of `frames` frames (96×48) in `dir`.

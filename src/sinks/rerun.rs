@@ -61,7 +61,7 @@ pub struct RerunSink {
 /// frames in any case. Each flush ends a chunk per entity, and the file keeps a footer entry
 /// per chunk until it closes, so small frames are gathered into fewer, larger chunks.
 const FLUSH_EVERY: u64 = 4;
-const FLUSH_BYTES: usize = 8 << 20;
+const FLUSH_BYTES: usize = 2 << 20;
 const FLUSH_MAX_FRAMES: u64 = 256;
 
 /// Longest wait for the recording's writer: a writer that makes no progress for this long
