@@ -74,7 +74,8 @@ pub struct RunSummary {
     /// per-pixel (grid) surface.
     pub mesh_max_deviation: f32,
     pub mesh_mean_deviation: f32,
-    /// Seconds of work per stage (not counting waits on other stages), and wall time.
+    /// Seconds of work per stage (not counting waits on other stages), `settle` (fsync and
+    /// rename of the outputs) and wall time.
     pub seconds: BTreeMap<String, f64>,
     /// Why reading stopped early (truncated or damaged log), if it did.
     pub log_error: Option<String>,
@@ -435,7 +436,11 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     summary.seconds.insert("sinks".into(), sink_seconds);
     // A run that wrote no frame would replace earlier outputs with empty ones: it keeps its
     // files as `.partial` instead.
+    let t = Instant::now();
     let (placed, partial, err) = settle(outputs, summary.frames_written > 0);
+    summary
+        .seconds
+        .insert("settle".into(), t.elapsed().as_secs_f64());
     summary.outputs = placed;
     summary.partial_outputs = partial;
     if let Some(e) = err {

@@ -797,14 +797,20 @@ fn honour_disparity_limits(d: &mut Disparity, m: &ros2::DisparityImage) {
         }
     }
     let r = &m.valid_window;
-    if r.width > 0 && r.height > 0 {
-        let (x0, y0) = (r.x_offset as usize, r.y_offset as usize);
-        let (x1, y1) = (x0 + r.width as usize, y0 + r.height as usize);
-        let w = d.width;
-        for (i, v) in d.data.iter_mut().enumerate() {
-            let (x, y) = (i % w, i / w);
-            if x < x0 || x >= x1 || y < y0 || y >= y1 {
-                *v = 0.0;
+    let (w, h) = (d.width, d.height);
+    let (x0, y0) = ((r.x_offset as usize).min(w), (r.y_offset as usize).min(h));
+    let (x1, y1) = (
+        x0.saturating_add(r.width as usize).min(w),
+        y0.saturating_add(r.height as usize).min(h),
+    );
+    let whole = (x0, y0, x1, y1) == (0, 0, w, h);
+    if r.width > 0 && r.height > 0 && !whole && w > 0 {
+        for (y, row) in d.data.chunks_exact_mut(w).enumerate() {
+            if y < y0 || y >= y1 {
+                row.fill(0.0);
+            } else {
+                row[..x0].fill(0.0);
+                row[x1..].fill(0.0);
             }
         }
     }
@@ -1071,6 +1077,36 @@ mod tests {
             let order: Vec<mcap::Message<'static>> = shuffled.into_iter().map(|(_, m)| m).collect();
             assert_eq!(pairs(&order), expected);
         }
+    }
+
+    #[test]
+    fn disparity_outside_the_messages_range_or_valid_window_is_no_measurement() {
+        let data: Vec<u8> = [2f32, 9.0, 30.0, 12.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let image = ros2::Image {
+            header: header(1_000),
+            height: 1,
+            width: 4,
+            encoding: "32FC1".into(),
+            is_bigendian: 0,
+            step: 16,
+            data: &data,
+        };
+        let mut m = ros2::DisparityImage::new(image, 400.0, 0.3, 20.0);
+        m.min_disparity = 5.0;
+        m.valid_window = ros2::RegionOfInterest {
+            x_offset: 0,
+            y_offset: 0,
+            width: 3,
+            height: 1,
+            do_rectify: false,
+        };
+        let mut d = Disparity::from_vec(4, 1, vec![2.0, 9.0, 30.0, 12.0]).unwrap();
+        honour_disparity_limits(&mut d, &m);
+        // 2 < min 5, 30 > max 20, and x = 3 lies outside the 3-pixel window.
+        assert_eq!(d.data, vec![0.0, 9.0, 0.0, 0.0]);
     }
 
     #[test]

@@ -43,7 +43,7 @@ pub struct RerunSink {
     rec: RecordingStream,
     /// The recording file, when the target is one: finished explicitly, so that its errors
     /// reach the run.
-    file: Option<Arc<Mutex<RrdState>>>,
+    file: Option<Arc<RrdWriter>>,
     /// Frames and estimated bytes logged since the last flush.
     pending_frames: u64,
     pending_bytes: usize,
@@ -130,15 +130,12 @@ impl RerunSink {
     fn flush(&mut self) -> Result<()> {
         self.pending_frames = 0;
         self.pending_bytes = 0;
-        if let Some(f) = &self.file {
-            lock(f).check()?;
+        let r = self.rec.flush_with_timeout(FLUSH_TIMEOUT);
+        // The file's own error names the file and its cause.
+        if let (Err(rerun::sink::SinkFlushError::Failed { message }), Some(f)) = (&r, &self.file) {
+            return Err(f.fail(message.clone()));
         }
-        let r = self.rec.flush_with_timeout(FLUSH_TIMEOUT).map_err(rerr);
-        // A file error says more than the flush's own.
-        if let Some(f) = &self.file {
-            lock(f).check()?;
-        }
-        r
+        r.map_err(rerr)
     }
 
     pub fn new(target: &RerunTarget, max_depth: f32) -> Result<Self> {
@@ -146,9 +143,9 @@ impl RerunSink {
         let mut file = None;
         let rec = match target {
             RerunTarget::File(p) => {
-                let sink = RrdFile::create(p)?;
-                file = Some(sink.0.clone());
-                let sinks: Vec<Box<dyn rerun::sink::LogSink>> = vec![Box::new(sink)];
+                let writer = RrdWriter::create(p)?;
+                file = Some(writer.clone());
+                let sinks: Vec<Box<dyn rerun::sink::LogSink>> = vec![Box::new(RrdFile(writer))];
                 b.batcher_config(batcher()).set_sinks(sinks).map_err(rerr)?
             }
             // A live viewer wants frames as they come: the default batcher.
@@ -200,43 +197,65 @@ impl RerunSink {
     }
 }
 
-/// The recording file, encoded on the batcher's thread as chunks arrive. The SDK's own file
-/// sink ends its writer thread at the first I/O error, after which every flush waits for it
-/// forever; here the error is kept and returned by the next flush, so a full disk stops the
-/// run with its cause.
-struct RrdFile(Arc<Mutex<RrdState>>);
+/// The recording file, encoded on a writer thread of its own (so encoding overlaps the
+/// batcher's work). The SDK's own file sink ends its writer thread at the first I/O error,
+/// after which every flush waits for it forever; this writer keeps draining after an error
+/// and answers every flush with it, so a full disk stops the run with its cause.
+struct RrdFile(Arc<RrdWriter>);
 
-struct RrdState {
+struct RrdWriter {
     path: PathBuf,
-    encoder: Option<Encoder<File>>,
-    error: Option<String>,
+    tx: Mutex<Option<crossbeam_channel::Sender<Command>>>,
+    thread: Mutex<Option<std::thread::JoinHandle<()>>>,
 }
 
-impl RrdState {
-    fn check(&self) -> Result<()> {
-        match &self.error {
-            Some(e) => Err(Error::io(&self.path, std::io::Error::other(e.clone()))),
-            None => Ok(()),
-        }
-    }
+enum Command {
+    Log(rerun::log::LogMsg),
+    Flush(crossbeam_channel::Sender<std::result::Result<(), String>>),
+    /// Writes the footer, closes the file and ends the thread.
+    Finish(crossbeam_channel::Sender<std::result::Result<(), String>>),
+}
 
-    /// Writes the footer and closes the file.
-    fn finish(&mut self) -> Result<()> {
-        self.check()?;
-        if let Some(mut enc) = self.encoder.take() {
-            let r = enc.finish().and_then(|_| enc.flush_blocking());
-            if let Err(e) = r {
-                self.error = Some(e.to_string());
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn write_loop(mut encoder: Encoder<File>, rx: crossbeam_channel::Receiver<Command>) {
+    let mut error: Option<String> = None;
+    for cmd in rx {
+        match cmd {
+            Command::Log(msg) => {
+                if error.is_none() {
+                    if let Err(e) = encoder.append(&msg) {
+                        error = Some(e.to_string());
+                    }
+                }
             }
-            // Already finished: dropping it writes nothing more.
-            let _ = enc.into_inner();
+            Command::Flush(reply) => {
+                if error.is_none() {
+                    if let Err(e) = encoder.flush_blocking() {
+                        error = Some(e.to_string());
+                    }
+                }
+                let _ = reply.send(error.clone().map_or(Ok(()), Err));
+            }
+            Command::Finish(reply) => {
+                if error.is_none() {
+                    if let Err(e) = encoder.finish().and_then(|_| encoder.flush_blocking()) {
+                        error = Some(e.to_string());
+                    }
+                }
+                // Finished (or failed): dropping it writes nothing more.
+                let _ = encoder.into_inner();
+                let _ = reply.send(error.map_or(Ok(()), Err));
+                return;
+            }
         }
-        self.check()
     }
 }
 
-impl RrdFile {
-    fn create(path: &Path) -> Result<Self> {
+impl RrdWriter {
+    fn create(path: &Path) -> Result<Arc<Self>> {
         let file = File::create(path).map_err(|e| Error::io(path, e))?;
         let encoder = Encoder::new_eager(
             rerun::external::re_build_info::CrateVersion::LOCAL,
@@ -244,47 +263,70 @@ impl RrdFile {
             file,
         )
         .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))?;
-        Ok(RrdFile(Arc::new(Mutex::new(RrdState {
+        let (tx, rx) = crossbeam_channel::bounded(1024);
+        let thread = std::thread::Builder::new()
+            .name("rrd-writer".into())
+            .spawn(move || write_loop(encoder, rx))
+            .map_err(|e| Error::io(path, e))?;
+        Ok(Arc::new(RrdWriter {
             path: path.to_path_buf(),
-            encoder: Some(encoder),
-            error: None,
-        }))))
+            tx: Mutex::new(Some(tx)),
+            thread: Mutex::new(Some(thread)),
+        }))
     }
-}
 
-fn lock(s: &Mutex<RrdState>) -> std::sync::MutexGuard<'_, RrdState> {
-    s.lock().unwrap_or_else(|p| p.into_inner())
+    fn fail(&self, msg: String) -> Error {
+        Error::io(&self.path, std::io::Error::other(msg))
+    }
+
+    /// Sends `make(reply)` and waits for the answer.
+    fn ask(
+        &self,
+        make: impl FnOnce(crossbeam_channel::Sender<std::result::Result<(), String>>) -> Command,
+        timeout: std::time::Duration,
+    ) -> std::result::Result<(), String> {
+        let (reply, answer) = crossbeam_channel::bounded(1);
+        let sent = lock(&self.tx)
+            .as_ref()
+            .is_some_and(|tx| tx.send(make(reply)).is_ok());
+        if !sent {
+            return Err("the recording is already closed".into());
+        }
+        match answer.recv_timeout(timeout) {
+            Ok(r) => r,
+            Err(_) => Err(format!(
+                "the recording's writer made no progress in {timeout:?}"
+            )),
+        }
+    }
+
+    /// Writes the footer and closes the file; later messages are dropped.
+    fn finish(&self) -> Result<()> {
+        let r = self.ask(Command::Finish, FLUSH_TIMEOUT);
+        lock(&self.tx).take();
+        if r.is_ok() {
+            if let Some(t) = lock(&self.thread).take() {
+                let _ = t.join();
+            }
+        }
+        r.map_err(|e| self.fail(e))
+    }
 }
 
 impl rerun::sink::LogSink for RrdFile {
     fn send(&self, msg: rerun::log::LogMsg) {
-        let mut s = lock(&self.0);
-        if s.error.is_some() {
-            return;
-        }
-        if let Some(enc) = s.encoder.as_mut() {
-            if let Err(e) = enc.append(&msg) {
-                s.error = Some(e.to_string());
-            }
+        if let Some(tx) = lock(&self.0.tx).as_ref() {
+            let _ = tx.send(Command::Log(msg));
         }
     }
 
     fn flush_blocking(
         &self,
-        _timeout: std::time::Duration,
+        timeout: std::time::Duration,
     ) -> std::result::Result<(), rerun::sink::SinkFlushError> {
-        let mut s = lock(&self.0);
-        if let Some(e) = &s.error {
-            return Err(rerun::sink::SinkFlushError::failed(e.clone()));
-        }
-        if let Some(enc) = s.encoder.as_mut() {
-            if let Err(e) = enc.flush_blocking() {
-                let e = e.to_string();
-                s.error = Some(e.clone());
-                return Err(rerun::sink::SinkFlushError::failed(e));
-            }
-        }
-        Ok(())
+        self.0
+            .ask(Command::Flush, timeout)
+            .map_err(rerun::sink::SinkFlushError::failed)
     }
 
     fn defers_finalization_to_shutdown(&self) -> bool {
@@ -408,7 +450,7 @@ impl Sink for RerunSink {
     fn finish(&mut self) -> Result<()> {
         self.flush()?;
         match &self.file {
-            Some(f) => lock(f).finish(),
+            Some(f) => f.finish(),
             None => Ok(()),
         }
     }
