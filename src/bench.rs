@@ -285,6 +285,30 @@ fn pipeline_figures(r: &Run) -> Value {
 }
 
 /// Runs every benchmark; `progress` hears each figure's name as it starts.
+/// Peak RSS (MiB) of row-fill runs over a short and a long log with the same outputs.
+fn peak_rss_pair(
+    cfg: &BenchConfig,
+    (short, long): (&Path, &Path),
+    cores: usize,
+    outputs: Outputs,
+    tag: &str,
+) -> Result<(f64, f64)> {
+    let mut rss = [0.0; 2];
+    for (r, (log, which)) in rss.iter_mut().zip([(short, "short"), (long, "long")]) {
+        let run = pipeline_run(
+            cfg,
+            log,
+            "classical:row",
+            cores,
+            outputs,
+            &[],
+            &format!("{tag}_{which}"),
+        )?;
+        *r = run.s.peak_rss_mib.unwrap_or(0.0);
+    }
+    Ok((rss[0], rss[1]))
+}
+
 pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     std::fs::create_dir_all(&cfg.work_dir).map_err(|e| Error::io(&cfg.work_dir, e))?;
     let mut out = Map::new();
@@ -528,28 +552,7 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
         (Outputs::MCAP, "mcap_only"),
         (Outputs::ALL, "rerun_and_mcap"),
     ] {
-        let a = pipeline_run(
-            cfg,
-            &log_short,
-            "classical:row",
-            cores,
-            outputs,
-            &[],
-            "rss_short",
-        )?;
-        let b = pipeline_run(
-            cfg,
-            &log_long,
-            "classical:row",
-            cores,
-            outputs,
-            &[],
-            "rss_long",
-        )?;
-        let (ra, rb) = (
-            a.s.peak_rss_mib.unwrap_or(0.0),
-            b.s.peak_rss_mib.unwrap_or(0.0),
-        );
+        let (ra, rb) = peak_rss_pair(cfg, (&log_short, &log_long), cores, outputs, "rss")?;
         mem.insert(
             name.into(),
             json!({ format!("peak_rss_mib_{short}_frames"): ra, format!("peak_rss_mib_{long}_frames"): rb,
@@ -559,28 +562,13 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     out.insert("memory_320x160".into(), Value::Object(mem));
 
     // Many tiny frames with the Rerun file sink on: what memory keeps per frame.
-    let a = pipeline_run(
+    let (ra, rb) = peak_rss_pair(
         cfg,
-        &log_small_short,
-        "classical:row",
+        (&log_small_short, &log_small_long),
         cores,
         Outputs::ALL,
-        &[],
-        "rss_small_short",
+        "rss_small",
     )?;
-    let b = pipeline_run(
-        cfg,
-        &log_small_long,
-        "classical:row",
-        cores,
-        Outputs::ALL,
-        &[],
-        "rss_small_long",
-    )?;
-    let (ra, rb) = (
-        a.s.peak_rss_mib.unwrap_or(0.0),
-        b.s.peak_rss_mib.unwrap_or(0.0),
-    );
     out.insert(
         "memory_16x8_rerun_and_mcap".into(),
         json!({ format!("peak_rss_mib_{small_short}_frames"): ra,

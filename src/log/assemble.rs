@@ -921,20 +921,26 @@ mod tests {
         }
     }
 
-    /// A 2×1 mask with only pixel `on` set.
-    fn mask_msg(stamp: u64, on: usize) -> mcap::Message<'static> {
-        let mut data = vec![0u8; 2];
+    /// A `width`×1 mask with only pixel `on` set, stamped `stamp`, logged at `log_time`.
+    fn mask_image(stamp: u64, log_time: u64, width: usize, on: usize) -> mcap::Message<'static> {
+        let mut data = vec![0u8; width];
         data[on] = 255;
         let img = ros2::Image {
             header: header(stamp),
             height: 1,
-            width: 2,
+            width: width as u32,
             encoding: "mono8".into(),
             is_bigendian: 0,
-            step: 2,
+            step: width as u32,
             data: &data,
         };
-        message(2, "/mask", ros2::IMAGE_NAME, ros2::encode(&img))
+        let mut m = message(2, "/mask", ros2::IMAGE_NAME, ros2::encode(&img));
+        m.log_time = log_time;
+        m
+    }
+
+    fn mask_msg(stamp: u64, on: usize) -> mcap::Message<'static> {
+        mask_image(stamp, 0, 2, on)
     }
 
     fn disparity_msg(stamp: u64) -> mcap::Message<'static> {
@@ -974,22 +980,9 @@ mod tests {
         assert_eq!(frames[0].mask.as_ref().unwrap().data, vec![0, 255]);
     }
 
-    /// A 16×1 mask with pixel `k` set, stamped `stamp`, logged at `log_time`.
+    /// A 16×1 mask with pixel `k` set.
     fn numbered_mask(stamp: u64, log_time: u64, k: usize) -> mcap::Message<'static> {
-        let mut data = vec![0u8; 16];
-        data[k] = 255;
-        let img = ros2::Image {
-            header: header(stamp),
-            height: 1,
-            width: 16,
-            encoding: "mono8".into(),
-            is_bigendian: 0,
-            step: 16,
-            data: &data,
-        };
-        let mut m = message(2, "/mask", ros2::IMAGE_NAME, ros2::encode(&img));
-        m.log_time = log_time;
-        m
+        mask_image(stamp, log_time, 16, k)
     }
 
     fn wide_disparity(stamp: u64, log_time: u64) -> mcap::Message<'static> {
