@@ -145,6 +145,10 @@ impl PngScale {
         }
     }
     #[inline]
+    #[allow(
+        clippy::neg_cmp_op_on_partial_ord,
+        reason = "the negation also rejects NaN"
+    )]
     pub fn encode(self, d: f32) -> u16 {
         if !(d > 0.0) {
             return 0;

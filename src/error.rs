@@ -57,6 +57,13 @@ pub enum Error {
         path: PathBuf,
         err: Box<Error>,
     },
+    /// Training without candle's second-order gradient mode, which the gradient penalty needs.
+    #[error(
+        "training needs CANDLE_GRAD_DO_NOT_DETACH=1 in the environment before any thread \
+         starts (the depthfill binary sets it); without it candle silently drops the \
+         gradient penalty's parameter gradients"
+    )]
+    GradientMode,
     #[error("{0}")]
     Invalid(String),
 }

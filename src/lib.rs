@@ -25,18 +25,6 @@ pub use disparity::{Disparity, Grid, Mask};
 pub use error::{Error, Result};
 pub use frame::Frame;
 
-/// Sets up threading for depthfill's workload; call once at start, before any tensor op.
-///
-/// depthfill parallelises across hole regions, frames and pipeline stages. candle's
-/// element-wise ops would otherwise run on a spinning pool of their own beside rayon's, which
-/// measured slower here even for a lone network pass, so they run on the calling thread
-/// unless `CANDLE_NUM_THREADS` says otherwise.
-pub fn configure_threads() {
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
-}
-
 /// Peak resident memory of this process in MiB (Linux `VmHWM`), if the OS tells.
 pub fn peak_rss_mib() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;

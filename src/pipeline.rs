@@ -57,6 +57,8 @@ pub struct RunSummary {
     /// Frames written without inpainting, by reason (`unpaired_mask`: the log has a mask
     /// topic but no mask came within the stamp tolerance; `no_mask_topic`; `empty_mask`).
     pub frames_unfilled: BTreeMap<String, u64>,
+    /// Frames written without a mask (`unpaired_mask` + `no_mask_topic`).
+    pub frames_unmasked: u64,
     /// Stamps (ns) of the first frames counted as `unpaired_mask`.
     pub unpaired_mask_stamps: Vec<u64>,
     pub frames_written: u64,
@@ -353,7 +355,8 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                 if seen_stamps.insert(f.stamp) {
                     summary.duplicate_stamps += 1;
                     tracing::warn!(
-                        "{}: a frame with this stamp was already written (frame {}); outputs keep both, numbered by frame",
+                        "{}: a frame with this stamp was already written (frame {}); outputs keep \
+                         both, numbered by frame",
                         f.describe(),
                         f.index
                     );
@@ -366,6 +369,9 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                             .frames_unfilled
                             .entry(reason.to_string())
                             .or_default() += 1;
+                        if *reason != EMPTY_MASK {
+                            summary.frames_unmasked += 1;
+                        }
                         if *reason == UNPAIRED_MASK && summary.unpaired_mask_stamps.len() < 10 {
                             summary.unpaired_mask_stamps.push(f.stamp);
                         }

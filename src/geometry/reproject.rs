@@ -27,6 +27,10 @@ impl Cloud {
 }
 
 /// Reprojects every valid pixel with depth ≤ `max_depth` (metres).
+#[allow(
+    clippy::neg_cmp_op_on_partial_ord,
+    reason = "the negation also rejects NaN"
+)]
 pub fn reproject(
     d: &Disparity,
     cam: &StereoCamera,

@@ -172,13 +172,12 @@ fn supported_unknowns(d: &Disparity, hole: &Mask) -> Vec<bool> {
     let mut seen = vec![false; w * h];
     let mut stack = Vec::new();
     let is_known = |q: usize| hole.data[q] == 0 && d.data[q] > 0.0;
-    for p in 0..w * h {
+    for (p, s) in seen.iter_mut().enumerate() {
         if hole.data[p] == 0 {
             continue;
         }
-        let touches = neighbours4(p, w, h).any(is_known);
-        if touches && !seen[p] {
-            seen[p] = true;
+        if !*s && neighbours4(p, w, h).any(is_known) {
+            *s = true;
             stack.push(p);
         }
     }

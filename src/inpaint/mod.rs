@@ -36,17 +36,52 @@ impl Inpainter for RemoveOnly {
 
 /// Parses `gan:PATH`, `classical:harmonic`, `classical:row`, `classical:telea` or `none`.
 pub fn from_spec(spec: &str) -> Result<Arc<dyn Inpainter>> {
-    if spec == "none" {
-        return Ok(Arc::new(RemoveOnly));
+    spec.parse::<InpainterSpec>()
+        .map_err(Error::Invalid)?
+        .build()
+}
+
+/// Which inpainter to use, as written on the command line: `gan:PATH`, `classical:harmonic`,
+/// `classical:row`, `classical:telea` or `none`. Parsing checks the name; [`Self::build`]
+/// loads the model.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum InpainterSpec {
+    /// Obstacles removed, not filled.
+    None,
+    Harmonic,
+    Row,
+    Telea,
+    /// A weights file written by `depthfill train` (see [`resolve_model`]).
+    Gan(std::path::PathBuf),
+}
+
+impl std::str::FromStr for InpainterSpec {
+    type Err = String;
+    fn from_str(spec: &str) -> std::result::Result<Self, String> {
+        match spec.split_once(':') {
+            None if spec == "none" => Ok(InpainterSpec::None),
+            Some(("classical", "harmonic")) => Ok(InpainterSpec::Harmonic),
+            Some(("classical", "row")) => Ok(InpainterSpec::Row),
+            Some(("classical", "telea")) => Ok(InpainterSpec::Telea),
+            Some(("gan", path)) if !path.is_empty() => Ok(InpainterSpec::Gan(path.into())),
+            _ => Err(format!(
+                "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, classical:row, classical:telea or none"
+            )),
+        }
     }
-    match spec.split_once(':') {
-        Some(("classical", "harmonic")) => Ok(Arc::new(classical::Harmonic::default())),
-        Some(("classical", "row")) => Ok(Arc::new(classical::RowBackground)),
-        Some(("classical", "telea")) => Ok(Arc::new(classical::Telea::default())),
-        Some(("gan", path)) => Ok(Arc::new(gan::GanInpainter::load(&resolve_model(path))?)),
-        _ => Err(Error::Invalid(format!(
-            "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, classical:row, classical:telea or none"
-        ))),
+}
+
+impl InpainterSpec {
+    pub fn build(&self) -> Result<Arc<dyn Inpainter>> {
+        Ok(match self {
+            InpainterSpec::None => Arc::new(RemoveOnly),
+            InpainterSpec::Harmonic => Arc::new(classical::Harmonic::default()),
+            InpainterSpec::Row => Arc::new(classical::RowBackground),
+            InpainterSpec::Telea => Arc::new(classical::Telea::default()),
+            InpainterSpec::Gan(path) => Arc::new(gan::GanInpainter::load(&resolve_model(
+                &path.to_string_lossy(),
+            ))?),
+        })
     }
 }
 

@@ -726,7 +726,8 @@ impl Assembler {
             if full && !all && !exact && !expired(front.log_time) && !self.warned_full {
                 self.warned_full = true;
                 tracing::warn!(
-                    "pairing buffer full ({} MiB) before the {} s window passed: frames go on without waiting longer for their masks",
+                    "pairing buffer full ({} MiB) before the {} s window passed: frames go on \
+                     without waiting longer for their masks",
                     PAIR_BUFFER_BYTES >> 20,
                     window as f64 / 1e9
                 );

@@ -95,6 +95,10 @@ pub struct Sequence {
 }
 
 impl Sequence {
+    #[allow(
+        clippy::neg_cmp_op_on_partial_ord,
+        reason = "the negations also reject NaN"
+    )]
     pub fn new(cfg: SynthConfig) -> Result<Self> {
         disparity::check_size(cfg.width, cfg.height, "synth")?;
         if !(cfg.fps > 0.0) || !(cfg.speed >= 0.0) {

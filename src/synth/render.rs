@@ -23,7 +23,7 @@ impl Pose {
         [a, -b * c - s, -b * s + c]
     }
     /// World point → camera optical frame (x right, y down, z forward).
-    fn to_camera(&self, p: V3) -> V3 {
+    fn to_camera(self, p: V3) -> V3 {
         let (s, c) = self.pitch.sin_cos();
         let r = [
             p[0] - self.origin[0],

@@ -173,7 +173,7 @@ fn person(rng: &mut ChaCha8Rng, x: f32, z: f32, ground_y: f32) -> Vec<Shape> {
 
 /// Builds the scene of one seed, covering `length` metres of street ahead of the start.
 pub fn generate(seed: u64, length: f32) -> Scene {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0f_d3b7);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005e_ed0f_d3b7);
     let lane_width = rng.random_range(3.0..3.75f32);
     let lanes_per_side = if rng.random_bool(0.3) { 2 } else { 1 };
     let half = lane_width * lanes_per_side as f32 + rng.random_range(0.0..2.2f32); // parking strip

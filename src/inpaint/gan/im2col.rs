@@ -242,6 +242,10 @@ pub fn unfold(x: &Tensor, k: usize, stride: usize, dilation: usize, pad: usize) 
 }
 
 /// col2im back to a `c`×`h`×`w` image (a transposed convolution's scatter).
+#[allow(
+    clippy::too_many_arguments,
+    reason = "the convolution's geometry, as in unfold"
+)]
 pub fn fold(
     cols: &Tensor,
     c: usize,
@@ -307,7 +311,10 @@ mod tests {
     #[test]
     fn second_order_gradients_flow_through_unfold() {
         // f(x) = Σ unfold(x)² ⇒ ∇f = 2·fold(unfold(x)); ‖∇f‖² is differentiable in x.
-        std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+        assert!(
+            crate::inpaint::gan::train::second_order_gradients(),
+            "run through cargo (.cargo/config.toml sets the mode)"
+        );
         let dev = Device::Cpu;
         let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, 6, 6), &dev).unwrap()).unwrap();
         let f = unfold(x.as_tensor(), 3, 1, 1, 1)

@@ -522,10 +522,20 @@ fn named(vm: &VarMap) -> Vec<(String, Var)> {
         .collect()
 }
 
+/// Whether candle tracks second-order gradients: `CANDLE_GRAD_DO_NOT_DETACH=1`, which must be
+/// set before any thread starts (`depthfill`'s main does; tests get it from
+/// `.cargo/config.toml`).
+pub fn second_order_gradients() -> bool {
+    std::env::var("CANDLE_GRAD_DO_NOT_DETACH").is_ok_and(|v| v == "1")
+}
+
 impl Trainer {
     pub fn new(cfg: TrainConfig) -> Result<Self> {
-        // Second-order gradients for the gradient penalty (see DESIGN §5).
-        std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+        // Second-order gradients for the gradient penalty: without this mode candle drops
+        // them silently, so training without it would be wrong, not merely slower.
+        if !second_order_gradients() {
+            return Err(Error::GradientMode);
+        }
         let device = Device::Cpu;
         let gvars = VarMap::new();
         let dvars = VarMap::new();
@@ -954,7 +964,10 @@ mod tests {
 
     #[test]
     fn gradient_penalty_parameter_gradients_match_finite_differences() {
-        std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+        assert!(
+            second_order_gradients(),
+            "run through cargo (.cargo/config.toml sets the mode)"
+        );
         let dev = Device::Cpu;
         let vm = VarMap::new();
         // f64 so that central differences are accurate.

@@ -1,0 +1,483 @@
+//! The commands: each turns its arguments into library calls and reports the result.
+
+use super::*;
+
+fn load_calib(p: &Option<PathBuf>) -> Result<Option<StereoCamera>> {
+    p.as_ref()
+        .map(|p| {
+            StereoCamera::load(p).with_context(|| format!("loading calibration {}", p.display()))
+        })
+        .transpose()
+}
+
+/// Stops reading at the first SIGINT/SIGTERM (the frames in flight are finished and the
+/// outputs closed); a second signal ends the process at once.
+fn stop_on_signal() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("interrupted: finishing the frames in flight and closing outputs");
+    });
+    stop
+}
+
+pub(super) fn cmd_run(a: RunArgs) -> Result<ExitCode> {
+    let stop = stop_on_signal();
+    let rerun = if a.no_rerun {
+        None
+    } else if a.spawn {
+        Some(RerunTarget::Spawn)
+    } else if let Some(url) = &a.connect {
+        Some(RerunTarget::Connect(url.clone()))
+    } else {
+        Some(RerunTarget::File(a.rrd.clone()))
+    };
+    let opts = RunOptions {
+        input: a.log.clone(),
+        assembler: AssemblerConfig {
+            topics: TopicFlags {
+                disparity: a.disparity_topic,
+                mask: a.mask_topic,
+                camera_info: a.camera_info_topic,
+            },
+            stamp_tolerance_ns: a.stamp_tolerance,
+            pair_window_ns: a.pair_window,
+            calib: load_calib(&a.common.calib)?,
+            png_scale: a.common.png_scale,
+            mask_labels: a.common.mask_labels.clone(),
+        },
+        inpainter: a.common.inpainter.build()?,
+        fill_invalid: a.common.fill_invalid,
+        mesh: a.mesh,
+        mesh_config: MeshConfig {
+            max_depth: a.common.max_depth,
+            ..MeshConfig::default()
+        },
+        rerun: rerun.clone(),
+        out_mcap: a.out.clone(),
+        out_prefix: a.out_prefix,
+        compression: a.compression,
+        ply_dir: a.ply_dir.clone(),
+        summary_json: a.summary_json.clone(),
+        no_clobber: a.no_clobber,
+        progress: !a.no_progress,
+        max_frames: a.max_frames,
+        stop,
+    };
+    execute(opts, a.allow_unmasked)
+}
+
+/// Runs the pipeline, reports, and maps the summary to the exit status.
+fn execute(opts: RunOptions, allow_unmasked: bool) -> Result<ExitCode> {
+    let input = opts.input.clone();
+    let summary = pipeline::run(opts).with_context(|| format!("processing {}", input.display()))?;
+    report(&summary);
+    for p in &summary.outputs {
+        eprintln!("written: {}", p.display());
+    }
+    for p in &summary.partial_outputs {
+        eprintln!(
+            "nothing processed: earlier outputs untouched, this run's files are in {}",
+            p.display()
+        );
+    }
+    let unpaired = summary.unpaired_mask();
+    if unpaired > 0 && allow_unmasked {
+        tracing::info!("{unpaired} frames without a mask written unfilled (--allow-unmasked)");
+    }
+    Ok(if summary.frames_written == 0 {
+        Exit::Nothing.into()
+    } else if summary.skipped_total() > 0
+        || summary.log_error.is_some()
+        || (unpaired > 0 && !allow_unmasked)
+    {
+        Exit::Partial.into()
+    } else {
+        Exit::Success.into()
+    })
+}
+
+fn report(s: &RunSummary) {
+    let secs = |k: &str| s.seconds.get(k).copied().unwrap_or(0.0);
+    eprintln!(
+        "frames: {} read, {} written ({} inpainted, {} unfilled), {} skipped",
+        s.frames_read,
+        s.frames_written,
+        s.frames_filled,
+        s.unfilled_total(),
+        s.skipped_total()
+    );
+    for (reason, n) in &s.frames_unfilled {
+        eprintln!("  unfilled {n} × {reason}");
+    }
+    if !s.unpaired_mask_stamps.is_empty() {
+        let stamps: Vec<String> = s
+            .unpaired_mask_stamps
+            .iter()
+            .map(|t| t.to_string())
+            .collect();
+        eprintln!(
+            "  no mask within --stamp-tolerance / --pair-window for the frames stamped {} ns{} \
+             (exit 2 unless --allow-unmasked)",
+            stamps.join(", "),
+            if s.unpaired_mask() > stamps.len() as u64 {
+                ", ..."
+            } else {
+                ""
+            }
+        );
+    }
+    if s.duplicate_stamps > 0 {
+        eprintln!(
+            "  {} frames repeat an earlier frame's stamp",
+            s.duplicate_stamps
+        );
+    }
+    for (reason, n) in &s.skipped {
+        eprintln!("  skipped {n} × {reason}");
+    }
+    if let Some(e) = &s.log_error {
+        eprintln!("log ended early: {e}");
+    }
+    if s.interrupted {
+        eprintln!("interrupted: outputs hold the frames processed before the signal");
+    }
+    eprintln!(
+        "points: {} ({} filled), triangles: {}, filled pixels: {}",
+        s.points, s.filled_points, s.triangles, s.filled_pixels
+    );
+    if s.mesh_max_deviation > 0.0 {
+        eprintln!(
+            "adaptive mesh vs pixel surface: depth deviation max {:.2} %, mean {:.3} %",
+            100.0 * s.mesh_max_deviation,
+            100.0 * s.mesh_mean_deviation
+        );
+    }
+    eprintln!(
+        "seconds: read {:.2}, inpaint {:.2}, geometry {:.2}, outputs {:.2}, wall {:.2}",
+        secs("read"),
+        secs("inpaint"),
+        secs("geometry"),
+        secs("sinks"),
+        secs("wall")
+    );
+}
+
+pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
+    use depthfill::output::{self, Role};
+    let mut roles = vec![
+        Role {
+            role: "--disparity",
+            path: &a.disparity,
+        },
+        Role {
+            role: "--mask",
+            path: &a.mask,
+        },
+        Role {
+            role: "--out",
+            path: &a.out,
+        },
+    ];
+    if let Some(p) = &a.ply {
+        roles.push(Role {
+            role: "--ply",
+            path: p,
+        });
+    }
+    output::check_input(&a.disparity)?;
+    output::check_input(&a.mask)?;
+    output::check_distinct(&roles)?;
+    let d = disparity::read_disparity(&a.disparity, a.common.png_scale)?;
+    let mask = disparity::read_mask(&a.mask, &a.common.mask_labels)?;
+    if !mask.same_size(&d) {
+        bail!(
+            "{}: mask is {}×{}, disparity {} is {}×{}",
+            a.mask.display(),
+            mask.width,
+            mask.height,
+            a.disparity.display(),
+            d.width,
+            d.height
+        );
+    }
+    let cam = load_calib(&a.common.calib)?;
+    let inpainter = a.common.inpainter.build()?;
+    let hole = pipeline::hole_mask(&d, Some(&mask), a.common.fill_invalid).expect("mask given");
+    let t = std::time::Instant::now();
+    let (filled, filled_px) = pipeline::fill(inpainter.as_ref(), &d, &hole)?;
+    let secs = t.elapsed().as_secs_f64();
+    let unfilled = hole
+        .data
+        .iter()
+        .zip(&filled.data)
+        .filter(|(h, v)| **h != 0 && **v <= 0.0)
+        .count();
+    let staged = output::StagedFile::new(&a.out, false)?;
+    disparity::write_disparity(staged.path(), &filled, a.common.png_scale)?;
+    staged.commit()?;
+    eprintln!(
+        "{}: filled {} of {} hole pixels in {:.3} s with {} → {}",
+        a.disparity.display(),
+        hole.count() - unfilled,
+        hole.count(),
+        secs,
+        inpainter.name(),
+        a.out.display()
+    );
+    if let (Some(ply), Some(cam)) = (&a.ply, cam) {
+        let cloud = geometry::reproject(&filled, &cam, Some(&filled_px), a.common.max_depth);
+        let staged = output::StagedFile::new(ply, false)?;
+        depthfill::sinks::ply::write_cloud(staged.path(), &cloud)?;
+        staged.commit()?;
+        eprintln!(
+            "{}: {} points ({} filled)",
+            ply.display(),
+            cloud.len(),
+            cloud.filled_count()
+        );
+    }
+    Ok(Exit::Success.into())
+}
+
+fn frame_bar(n: usize, what: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    indicatif::ProgressBar::new(n as u64).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} frames  {{per_sec}}  ETA {{eta}}"
+        ))
+        .expect("valid template"),
+    )
+}
+
+pub(super) fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
+    use depthfill::synth::{self, Sequence, SynthConfig};
+    let cfg = SynthConfig {
+        width: a.width,
+        height: a.height,
+        frames: a.frames,
+        seed: a.split.seed_offset() + a.seed,
+        fps: a.fps,
+        speed: a.speed,
+        ..SynthConfig::default()
+    };
+    let seq = Sequence::new(cfg)?;
+    let t = std::time::Instant::now();
+    if let Some(p) = &a.out {
+        let bar = frame_bar(a.frames, "synth");
+        synth::write_mcap(p, &seq, |i| bar.set_position(i as u64))?;
+        bar.finish_and_clear();
+        eprintln!(
+            "{}: {} frames {}×{} (scene seed {})",
+            p.display(),
+            a.frames,
+            a.width,
+            a.height,
+            seq.cfg.seed
+        );
+    }
+    if let Some(d) = &a.dataset {
+        let bar = frame_bar(a.frames, "dataset");
+        synth::write_dataset(d, a.split, &seq, |i| bar.set_position(i as u64))?;
+        bar.finish_and_clear();
+        eprintln!("{}/{}: {} frames", d.display(), a.split.name(), a.frames);
+    }
+    eprintln!("{:.1} s", t.elapsed().as_secs_f64());
+    Ok(Exit::Success.into())
+}
+
+pub(super) fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
+    use depthfill::synth::{self, Sequence, Split, SynthConfig};
+    std::fs::create_dir_all(&a.dir).with_context(|| format!("creating {}", a.dir.display()))?;
+    let input = a.dir.join("demo.mcap");
+    let seq = Sequence::new(SynthConfig {
+        width: a.width,
+        height: a.height,
+        frames: a.frames,
+        seed: Split::Test.seed_offset(),
+        ..SynthConfig::default()
+    })?;
+    let bar = frame_bar(a.frames, "synth");
+    synth::write_mcap(&input, &seq, |i| bar.set_position(i as u64))?;
+    bar.finish_and_clear();
+    eprintln!(
+        "synthesised {} ({} frames {}×{})",
+        input.display(),
+        a.frames,
+        a.width,
+        a.height
+    );
+    // The defaults of `depthfill run`, with the demo's outputs.
+    let opts = RunOptions {
+        input,
+        assembler: AssemblerConfig::default(),
+        inpainter: a.inpainter.build()?,
+        fill_invalid: false,
+        mesh: MeshMode::Adaptive,
+        mesh_config: MeshConfig::default(),
+        rerun: Some(RerunTarget::File(a.dir.join("demo.rrd"))),
+        out_mcap: Some(a.dir.join("demo_filled.mcap")),
+        out_prefix: "/depthfill".into(),
+        compression: depthfill::log::ChunkCompression::Zstd,
+        ply_dir: None,
+        summary_json: None,
+        no_clobber: false,
+        progress: true,
+        max_frames: None,
+        stop: stop_on_signal(),
+    };
+    execute(opts, false)
+}
+
+pub(super) fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
+    use depthfill::inpaint::gan::train::{self, Source, TrainConfig};
+    use depthfill::inpaint::gan::Config;
+    let model = Config::variant(&a.variant, a.width, a.size).with_context(|| {
+        format!(
+            "unknown variant {:?}: expected ca, ca-vl, sa-vl or full",
+            a.variant
+        )
+    })?;
+    if !a.size.is_multiple_of(16) || a.width < 2 {
+        bail!("--size must be a multiple of 16 and --width at least 2");
+    }
+    let source = match &a.data {
+        Some(d) => Source::Folder(d.clone()),
+        None => Source::Synth {
+            scenes: a.synth_scenes,
+            width: a.synth_width,
+            height: a.synth_width / 2,
+            split: depthfill::synth::Split::Train,
+        },
+    };
+    let mut cfg = TrainConfig::new(model, source, a.out.clone());
+    cfg.steps = a.steps;
+    cfg.batch = a.batch;
+    cfg.lr = a.lr;
+    cfg.seed = a.seed;
+    cfg.checkpoint_every = a.checkpoint_every.max(1);
+    cfg.resume = a.resume;
+    cfg.hflip = a.hflip;
+    cfg.rrd = a.rrd.clone();
+    let bar = frame_bar(a.steps, "train");
+    let t = std::time::Instant::now();
+    train::train(cfg, |step, l| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("l1 {:.4} vl {:.4} d {:.4}", l.l1, l.vl, l.d));
+        if step % 50 == 0 && bar.is_hidden() {
+            tracing::info!(
+                "step {step}: l1 {:.4} (hole {:.4}) vl {:.4} adv {:.4} d {:.4} gp {:.4}",
+                l.l1,
+                l.l1_hole,
+                l.vl,
+                l.adv,
+                l.d,
+                l.gp
+            );
+        }
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "trained to step {} in {:.0} s; model: {}",
+        a.steps,
+        t.elapsed().as_secs_f64(),
+        a.out.join("latest/generator.safetensors").display()
+    );
+    Ok(Exit::Success.into())
+}
+
+pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
+    use depthfill::eval::{self, metrics};
+    let methods = a
+        .methods
+        .iter()
+        .map(|m| m.build())
+        .collect::<depthfill::Result<Vec<_>>>()?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut datasets: Vec<(String, Vec<eval::Case>)> = vec![(
+        format!(
+            "synth {} split ({} scenes × {} frames, {}×{}, obstacle masks)",
+            a.split.name(),
+            a.synth_scenes,
+            a.synth_frames,
+            a.width,
+            a.height
+        ),
+        eval::synth_cases(a.split, a.synth_scenes, a.synth_frames, a.width, a.height)?,
+    )];
+    if let Some(mb) = &a.middlebury {
+        let gt = disparity::read_pfm(&mb.join("disp0.pfm"))?;
+        for side in [64usize, 128] {
+            datasets.push((
+                format!(
+                    "{} ({} random {side}×{side} holes, seed {})",
+                    mb.display(),
+                    a.holes,
+                    a.seed
+                ),
+                eval::random_hole_cases(&gt, side, a.holes, a.seed + side as u64),
+            ));
+        }
+    }
+    let mut md = format!(
+        "## Evaluation\n\nHole pixels with ground truth only. Disparity histograms: {} bins over [{}, {}) px; normal histograms: {} bins over [−1, 1] for x and y; ε = {:e}; log base 2. VE = mean |n_gen − n_true| per component.\n\n",
+        metrics::DEPTH_BINS, metrics::DEPTH_RANGE.0, metrics::DEPTH_RANGE.1, metrics::NORMAL_BINS, metrics::EPS
+    );
+    let mut json = serde_json::Map::new();
+    for (k, (name, cases)) in datasets.iter().enumerate() {
+        eprintln!("{name}: {} cases", cases.len());
+        let tag = format!("dataset{k}");
+        let reports = eval::evaluate(&methods, cases, Some((&a.out, &tag, 3)))?;
+        md += &metrics::markdown(name, &reports);
+        md += &format!(
+            "\nFigures: `{tag}_panel_N.png` (top: input with the hole black | {} | ground truth; bottom: |error| in the hole, 0–4 px), `{tag}_hist_*.png` (grey: true, orange: generated disparity histogram, {} bins over [{}, {}) px).\n\n",
+            methods.iter().map(|m| m.name()).collect::<Vec<_>>().join(" | "),
+            metrics::DEPTH_BINS, metrics::DEPTH_RANGE.0, metrics::DEPTH_RANGE.1
+        );
+        json.insert(name.clone(), serde_json::to_value(&reports)?);
+    }
+    std::fs::write(
+        a.out.join("results.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
+    std::fs::write(a.out.join("results.md"), &md)?;
+    print!("{md}");
+    Ok(Exit::Success.into())
+}
+
+pub(super) fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
+    let tmp;
+    let work_dir = match &a.work_dir {
+        Some(d) => d.clone(),
+        None => {
+            tmp = tempfile::tempdir().context("creating a scratch folder")?;
+            tmp.path().to_path_buf()
+        }
+    };
+    let model = inpaint::resolve_model(&a.model.to_string_lossy());
+    let cfg = depthfill::bench::BenchConfig {
+        exe: std::env::current_exe().context("locating the depthfill binary")?,
+        work_dir,
+        model,
+        frames: a.frames,
+        rss_frames: (a.rss_frames[0], a.rss_frames[1]),
+        rss_small_frames: (a.rss_small_frames[0], a.rss_small_frames[1]),
+        budget: std::time::Duration::from_secs_f64(a.budget),
+    };
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    let figures = depthfill::bench::run(&cfg, |stage| bar.set_message(stage.to_string()))?;
+    bar.finish_and_clear();
+    let text = serde_json::to_string_pretty(&figures)?;
+    println!("{text}");
+    if let Some(p) = &a.json {
+        std::fs::write(p, text + "\n").with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(Exit::Success.into())
+}

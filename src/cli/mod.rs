@@ -1,0 +1,443 @@
+//! The command line's arguments (clap) and the table of exit statuses; the commands are in
+//! [`commands`].
+
+mod commands;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+
+use depthfill::disparity::{self, PngScale};
+use depthfill::geometry::{self, MeshConfig, MeshMode};
+use depthfill::inpaint::{self, InpainterSpec};
+use depthfill::log::{AssemblerConfig, TopicFlags};
+use depthfill::pipeline::{self, RunOptions, RunSummary};
+use depthfill::sinks::rerun::RerunTarget;
+use depthfill::StereoCamera;
+
+/// The shipped model, relative to the working directory (the repository root).
+const DEFAULT_INPAINTER: &str = "gan:models/depthfill-urban-v1.safetensors";
+
+/// Every exit status of every command: the one table (README, `--help`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub(crate) enum Exit {
+    /// Everything was processed.
+    Success = 0,
+    /// A fatal error: bad options, an unreadable or non-regular input, an output that is the
+    /// input or another output, a failing output.
+    Fatal = 1,
+    /// Some frames skipped, frames without their mask (unless `--allow-unmasked`), or the log
+    /// ended early; the rest was processed.
+    Partial = 2,
+    /// Not a single frame could be processed.
+    Nothing = 3,
+}
+
+impl From<Exit> for ExitCode {
+    fn from(e: Exit) -> ExitCode {
+        ExitCode::from(e as u8)
+    }
+}
+
+#[derive(Parser)]
+#[command(
+    name = "depthfill",
+    version,
+    about = "Reconstruct what dynamic obstacles hide in stereo disparity",
+    long_about = "Reads driving logs (MCAP: ROS 2 or Foxglove), removes masked obstacles from the \
+disparity by inpainting the hidden background, reprojects to 3-D points, meshes them, and \
+writes Rerun recordings, MCAP logs and PLY files.\n\n\
+Logging: RUST_LOG=depthfill=debug for detail (default: info).\n\
+Exit status: 0 all frames processed; 2 some frames skipped, frames without their mask \
+(unless --allow-unmasked) or the log ended early; 3 nothing could be processed; 1 a fatal \
+error (bad options, unreadable input, an output that is the input or another output, a \
+failing output)."
+)]
+pub(crate) struct Cli {
+    /// Worker threads for the parallel parts (default: one per core).
+    #[arg(long, global = true)]
+    pub(crate) threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Process a whole log: inpaint every masked frame, reproject, mesh, write outputs.
+    #[command(after_help = "Examples:\n  \
+depthfill run drive.mcap --out filled.mcap --rrd drive.rrd\n  \
+depthfill run drive.mcap --disparity-topic /stereo/disparity --mask-topic /seg/mask \\\n      \
+--camera-info-topic /stereo/left/camera_info --camera-info-topic /stereo/right/camera_info\n  \
+depthfill run kitti.mcap --calib calib/kitti_calib_cam_to_cam.txt --mesh grid --ply-dir ply/\n  \
+depthfill run drive.mcap --spawn --inpainter classical:row\n  \
+depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap")]
+    Run(RunArgs),
+    /// Inpaint one disparity image (PFM or PNG) with a mask image.
+    #[command(after_help = "Examples:\n  \
+depthfill inpaint --disparity disp0.pfm --mask mask.png --out filled.pfm\n  \
+depthfill inpaint --disparity disp.png --png-scale cityscapes --mask labels.png --mask-labels 26,27 \\\n      \
+--out filled.png --calib camera.json --ply filled.ply")]
+    Inpaint(InpaintArgs),
+    /// Render procedural urban stereo sequences with exact ground truth behind the obstacles.
+    #[command(after_help = "Examples:\n  \
+depthfill synth --out street.mcap --frames 100\n  \
+depthfill synth --dataset data/synth --split train --seed 0 --frames 200 --width 512 --height 256\n\n\
+Splits never share scenes: the scene seed is --seed plus 0 (train), 1000000 (val) or 2000000 (test).")]
+    Synth(SynthArgs),
+    /// Synthesise a short street log and run the whole pipeline on it (the first thing to try).
+    #[command(after_help = "Example:\n  depthfill demo --dir demo && rerun demo/demo.rrd")]
+    Demo(DemoArgs),
+    /// Train the disparity GAN (checkpoints, resume, loss log, Rerun samples).
+    #[command(after_help = "Examples:\n  \
+depthfill train --out runs/full --variant full --width 16 --steps 20000\n  \
+depthfill train --out runs/full --resume --steps 40000\n  \
+depthfill train --out runs/mb --data path/to/pfm_folder --variant ca\n\n\
+Data: synth scenes of the train split rendered on the fly (default), or --data DIR: a synth \
+dataset split folder (disparity/, ground_truth/, mask/), Cityscapes 16-bit disparity PNGs or \
+Middlebury PFMs (random rectangle and stroke holes, original values as ground truth).")]
+    Train(TrainArgs),
+    /// Compare inpainters on the same holes with the paper's metrics (JSON + Markdown).
+    #[command(after_help = "Examples:\n  \
+depthfill eval --out eval/\n  \
+depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic --middlebury path/to/middlebury/Motorcycle\n\n\
+Datasets: the synth test split (obstacle masks, exact hidden background) and, with --middlebury, \
+seeded random 64×64 and 128×128 holes over valid ground truth.")]
+    Eval(EvalArgs),
+    /// Benchmark every stage and the whole pipeline (frames/s, ms per stage, peak memory).
+    #[command(after_help = "Examples:\n  \
+depthfill bench --json eval/bench_pipeline.json\n  \
+depthfill bench --frames 100 --model runs/full/generator_step0004000.safetensors\n\n\
+Pipeline figures come from child `depthfill run` processes on a synth 1242×375 log with the \
+Rerun and MCAP outputs on: with all cores, pinned to one core, with --inpainter none and with \
+--mesh none.")]
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Comma-separated inpainters.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "gan:models/depthfill-urban-v1.safetensors,classical:harmonic,classical:telea,classical:row"
+    )]
+    methods: Vec<InpainterSpec>,
+    /// Output folder for results.json and results.md.
+    #[arg(long, default_value = "eval")]
+    out: PathBuf,
+    /// Synth split to evaluate on: `test` for reported figures, `val` for choosing among
+    /// checkpoints without looking at the test scenes.
+    #[arg(long, value_enum, default_value = "test")]
+    split: depthfill::synth::Split,
+    /// Synth scenes (test: seeds 2000000.., val: 1000000..) and frames per scene.
+    #[arg(long, default_value_t = 8)]
+    synth_scenes: usize,
+    #[arg(long, default_value_t = 2)]
+    synth_frames: usize,
+    #[arg(long, default_value_t = 512)]
+    width: usize,
+    #[arg(long, default_value_t = 256)]
+    height: usize,
+    /// A Middlebury scene folder (disp0.pfm) for random-hole evaluation on real data.
+    #[arg(long)]
+    middlebury: Option<PathBuf>,
+    /// Holes per size on the Middlebury scene.
+    #[arg(long, default_value_t = 10)]
+    holes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Output folder: latest/ checkpoint, generator_stepN.safetensors snapshots, losses.csv.
+    #[arg(long)]
+    out: PathBuf,
+    /// Paper variant: ca (contextual attention only), ca-vl (+ vectorial loss), sa-vl
+    /// (+ surface attention), full (+ surface discrimination).
+    #[arg(long, default_value = "full", value_parser = ["ca", "ca-vl", "sa-vl", "full"])]
+    variant: String,
+    /// Base width c (reference 32; slimmer trains faster on a CPU).
+    #[arg(long, default_value_t = 16)]
+    width: usize,
+    /// Network input size (crops are resized to it), a multiple of 16.
+    #[arg(long, default_value_t = 128)]
+    size: usize,
+    #[arg(long, default_value_t = 20000)]
+    steps: usize,
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: usize,
+    /// Continue from OUT/latest.
+    #[arg(long)]
+    resume: bool,
+    /// Mirror half of the training crops left to right (data augmentation; off by default).
+    #[arg(long)]
+    hflip: bool,
+    /// Training data folder (default: synth scenes rendered on the fly).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Synth scenes in the pool (4 frames each).
+    #[arg(long, default_value_t = 150)]
+    synth_scenes: usize,
+    /// Synth render width (height is half).
+    #[arg(long, default_value_t = 512)]
+    synth_width: usize,
+    /// Rerun recording of validation samples at each checkpoint.
+    #[arg(long)]
+    rrd: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Write a ROS 2 MCAP log here.
+    #[arg(long, required_unless_present = "dataset")]
+    out: Option<PathBuf>,
+    /// Write a Cityscapes-style dataset folder here (DIR/<split>/...).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "train")]
+    split: depthfill::synth::Split,
+    #[arg(long, default_value_t = 30)]
+    frames: usize,
+    #[arg(long, default_value_t = 1024)]
+    width: usize,
+    #[arg(long, default_value_t = 512)]
+    height: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frame rate, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    fps: f32,
+    /// Camera speed, m/s.
+    #[arg(long, default_value_t = 8.0)]
+    speed: f32,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Write the figures here as JSON (they are printed either way).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Frames of the 1242×375 synth log the whole pipeline runs on.
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Model for the GAN figures and pipeline runs.
+    #[arg(long, default_value = "models/depthfill-urban-v1.safetensors")]
+    model: PathBuf,
+    /// Scratch folder for logs and outputs (default: a temporary folder).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+    /// Seconds to repeat each micro-benchmark.
+    #[arg(long, default_value_t = 2.0)]
+    budget: f64,
+    /// Frames of the short and the long log compared for peak memory.
+    #[arg(long, num_args = 2, value_names = ["SHORT", "LONG"], default_values_t = [20, 400])]
+    rss_frames: Vec<usize>,
+    /// Frames of the short and the long log of 16×8 frames compared for peak memory with the
+    /// Rerun recording on (per-frame overheads dominate there).
+    #[arg(long, num_args = 2, value_names = ["SHORT", "LONG"], default_values_t = [2000, 20000])]
+    rss_small_frames: Vec<usize>,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Folder for demo.mcap (input), demo_filled.mcap (output) and demo.rrd.
+    #[arg(long, default_value = "demo")]
+    dir: PathBuf,
+    #[arg(long, default_value_t = 30)]
+    frames: usize,
+    /// Frame size (the rig is scaled from Cityscapes' 2048×1024); 640×320 keeps demo.rrd near 100 MB.
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    #[arg(long, default_value_t = 320)]
+    height: usize,
+    /// Inpainting method.
+    #[arg(long, default_value = DEFAULT_INPAINTER)]
+    inpainter: InpainterSpec,
+}
+
+#[derive(Args)]
+struct CommonArgs {
+    /// Inpainting method: gan:MODEL.safetensors, classical:harmonic, classical:telea,
+    /// classical:row, or none (obstacles removed, not filled).
+    #[arg(long, default_value = DEFAULT_INPAINTER)]
+    inpainter: InpainterSpec,
+    /// Also fill pixels without a measurement, not only the masked obstacles.
+    #[arg(long)]
+    fill_invalid: bool,
+    /// Scale of 16-bit disparity (PNG files, 16UC1 images).
+    #[arg(long, value_enum, default_value = "kitti")]
+    png_scale: PngScale,
+    /// Label ids that form the mask in 16-bit instance/label images (default: any non-zero).
+    #[arg(long, value_delimiter = ',')]
+    mask_labels: Vec<u16>,
+    /// Calibration file (Cityscapes JSON, KITTI calib_cam_to_cam.txt, Middlebury calib.txt,
+    /// ROS camera_info YAML); overrides calibration in the log.
+    #[arg(long)]
+    calib: Option<PathBuf>,
+    /// Points farther than this (metres) are dropped; finite and > 0.
+    #[arg(long, default_value_t = 80.0, value_parser = parse_max_depth)]
+    max_depth: f32,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Input MCAP log.
+    log: PathBuf,
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Disparity topic (default: detected by schema name).
+    #[arg(long)]
+    disparity_topic: Option<String>,
+    /// Mask topic (default: an image topic named *mask*, else *instance*/*label*/*seg*).
+    #[arg(long)]
+    mask_topic: Option<String>,
+    /// Camera info topics (left and/or right); repeat for both.
+    #[arg(long)]
+    camera_info_topic: Vec<String>,
+    /// Largest header-stamp difference for a mask to pair with a disparity, inclusive (e.g.
+    /// 5ms, 0.01s).
+    #[arg(long, default_value = "5ms", value_parser = parse_duration_ns)]
+    stamp_tolerance: u64,
+    /// How long (log time) a frame waits for its mask, and a mask for its frame (e.g. 2s,
+    /// 500ms); masks recorded later than this after their frame are not paired.
+    #[arg(long, default_value = "2s", value_parser = parse_duration_ns)]
+    pair_window: u64,
+    /// Exit 0 even when frames of a log with a mask topic got no mask (segmentation at a
+    /// lower rate than disparity); they are written unfilled and counted either way.
+    #[arg(long)]
+    allow_unmasked: bool,
+    /// Meshing: none, grid (two triangles per pixel quad) or adaptive (spade, few vertices).
+    #[arg(long, value_enum, default_value = "adaptive")]
+    mesh: MeshMode,
+    /// Rerun recording file.
+    #[arg(long, default_value = "depthfill.rrd", conflicts_with_all = ["spawn", "connect"])]
+    rrd: PathBuf,
+    /// Stream to a newly spawned Rerun viewer instead of a file.
+    #[arg(long)]
+    spawn: bool,
+    /// Stream to a running Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long)]
+    connect: Option<String>,
+    /// Write no Rerun output.
+    #[arg(long)]
+    no_rerun: bool,
+    /// Output MCAP with densified PointCloud2, inpainted DisparityImage and CameraInfo.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Topic prefix in the output MCAP (normalised to a ROS 2 name: `/x/` → `/x`).
+    #[arg(long, default_value = "/depthfill", value_parser = parse_topic_prefix)]
+    out_prefix: String,
+    /// Chunk compression of the output MCAP (lz4: faster, larger files).
+    #[arg(long, value_enum, default_value = "zstd")]
+    compression: depthfill::log::ChunkCompression,
+    /// Folder for one PLY point cloud (and mesh) per frame.
+    #[arg(long)]
+    ply_dir: Option<PathBuf>,
+    /// Stop after this many frames (at least 1).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    max_frames: Option<u64>,
+    /// Write the run summary as JSON.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
+    /// Refuse to replace existing outputs (by default a successful run replaces them).
+    #[arg(long)]
+    no_clobber: bool,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
+}
+
+#[derive(Args)]
+struct InpaintArgs {
+    /// Disparity image: .pfm, or .png (16-bit with --png-scale, or 8-bit integer pixels).
+    #[arg(long)]
+    disparity: PathBuf,
+    /// Mask image (8-bit: non-zero = fill; 16-bit labels with --mask-labels).
+    #[arg(long)]
+    mask: PathBuf,
+    /// Output disparity: .pfm or .png (16-bit, --png-scale).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Also write the filled point cloud as binary PLY (needs --calib).
+    #[arg(long, requires = "calib")]
+    ply: Option<PathBuf>,
+}
+
+/// "5ms", "0.01s", "2000us", "100ns", or a bare number of seconds.
+fn parse_duration_ns(s: &str) -> Result<u64, String> {
+    let s = s.trim();
+    let (num, scale) = if let Some(v) = s.strip_suffix("ns") {
+        (v, 1.0)
+    } else if let Some(v) = s.strip_suffix("us") {
+        (v, 1e3)
+    } else if let Some(v) = s.strip_suffix("ms") {
+        (v, 1e6)
+    } else if let Some(v) = s.strip_suffix('s') {
+        (v, 1e9)
+    } else {
+        (s, 1e9)
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("not a duration: {s:?} (e.g. 5ms)"))?;
+    if !(v >= 0.0 && v.is_finite()) {
+        return Err(format!("duration must be non-negative: {s:?}"));
+    }
+    Ok((v * scale).round() as u64)
+}
+
+fn parse_max_depth(s: &str) -> Result<f32, String> {
+    let v: f32 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("not a number: {s:?}"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("must be a finite depth > 0 m, got {s:?}"));
+    }
+    Ok(v)
+}
+
+/// A ROS 2 topic prefix: absolute, no empty or trailing components, tokens of letters,
+/// digits and underscores that do not start with a digit.
+fn parse_topic_prefix(s: &str) -> Result<String, String> {
+    let parts: Vec<&str> = s.split('/').filter(|p| !p.is_empty()).collect();
+    for p in &parts {
+        let ok = p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+            && !p.starts_with(|c: char| c.is_ascii_digit());
+        if !ok {
+            return Err(format!(
+                "{p:?} in {s:?} is not a ROS 2 name token (letters, digits, '_', not starting with a digit)"
+            ));
+        }
+    }
+    Ok(format!("/{}", parts.join("/")))
+}
+
+/// Runs the parsed command.
+pub(crate) fn dispatch(cli: Cli) -> Result<ExitCode> {
+    use commands::*;
+    match cli.command {
+        Command::Run(a) => cmd_run(a),
+        Command::Inpaint(a) => cmd_inpaint(a),
+        Command::Synth(a) => cmd_synth(a),
+        Command::Demo(a) => cmd_demo(a),
+        Command::Train(a) => cmd_train(a),
+        Command::Eval(a) => cmd_eval(a),
+        Command::Bench(a) => cmd_bench(a),
+    }
+}
