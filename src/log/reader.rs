@@ -195,11 +195,17 @@ impl ChunkedMessages {
         self.file.seek(SeekFrom::Start(index.chunk_start_offset))?;
         self.file.read_exact(&mut buf)?;
         // The chunk header's claimed decompressed size is refused above the limit before any
-        // decompression. Layout: opcode, record length, start time, end time, uncompressed size.
-        let claimed = buf
-            .get(25..33)
-            .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
-            .ok_or(mcap::McapError::UnexpectedEoc)?;
+        // decompression. The record is opcode, length (u64), then the chunk body.
+        let claimed = match (buf.first(), buf.get(9..)) {
+            (Some(&mcap::records::op::CHUNK), Some(body)) => {
+                match mcap::parse_record(mcap::records::op::CHUNK, body)? {
+                    mcap::records::Record::Chunk { header, .. } => header.uncompressed_size,
+                    _ => return Err(mcap::McapError::UnexpectedEoc),
+                }
+            }
+            (Some(_), _) => return Err(mcap::McapError::BadChunkStartOffset(index.chunk_start_offset)),
+            (None, _) => return Err(mcap::McapError::UnexpectedEoc),
+        };
         if claimed > RECORD_LIMIT as u64 {
             return Err(mcap::McapError::ChunkTooLarge(claimed));
         }
