@@ -267,18 +267,18 @@ fn restrict_to_cores(_cmd: &mut Command, _cores: usize) {}
 
 fn pipeline_figures(r: &Run) -> Value {
     let s = &r.s;
-    let sec = |k: &str| s.seconds.get(k).copied().unwrap_or(0.0);
+    let sec = &s.seconds;
     let frames = s.frames_written.max(1) as f64;
     json!({
         "frames": s.frames_written,
-        "frames_per_s": s.frames_written as f64 / sec("wall"),
+        "frames_per_s": s.frames_written as f64 / sec.wall,
         "ms_per_frame": {
-            "read": 1e3 * sec("read") / frames,
-            "inpaint": 1e3 * sec("inpaint") / frames,
-            "geometry": 1e3 * sec("geometry") / frames,
-            "sinks": 1e3 * sec("sinks") / frames,
+            "read": 1e3 * sec.read / frames,
+            "inpaint": 1e3 * sec.inpaint / frames,
+            "geometry": 1e3 * sec.geometry / frames,
+            "sinks": 1e3 * sec.sinks / frames,
         },
-        "wall_s": sec("wall"),
+        "wall_s": sec.wall,
         "cpu_ms_per_frame": 1e3 * r.cpu_s / frames,
         "peak_rss_mib": s.peak_rss_mib,
     })
@@ -500,12 +500,9 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
             pipeline_run(cfg, &log, "none", cores, outputs, extra, tag)?,
         ));
     }
-    let fps = |r: &Run| r.s.frames_written as f64 / r.s.seconds.get("wall").copied().unwrap_or(1.0);
-    let inpaint_s = full.s.seconds.get("inpaint").copied().unwrap_or(0.0);
-    let others: f64 = ["read", "geometry", "sinks"]
-        .iter()
-        .map(|k| full.s.seconds.get(*k).copied().unwrap_or(0.0))
-        .sum();
+    let fps = |r: &Run| r.s.frames_written as f64 / r.s.seconds.wall.max(1e-9);
+    let inpaint_s = full.s.seconds.inpaint;
+    let others = full.s.seconds.read + full.s.seconds.geometry + full.s.seconds.sinks;
     // Stage seconds are wall time inside each stage's thread, so on a busy machine they also
     // count waits for a core. CPU time separates the work: everything else is the whole run
     // without inpainting, inpainting is what the GAN run costs beyond it.

@@ -32,9 +32,8 @@ pub struct FilledFrame {
     pub filled: Disparity,
     /// Pixels whose value came from the inpainter (non-zero).
     pub filled_px: Mask,
-    /// Why the frame was not inpainted (see `pipeline::UNPAIRED_MASK` and its siblings), or
-    /// None when it was.
-    pub unfilled: Option<&'static str>,
+    /// Why the frame was not inpainted, or None when it was.
+    pub unfilled: Option<crate::stats::UnfilledReason>,
 }
 
 impl Frame {

@@ -20,6 +20,7 @@ use crate::log::assemble::Event;
 use crate::log::{Assembler, AssemblerConfig, LogReader};
 use crate::output;
 use crate::sinks::{self, Processed, Sink};
+use crate::stats::{SkipReason, StageSeconds, UnfilledReason};
 
 pub struct RunOptions {
     pub input: PathBuf,
@@ -76,9 +77,7 @@ pub struct RunSummary {
     /// per-pixel (grid) surface.
     pub mesh_max_deviation: f32,
     pub mesh_mean_deviation: f32,
-    /// Seconds of work per stage (not counting waits on other stages), `settle` (fsync and
-    /// rename of the outputs) and wall time.
-    pub seconds: BTreeMap<String, f64>,
+    pub seconds: StageSeconds,
     /// Why reading stopped early (truncated or damaged log), if it did.
     pub log_error: Option<String>,
     pub interrupted: bool,
@@ -90,11 +89,6 @@ pub struct RunSummary {
     pub peak_rss_mib: Option<f64>,
 }
 
-/// Why a frame was written without inpainting.
-pub const UNPAIRED_MASK: &str = "unpaired_mask";
-pub const NO_MASK_TOPIC: &str = "no_mask_topic";
-pub const EMPTY_MASK: &str = "empty_mask";
-
 impl RunSummary {
     pub fn skipped_total(&self) -> u64 {
         self.skipped.values().sum()
@@ -104,11 +98,11 @@ impl RunSummary {
     }
     pub fn unpaired_mask(&self) -> u64 {
         self.frames_unfilled
-            .get(UNPAIRED_MASK)
+            .get(UnfilledReason::UnpairedMask.as_str())
             .copied()
             .unwrap_or(0)
     }
-    fn skip(&mut self, reason: &str, error: &Error) {
+    fn skip(&mut self, reason: SkipReason, error: &Error) {
         *self.skipped.entry(reason.to_string()).or_default() += 1;
         if self.errors.len() < 20 {
             self.errors.push(error.to_string());
@@ -118,7 +112,7 @@ impl RunSummary {
 
 enum Item<T> {
     Ok(T),
-    Skipped { reason: &'static str, error: Error },
+    Skipped { reason: SkipReason, error: Error },
 }
 
 /// Channel depth between stages: enough to overlap stages, small enough to bound memory.
@@ -369,10 +363,12 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                             .frames_unfilled
                             .entry(reason.to_string())
                             .or_default() += 1;
-                        if *reason != EMPTY_MASK {
+                        if *reason != UnfilledReason::EmptyMask {
                             summary.frames_unmasked += 1;
                         }
-                        if *reason == UNPAIRED_MASK && summary.unpaired_mask_stamps.len() < 10 {
+                        if *reason == UnfilledReason::UnpairedMask
+                            && summary.unpaired_mask_stamps.len() < 10
+                        {
                             summary.unpaired_mask_stamps.push(f.stamp);
                         }
                     }
@@ -436,25 +432,21 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     }
     summary.log_error = reader_report.log_error;
     summary.interrupted = reader_report.interrupted;
-    summary.seconds.insert("read".into(), reader_report.seconds);
-    summary.seconds.insert("inpaint".into(), inpaint_s);
-    summary.seconds.insert("geometry".into(), geo_s);
-    summary.seconds.insert("sinks".into(), sink_seconds);
+    summary.seconds.read = reader_report.seconds;
+    summary.seconds.inpaint = inpaint_s;
+    summary.seconds.geometry = geo_s;
+    summary.seconds.sinks = sink_seconds;
     // A run that wrote no frame would replace earlier outputs with empty ones: it keeps its
     // files as `.partial` instead.
     let t = Instant::now();
     let (placed, partial, err) = settle(outputs, summary.frames_written > 0);
-    summary
-        .seconds
-        .insert("settle".into(), t.elapsed().as_secs_f64());
+    summary.seconds.settle = t.elapsed().as_secs_f64();
     summary.outputs = placed;
     summary.partial_outputs = partial;
     if let Some(e) = err {
         return Err(e);
     }
-    summary
-        .seconds
-        .insert("wall".into(), wall.elapsed().as_secs_f64());
+    summary.seconds.wall = wall.elapsed().as_secs_f64();
     summary.peak_rss_mib = crate::peak_rss_mib();
     if let Some(s) = summary_file {
         let json = serde_json::to_string_pretty(&summary)
@@ -567,7 +559,7 @@ fn read_stage(
                 let error = Error::Invalid(format!("{}: {fault}", path.display()));
                 if tx
                     .send(Item::Skipped {
-                        reason: "damaged chunk",
+                        reason: SkipReason::DamagedChunk,
                         error,
                     })
                     .is_err()
@@ -618,12 +610,12 @@ pub fn hole_mask(d: &Disparity, mask: Option<&Mask>, fill_invalid: bool) -> Opti
 }
 
 /// Why a frame goes out without inpainting, or None when it has a hole to fill.
-fn unfilled_reason(frame: &Frame, hole: Option<&Mask>) -> Option<&'static str> {
+fn unfilled_reason(frame: &Frame, hole: Option<&Mask>) -> Option<UnfilledReason> {
     match (hole, &frame.mask) {
         (Some(h), _) if h.count() > 0 => None,
-        (_, Some(_)) => Some(EMPTY_MASK),
-        (_, None) if frame.mask_expected => Some(UNPAIRED_MASK),
-        (_, None) => Some(NO_MASK_TOPIC),
+        (_, Some(_)) => Some(UnfilledReason::EmptyMask),
+        (_, None) if frame.mask_expected => Some(UnfilledReason::UnpairedMask),
+        (_, None) => Some(UnfilledReason::NoMaskTopic),
     }
 }
 
@@ -676,7 +668,7 @@ fn inpaint_stage(
                 match r {
                     Ok(f) => Item::Ok(f),
                     Err(e) => Item::Skipped {
-                        reason: "inpainting failed",
+                        reason: SkipReason::InpaintingFailed,
                         error: e,
                     },
                 }

@@ -101,7 +101,7 @@ fn execute(opts: RunOptions, allow_unmasked: bool) -> Result<ExitCode> {
 }
 
 fn report(s: &RunSummary) {
-    let secs = |k: &str| s.seconds.get(k).copied().unwrap_or(0.0);
+    let secs = &s.seconds;
     eprintln!(
         "frames: {} read, {} written ({} inpainted, {} unfilled), {} skipped",
         s.frames_read,
@@ -157,12 +157,8 @@ fn report(s: &RunSummary) {
         );
     }
     eprintln!(
-        "seconds: read {:.2}, inpaint {:.2}, geometry {:.2}, outputs {:.2}, wall {:.2}",
-        secs("read"),
-        secs("inpaint"),
-        secs("geometry"),
-        secs("sinks"),
-        secs("wall")
+        "seconds: read {:.2}, inpaint {:.2}, geometry {:.2}, outputs {:.2}, settle {:.2}, wall {:.2}",
+        secs.read, secs.inpaint, secs.geometry, secs.sinks, secs.settle, secs.wall
     );
 }
 

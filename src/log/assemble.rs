@@ -14,6 +14,7 @@ use crate::calib::StereoCamera;
 use crate::disparity::{Disparity, Mask, PngScale};
 use crate::error::{Error, Result};
 use crate::frame::Frame;
+use crate::stats::SkipReason;
 
 /// Topic choices from the command line; None = detect by schema name.
 #[derive(Clone, Debug, Default)]
@@ -63,7 +64,7 @@ enum Role {
 #[derive(Debug)]
 pub enum Event {
     Frame(Frame),
-    Skipped { reason: &'static str, error: Error },
+    Skipped { reason: SkipReason, error: Error },
 }
 
 fn is_image_schema(schema: &str) -> bool {
@@ -440,10 +441,10 @@ impl Assembler {
         topic: &str,
         encoding: &str,
         schema: &str,
-    ) -> Result<(), (&'static str, Error)> {
+    ) -> Result<(), (SkipReason, Error)> {
         let fail = |stamp: u64, m: String| {
             (
-                "undecodable disparity message",
+                SkipReason::UndecodableDisparity,
                 Error::message(topic, stamp, m),
             )
         };
@@ -467,7 +468,7 @@ impl Assembler {
                 let d = fox_image(&m).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
                 (stamp, m.frame_id, d, None)
             }
-            _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!(
+            _ => return Err((SkipReason::WrongSchema, Error::message(topic, msg.log_time, format!(
                 "schema {schema:?} with encoding {encoding:?} is not a disparity image (expected stereo_msgs/msg/DisparityImage or sensor_msgs/msg/Image in cdr, foxglove.RawImage in protobuf)"))))
         };
         let mut p = Pending {
@@ -499,9 +500,9 @@ impl Assembler {
         topic: &str,
         encoding: &str,
         schema: &str,
-    ) -> Result<(), (&'static str, Error)> {
+    ) -> Result<(), (SkipReason, Error)> {
         let fail =
-            |stamp: u64, m: String| ("undecodable mask message", Error::message(topic, stamp, m));
+            |stamp: u64, m: String| (SkipReason::UndecodableMask, Error::message(topic, stamp, m));
         let labels = &self.cfg.mask_labels;
         let (stamp, mask) = match (encoding, schema) {
             ("cdr", ros2::IMAGE_NAME) => {
@@ -514,7 +515,7 @@ impl Assembler {
                 let stamp = m.timestamp.map(|t| t.nanos_since_epoch()).unwrap_or(msg.log_time);
                 (stamp, fox_image(&m).to_mask(labels).map_err(|e| fail(stamp, e))?)
             }
-            _ => return Err(("wrong schema", Error::message(topic, msg.log_time, format!(
+            _ => return Err((SkipReason::WrongSchema, Error::message(topic, msg.log_time, format!(
                 "schema {schema:?} with encoding {encoding:?} is not a mask image (expected sensor_msgs/msg/Image or foxglove.RawImage)"))))
         };
         // The closest waiting disparity takes it, also from a farther mask it was given
@@ -553,10 +554,10 @@ impl Assembler {
         topic: &str,
         encoding: &str,
         schema: &str,
-    ) -> Result<(), (&'static str, Error)> {
+    ) -> Result<(), (SkipReason, Error)> {
         let fail = |m: String| {
             (
-                "undecodable camera info",
+                SkipReason::UndecodableCameraInfo,
                 Error::message(topic, msg.log_time, m),
             )
         };
@@ -588,7 +589,7 @@ impl Assembler {
             }
             _ => {
                 return Err((
-                    "wrong schema",
+                    SkipReason::WrongSchema,
                     Error::message(
                         topic,
                         msg.log_time,
@@ -749,7 +750,7 @@ impl Assembler {
             Ok(c) => c,
             Err(e) => {
                 return Event::Skipped {
-                    reason: "no calibration",
+                    reason: SkipReason::NoCalibration,
                     error: Error::message(&p.topic, p.stamp, e.to_string()),
                 }
             }
@@ -757,7 +758,7 @@ impl Assembler {
         if let Some((_, m)) = &p.mask {
             if !m.same_size(&p.disparity) {
                 return Event::Skipped {
-                    reason: "mask size differs from disparity",
+                    reason: SkipReason::MaskSizeMismatch,
                     error: Error::message(
                         &p.topic,
                         p.stamp,

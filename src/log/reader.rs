@@ -203,7 +203,11 @@ impl ChunkedMessages {
                     _ => return Err(mcap::McapError::UnexpectedEoc),
                 }
             }
-            (Some(_), _) => return Err(mcap::McapError::BadChunkStartOffset(index.chunk_start_offset)),
+            (Some(_), _) => {
+                return Err(mcap::McapError::BadChunkStartOffset(
+                    index.chunk_start_offset,
+                ))
+            }
             (None, _) => return Err(mcap::McapError::UnexpectedEoc),
         };
         if claimed > RECORD_LIMIT as u64 {
