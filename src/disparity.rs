@@ -127,7 +127,7 @@ pub fn check_size(width: usize, height: usize, what: &str) -> Result<()> {
 }
 
 /// How a 16-bit PNG encodes disparity.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PngScale {
     /// d = (p − 1) / 256 for p > 0, p = 0 invalid.
     Cityscapes,

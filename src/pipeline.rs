@@ -3,7 +3,6 @@
 //! Per-frame failures travel down the channels as `Skipped` items and are counted.
 
 use std::collections::BTreeMap;
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -22,6 +21,9 @@ use crate::output;
 use crate::sinks::{self, Processed, Sink};
 use crate::stats::{SkipReason, StageSeconds, UnfilledReason};
 
+/// A progress callback: items done so far, and the total when the log's summary tells it.
+pub type Progress = Box<dyn FnMut(u64, Option<u64>) + Send>;
+
 pub struct RunOptions {
     pub input: PathBuf,
     pub assembler: AssemblerConfig,
@@ -39,7 +41,8 @@ pub struct RunOptions {
     pub summary_json: Option<PathBuf>,
     /// Refuse outputs that exist instead of replacing them.
     pub no_clobber: bool,
-    pub progress: bool,
+    /// Hears (items done, frames the log says it holds) after every frame or skip.
+    pub progress: Option<Progress>,
     pub max_frames: Option<u64>,
     /// Set (by a signal handler) to stop reading; frames in flight are still finished.
     pub stop: Arc<AtomicBool>,
@@ -313,7 +316,8 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         .spawn(move || geo_pool.install(|| geometry_stage(rx_filled, tx_geo, mesh_mode, mesh_cfg)))
         .map_err(|e| spawn_err("the geometry thread", e))?;
 
-    let bar = progress_bar(opts.progress, expected);
+    let mut progress = opts.progress;
+    let mut done = 0u64;
     let mut summary = RunSummary::default();
     let mut sink_seconds = 0.0;
     let mut sink_error = None;
@@ -385,10 +389,12 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                 }
             }
         }
-        bar.inc(1);
+        done += 1;
+        if let Some(p) = progress.as_mut() {
+            p(done, expected);
+        }
     }
     drop(rx_geo);
-    bar.finish_and_clear();
     let reader_report = reader_thread
         .join()
         .map_err(|_| thread_panicked("reader"))?;
@@ -483,24 +489,6 @@ impl StampSet {
             }
         }
         false
-    }
-}
-
-fn progress_bar(enabled: bool, total: Option<u64>) -> indicatif::ProgressBar {
-    if !enabled || !std::io::stderr().is_terminal() {
-        return indicatif::ProgressBar::hidden();
-    }
-    match total {
-        Some(n) => indicatif::ProgressBar::new(n).with_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}",
-            )
-            .expect("valid template"),
-        ),
-        None => indicatif::ProgressBar::new_spinner().with_style(
-            indicatif::ProgressStyle::with_template("{spinner} {pos} frames  {per_sec}")
-                .expect("valid template"),
-        ),
     }
 }
 

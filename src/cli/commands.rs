@@ -46,12 +46,12 @@ pub(super) fn cmd_run(a: RunArgs) -> Result<ExitCode> {
             stamp_tolerance_ns: a.stamp_tolerance,
             pair_window_ns: a.pair_window,
             calib: load_calib(&a.common.calib)?,
-            png_scale: a.common.png_scale,
+            png_scale: PngScale::from(a.common.png_scale),
             mask_labels: a.common.mask_labels.clone(),
         },
         inpainter: a.common.inpainter.build()?,
         fill_invalid: a.common.fill_invalid,
-        mesh: a.mesh,
+        mesh: a.mesh.into(),
         mesh_config: MeshConfig {
             max_depth: a.common.max_depth,
             ..MeshConfig::default()
@@ -59,11 +59,11 @@ pub(super) fn cmd_run(a: RunArgs) -> Result<ExitCode> {
         rerun: rerun.clone(),
         out_mcap: a.out.clone(),
         out_prefix: a.out_prefix,
-        compression: a.compression,
+        compression: a.compression.into(),
         ply_dir: a.ply_dir.clone(),
         summary_json: a.summary_json.clone(),
         no_clobber: a.no_clobber,
-        progress: !a.no_progress,
+        progress: (!a.no_progress).then(frame_progress),
         max_frames: a.max_frames,
         stop,
     };
@@ -162,6 +162,42 @@ fn report(s: &RunSummary) {
     );
 }
 
+/// A progress bar on stderr when it is a terminal, sized by the log's frame count once known.
+fn frame_progress() -> pipeline::Progress {
+    use std::io::IsTerminal;
+    let bar = if std::io::stderr().is_terminal() {
+        indicatif::ProgressBar::new_spinner().with_style(
+            indicatif::ProgressStyle::with_template("{spinner} {pos} frames  {per_sec}")
+                .expect("valid template"),
+        )
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    /// Clears the bar when the run drops its callback, however the run ended.
+    struct Clear(indicatif::ProgressBar);
+    impl Drop for Clear {
+        fn drop(&mut self) {
+            self.0.finish_and_clear();
+        }
+    }
+    let bar = Clear(bar);
+    let mut sized = false;
+    Box::new(move |done, total| {
+        let bar = &bar.0;
+        if let (false, Some(n)) = (sized, total) {
+            sized = true;
+            bar.set_length(n);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}",
+                )
+                .expect("valid template"),
+            );
+        }
+        bar.set_position(done);
+    })
+}
+
 pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
     use depthfill::output::{self, Role};
     let mut roles = vec![
@@ -187,7 +223,7 @@ pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
     output::check_input(&a.disparity)?;
     output::check_input(&a.mask)?;
     output::check_distinct(&roles)?;
-    let d = disparity::read_disparity(&a.disparity, a.common.png_scale)?;
+    let d = disparity::read_disparity(&a.disparity, PngScale::from(a.common.png_scale))?;
     let mask = disparity::read_mask(&a.mask, &a.common.mask_labels)?;
     if !mask.same_size(&d) {
         bail!(
@@ -213,7 +249,7 @@ pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
         .filter(|(h, v)| **h != 0 && **v <= 0.0)
         .count();
     let staged = output::StagedFile::new(&a.out, false)?;
-    disparity::write_disparity(staged.path(), &filled, a.common.png_scale)?;
+    disparity::write_disparity(staged.path(), &filled, PngScale::from(a.common.png_scale))?;
     staged.commit()?;
     eprintln!(
         "{}: filled {} of {} hole pixels in {:.3} s with {} → {}",
@@ -258,7 +294,7 @@ pub(super) fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
         width: a.width,
         height: a.height,
         frames: a.frames,
-        seed: a.split.seed_offset() + a.seed,
+        seed: Split::from(a.split).seed_offset() + a.seed,
         fps: a.fps,
         speed: a.speed,
         ..SynthConfig::default()
@@ -280,9 +316,14 @@ pub(super) fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
     }
     if let Some(d) = &a.dataset {
         let bar = frame_bar(a.frames, "dataset");
-        synth::write_dataset(d, a.split, &seq, |i| bar.set_position(i as u64))?;
+        synth::write_dataset(d, a.split.into(), &seq, |i| bar.set_position(i as u64))?;
         bar.finish_and_clear();
-        eprintln!("{}/{}: {} frames", d.display(), a.split.name(), a.frames);
+        eprintln!(
+            "{}/{}: {} frames",
+            d.display(),
+            Split::from(a.split).name(),
+            a.frames
+        );
     }
     eprintln!("{:.1} s", t.elapsed().as_secs_f64());
     Ok(Exit::Success.into())
@@ -324,7 +365,7 @@ pub(super) fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
         ply_dir: None,
         summary_json: None,
         no_clobber: false,
-        progress: true,
+        progress: Some(frame_progress()),
         max_frames: None,
         stop: stop_on_signal(),
     };
@@ -399,13 +440,19 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     let mut datasets: Vec<(String, Vec<eval::Case>)> = vec![(
         format!(
             "synth {} split ({} scenes × {} frames, {}×{}, obstacle masks)",
-            a.split.name(),
+            Split::from(a.split).name(),
             a.synth_scenes,
             a.synth_frames,
             a.width,
             a.height
         ),
-        eval::synth_cases(a.split, a.synth_scenes, a.synth_frames, a.width, a.height)?,
+        eval::synth_cases(
+            a.split.into(),
+            a.synth_scenes,
+            a.synth_frames,
+            a.width,
+            a.height,
+        )?,
     )];
     if let Some(mb) = &a.middlebury {
         let gt = disparity::read_pfm(&mb.join("disp0.pfm"))?;
@@ -421,21 +468,17 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             ));
         }
     }
-    let mut md = format!(
-        "## Evaluation\n\nHole pixels with ground truth only. Disparity histograms: {} bins over [{}, {}) px; normal histograms: {} bins over [−1, 1] for x and y; ε = {:e}; log base 2. VE = mean |n_gen − n_true| per component.\n\n",
-        metrics::DEPTH_BINS, metrics::DEPTH_RANGE.0, metrics::DEPTH_RANGE.1, metrics::NORMAL_BINS, metrics::EPS
-    );
+    let figures = a.figures.clone().unwrap_or_else(|| a.out.clone());
+    std::fs::create_dir_all(&figures).with_context(|| format!("creating {}", figures.display()))?;
+    let mut md = metrics::markdown_preamble();
     let mut json = serde_json::Map::new();
     for (k, (name, cases)) in datasets.iter().enumerate() {
         eprintln!("{name}: {} cases", cases.len());
         let tag = format!("dataset{k}");
-        let reports = eval::evaluate(&methods, cases, Some((&a.out, &tag, 3)))?;
+        let reports = eval::evaluate(&methods, cases, Some((&figures, &tag, 3)))?;
         md += &metrics::markdown(name, &reports);
-        md += &format!(
-            "\nFigures: `{tag}_panel_N.png` (top: input with the hole black | {} | ground truth; bottom: |error| in the hole, 0–4 px), `{tag}_hist_*.png` (grey: true, orange: generated disparity histogram, {} bins over [{}, {}) px).\n\n",
-            methods.iter().map(|m| m.name()).collect::<Vec<_>>().join(" | "),
-            metrics::DEPTH_BINS, metrics::DEPTH_RANGE.0, metrics::DEPTH_RANGE.1
-        );
+        let names: Vec<String> = methods.iter().map(|m| m.name()).collect();
+        md += &metrics::figures_caption(&tag, &names);
         json.insert(name.clone(), serde_json::to_value(&reports)?);
     }
     std::fs::write(

@@ -22,6 +22,45 @@ use depthfill::StereoCamera;
 /// The shipped model, relative to the working directory (the repository root).
 const DEFAULT_INPAINTER: &str = "gan:models/depthfill-urban-v1.safetensors";
 
+/// clap's view of a library enum: the same variants, converted where the command uses them,
+/// so the library carries no command-line derives.
+macro_rules! cli_enum {
+    ($name:ident => $lib:ident { $($(#[$doc:meta])* $v:ident),+ $(,)? }) => {
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+        pub(crate) enum $name {
+            $($(#[$doc])* $v),+
+        }
+        impl From<$name> for $lib {
+            fn from(v: $name) -> Self {
+                match v {
+                    $($name::$v => $lib::$v),+
+                }
+            }
+        }
+    };
+}
+
+use depthfill::geometry::MeshMode as LibMeshMode;
+use depthfill::log::ChunkCompression;
+use depthfill::synth::Split;
+
+cli_enum!(MeshArg => LibMeshMode {
+    /// No mesh.
+    None,
+    /// Two triangles per pixel quad.
+    Grid,
+    /// spade triangulation with few vertices.
+    Adaptive,
+});
+cli_enum!(CompressionArg => ChunkCompression { Zstd, Lz4, None });
+cli_enum!(SplitArg => Split { Train, Val, Test });
+cli_enum!(PngScaleArg => PngScale {
+    /// d = (p − 1) / 256 for p > 0, p = 0 invalid.
+    Cityscapes,
+    /// d = p / 256, p = 0 invalid.
+    Kitti,
+});
+
 /// Every exit status of every command: the one table (README, `--help`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(u8)]
@@ -130,10 +169,13 @@ struct EvalArgs {
     /// Output folder for results.json and results.md.
     #[arg(long, default_value = "eval")]
     out: PathBuf,
+    /// Folder for the full-size panels and histograms (default: the --out folder).
+    #[arg(long)]
+    figures: Option<PathBuf>,
     /// Synth split to evaluate on: `test` for reported figures, `val` for choosing among
     /// checkpoints without looking at the test scenes.
     #[arg(long, value_enum, default_value = "test")]
-    split: depthfill::synth::Split,
+    split: SplitArg,
     /// Synth scenes (test: seeds 2000000.., val: 1000000..) and frames per scene.
     #[arg(long, default_value_t = 8)]
     synth_scenes: usize,
@@ -207,7 +249,7 @@ struct SynthArgs {
     #[arg(long)]
     dataset: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "train")]
-    split: depthfill::synth::Split,
+    split: SplitArg,
     #[arg(long, default_value_t = 30)]
     frames: usize,
     #[arg(long, default_value_t = 1024)]
@@ -278,7 +320,7 @@ struct CommonArgs {
     fill_invalid: bool,
     /// Scale of 16-bit disparity (PNG files, 16UC1 images).
     #[arg(long, value_enum, default_value = "kitti")]
-    png_scale: PngScale,
+    png_scale: PngScaleArg,
     /// Label ids that form the mask in 16-bit instance/label images (default: any non-zero).
     #[arg(long, value_delimiter = ',')]
     mask_labels: Vec<u16>,
@@ -320,7 +362,7 @@ struct RunArgs {
     allow_unmasked: bool,
     /// Meshing: none, grid (two triangles per pixel quad) or adaptive (spade, few vertices).
     #[arg(long, value_enum, default_value = "adaptive")]
-    mesh: MeshMode,
+    mesh: MeshArg,
     /// Rerun recording file.
     #[arg(long, default_value = "depthfill.rrd", conflicts_with_all = ["spawn", "connect"])]
     rrd: PathBuf,
@@ -341,7 +383,7 @@ struct RunArgs {
     out_prefix: String,
     /// Chunk compression of the output MCAP (lz4: faster, larger files).
     #[arg(long, value_enum, default_value = "zstd")]
-    compression: depthfill::log::ChunkCompression,
+    compression: CompressionArg,
     /// Folder for one PLY point cloud (and mesh) per frame.
     #[arg(long)]
     ply_dir: Option<PathBuf>,

@@ -190,6 +190,29 @@ impl Accumulator {
 }
 
 /// Markdown table of reports for one dataset.
+/// The report's heading and the conventions its numbers depend on.
+pub fn markdown_preamble() -> String {
+    format!(
+        "## Evaluation\n\nHole pixels with ground truth only. Disparity histograms: {} bins over \
+         [{}, {}) px; normal histograms: {} bins over [−1, 1] for x and y; ε = {:e}; log base 2. \
+         VE = mean |n_gen − n_true| per component.\n\n",
+        DEPTH_BINS, DEPTH_RANGE.0, DEPTH_RANGE.1, NORMAL_BINS, EPS
+    )
+}
+
+/// What the figures of one dataset (`tag`) show, with the methods in their column order.
+pub fn figures_caption(tag: &str, methods: &[String]) -> String {
+    format!(
+        "\nFigures: `{tag}_panel_N.png` (top: input with the hole black | {} | ground truth; \
+         bottom: |error| in the hole, 0–4 px), `{tag}_hist_*.png` (grey: true, orange: generated \
+         disparity histogram, {} bins over [{}, {}) px).\n\n",
+        methods.join(" | "),
+        DEPTH_BINS,
+        DEPTH_RANGE.0,
+        DEPTH_RANGE.1
+    )
+}
+
 pub fn markdown(dataset: &str, reports: &[Report]) -> String {
     let mut s = format!(
         "### {dataset}\n\n| method | pixels | MSE px² | MSE (0–255) | MAE px | bad-2 | VE | depth JS | depth W1 | depth HI | surface JS | surface KL | surface W1 | surface HI | surface corr | s/case |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"

@@ -14,7 +14,7 @@ use spade::{DelaunayTriangulation, Point2, Triangulation};
 use crate::calib::StereoCamera;
 use crate::disparity::{Disparity, Mask};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum MeshMode {
     None,
     Grid,

@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 
 /// Chunk compression of a written log. zstd is the ROS 2 default; lz4 compresses about
 /// three times faster into larger files; every MCAP reader handles all three.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum ChunkCompression {
     #[default]
     Zstd,

@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 use crate::log::ros2::{self, Header, Time};
 
 /// Seeds of the dataset splits are offset so they never overlap: scene seed = offset + `--seed`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum Split {
     Train,
     Val,
