@@ -114,15 +114,19 @@ impl Grid<u8> {
 
 pub fn check_size(width: usize, height: usize, what: &str) -> Result<()> {
     if width == 0 || height == 0 {
-        return Err(Error::Invalid(format!(
-            "{what}: empty image {width}×{height}"
-        )));
+        return Err(Error::ImageSize {
+            what: what.to_string(),
+            size: (width, height),
+            reason: "is empty".into(),
+        });
     }
     match width.checked_mul(height) {
         Some(n) if n <= MAX_PIXELS => Ok(()),
-        _ => Err(Error::Invalid(format!(
-            "{what}: image {width}×{height} exceeds the limit of {MAX_PIXELS} pixels"
-        ))),
+        _ => Err(Error::ImageSize {
+            what: what.to_string(),
+            size: (width, height),
+            reason: format!("exceeds the limit of {MAX_PIXELS} pixels"),
+        }),
     }
 }
 

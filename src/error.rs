@@ -57,6 +57,64 @@ pub enum Error {
         path: PathBuf,
         err: Box<Error>,
     },
+    /// A topic flag naming a topic the log does not have.
+    #[error("topic {topic} is not in the log; it has: {available}")]
+    TopicNotInLog { topic: String, available: String },
+    /// Several topics fit a role and no flag chose one.
+    #[error("several {role} topics in the log: {}; choose one with {flag}", candidates.join(", "))]
+    AmbiguousTopic {
+        role: &'static str,
+        candidates: Vec<String>,
+        flag: &'static str,
+    },
+    /// A topic flag naming a topic of a type that cannot fill its role.
+    #[error("{flag} {topic} carries {schema}, not {expected}")]
+    TopicType {
+        flag: &'static str,
+        topic: String,
+        schema: String,
+        expected: &'static str,
+    },
+    #[error("no disparity topic found (stereo_msgs/msg/DisparityImage, or an image topic named *disp*); the log has: {available}")]
+    NoDisparityTopic { available: String },
+    /// Two images that must agree in size do not.
+    #[error("{what} is {}×{}, {other} is {}×{}", got.0, got.1, expected.0, expected.1)]
+    SizeMismatch {
+        what: &'static str,
+        got: (usize, usize),
+        other: &'static str,
+        expected: (usize, usize),
+    },
+    /// An image size that is empty or beyond the pixel limit.
+    #[error("{what}: image {}×{} {reason}", size.0, size.1)]
+    ImageSize {
+        what: String,
+        size: (usize, usize),
+        reason: String,
+    },
+    /// An error about one log as a whole (its topics, say).
+    #[error("{}: {err}", path.display())]
+    Log { path: PathBuf, err: Box<Error> },
+    /// A chunk of a log that could not be read; reading goes on after it.
+    #[error("{}: chunk at byte {offset} skipped: {}", path.display(), with_cause(err))]
+    DamagedChunk {
+        path: PathBuf,
+        offset: u64,
+        err: mcap::McapError,
+    },
+    /// A run that failed after writing: existing outputs are untouched, and what it wrote is
+    /// kept in `partial`.
+    #[error(
+        "{err}; existing outputs are untouched, what this run wrote is in {}",
+        list_paths(partial)
+    )]
+    RunFailed {
+        err: Box<Error>,
+        partial: Vec<PathBuf>,
+    },
+    /// A pipeline stage that could not start or ended abnormally.
+    #[error("the {stage} stage {msg}")]
+    Stage { stage: &'static str, msg: String },
     /// Training without candle's second-order gradient mode, which the gradient penalty needs.
     #[error(
         "training needs CANDLE_GRAD_DO_NOT_DETACH=1 in the environment before any thread \
@@ -81,6 +139,13 @@ fn with_cause(e: &dyn std::error::Error) -> String {
         cause = c.source();
     }
     s
+}
+
+fn list_paths(ps: &[PathBuf]) -> String {
+    ps.iter()
+        .map(|p| p.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 impl Error {

@@ -277,8 +277,11 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let (mut outputs, summary_file) = stage_outputs(&opts)?;
     let reader = LogReader::open(&opts.input)?;
     let channels = reader.channels();
-    let assembler = Assembler::new(opts.assembler.clone(), channels.as_deref())
-        .map_err(|e| Error::Invalid(format!("{}: {e}", opts.input.display())))?;
+    let assembler =
+        Assembler::new(opts.assembler.clone(), channels.as_deref()).map_err(|e| Error::Log {
+            path: opts.input.clone(),
+            err: Box::new(e),
+        })?;
     let expected = channels.as_ref().and_then(|chs| {
         let t = assembler.disparity_topic()?;
         chs.iter().find(|c| c.topic == t)?.message_count
@@ -291,18 +294,20 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let stop = opts.stop.clone();
     let max_frames = opts.max_frames;
     let path = opts.input.clone();
-    let spawn_err =
-        |what: &str, e: std::io::Error| Error::Invalid(format!("cannot start {what}: {e}"));
+    let spawn_err = |stage: &'static str, e: std::io::Error| Error::Stage {
+        stage,
+        msg: format!("could not start: {e}"),
+    };
     let reader_thread = std::thread::Builder::new()
         .name("read".into())
         .spawn(move || read_stage(reader, assembler, tx_frames, stop, max_frames, path))
-        .map_err(|e| spawn_err("the reader thread", e))?;
+        .map_err(|e| spawn_err("reader", e))?;
     let inpainter = opts.inpainter.clone();
     let fill_invalid = opts.fill_invalid;
     let inpaint_thread = std::thread::Builder::new()
         .name("inpaint".into())
         .spawn(move || inpaint_stage(rx_frames, tx_filled, inpainter, fill_invalid))
-        .map_err(|e| spawn_err("the inpaint thread", e))?;
+        .map_err(|e| spawn_err("inpaint", e))?;
     let (mesh_mode, mesh_cfg) = (opts.mesh, opts.mesh_config);
     // Geometry's parallel loops get their own pool of half the workers: in the shared pool
     // they queued behind GAN regions, and the stages already overlap one another.
@@ -310,11 +315,14 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         .num_threads((rayon::current_num_threads() / 2).max(1))
         .thread_name(|i| format!("geometry-{i}"))
         .build()
-        .map_err(|e| Error::Invalid(format!("cannot start geometry workers: {e}")))?;
+        .map_err(|e| Error::Stage {
+            stage: "geometry",
+            msg: format!("could not start its workers: {e}"),
+        })?;
     let geo_thread = std::thread::Builder::new()
         .name("geometry".into())
         .spawn(move || geo_pool.install(|| geometry_stage(rx_filled, tx_geo, mesh_mode, mesh_cfg)))
-        .map_err(|e| spawn_err("the geometry thread", e))?;
+        .map_err(|e| spawn_err("geometry", e))?;
 
     let mut progress = opts.progress;
     let mut done = 0u64;
@@ -426,14 +434,10 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         return Err(if partial.is_empty() {
             e
         } else {
-            Error::Invalid(format!(
-                "{e}; existing outputs are untouched, what this run wrote is in {}",
-                partial
-                    .iter()
-                    .map(|p| p.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ))
+            Error::RunFailed {
+                err: Box::new(e),
+                partial,
+            }
         });
     }
     summary.log_error = reader_report.log_error;
@@ -463,10 +467,11 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     Ok(summary)
 }
 
-fn thread_panicked(stage: &str) -> Error {
-    Error::Invalid(format!(
-        "the {stage} stage panicked (a bug: please report it)"
-    ))
+fn thread_panicked(stage: &'static str) -> Error {
+    Error::Stage {
+        stage,
+        msg: "panicked (a bug: please report it)".into(),
+    }
 }
 
 /// Recent header stamps, to notice duplicates; bounded, since a log's stamps mostly grow.
@@ -544,7 +549,11 @@ fn read_stage(
         match msg {
             Ok(m) => assembler.push(&m),
             Err(fault) if fault.skipped_chunk.is_some() => {
-                let error = Error::Invalid(format!("{}: {fault}", path.display()));
+                let error = Error::DamagedChunk {
+                    path: path.clone(),
+                    offset: fault.skipped_chunk.unwrap_or_default(),
+                    err: fault.err,
+                };
                 if tx
                     .send(Item::Skipped {
                         reason: SkipReason::DamagedChunk,

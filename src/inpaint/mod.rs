@@ -101,10 +101,12 @@ pub fn resolve_model(path: &str) -> std::path::PathBuf {
 /// Checks that disparity and hole agree in size.
 pub(crate) fn check_inputs(d: &Disparity, hole: &Mask) -> Result<()> {
     if !d.same_size(hole) {
-        return Err(Error::Invalid(format!(
-            "hole mask is {}×{}, disparity is {}×{}",
-            hole.width, hole.height, d.width, d.height
-        )));
+        return Err(Error::SizeMismatch {
+            what: "hole mask",
+            got: (hole.width, hole.height),
+            other: "disparity",
+            expected: (d.width, d.height),
+        });
     }
     Ok(())
 }

@@ -132,8 +132,8 @@ fn unreadable_image_role(c: &ChannelInfo) -> Option<&'static str> {
 fn pick(
     channels: &[ChannelInfo],
     score: fn(&ChannelInfo) -> u8,
-    what: &str,
-    flag: &str,
+    what: &'static str,
+    flag: &'static str,
 ) -> Result<Option<String>> {
     let best = channels.iter().map(score).max().unwrap_or(0);
     if best == 0 {
@@ -146,10 +146,11 @@ fn pick(
         .collect();
     tops.dedup();
     if tops.len() > 1 {
-        return Err(Error::Invalid(format!(
-            "several {what} topics in the log: {}; choose one with {flag}",
-            tops.join(", ")
-        )));
+        return Err(Error::AmbiguousTopic {
+            role: what,
+            candidates: tops.iter().map(|t| t.to_string()).collect(),
+            flag,
+        });
     }
     Ok(Some(tops[0].to_string()))
 }
@@ -271,10 +272,10 @@ impl Assembler {
                 .chain(cfg.topics.camera_info.iter())
             {
                 if !exists(t) {
-                    return Err(Error::Invalid(format!(
-                        "topic {t} is not in the log; it has: {}",
-                        list()
-                    )));
+                    return Err(Error::TopicNotInLog {
+                        topic: t.clone(),
+                        available: list(),
+                    });
                 }
             }
             let schema_of = |t: &str| {
@@ -285,26 +286,29 @@ impl Assembler {
             if let Some(t) = &disparity_topic {
                 let schema = schema_of(t);
                 if schema != ros2::DISPARITY_NAME && !is_image_schema(schema) {
-                    return Err(Error::Invalid(format!(
-                        "--disparity-topic {t} carries {schema}, not a disparity image (stereo_msgs/msg/DisparityImage, sensor_msgs/msg/Image or foxglove.RawImage)"
-                    )));
+                    return Err(Error::TopicType {
+                        flag: "--disparity-topic",
+                        topic: t.clone(),
+                        schema: schema.to_string(),
+                        expected: "a disparity image (stereo_msgs/msg/DisparityImage, sensor_msgs/msg/Image or foxglove.RawImage)",
+                    });
                 }
             }
             if let Some(t) = &mask_topic {
                 let schema = schema_of(t);
                 if !is_image_schema(schema) {
-                    return Err(Error::Invalid(format!(
-                        "--mask-topic {t} carries {schema}, not a mask image (sensor_msgs/msg/Image or foxglove.RawImage)"
-                    )));
+                    return Err(Error::TopicType {
+                        flag: "--mask-topic",
+                        topic: t.clone(),
+                        schema: schema.to_string(),
+                        expected: "a mask image (sensor_msgs/msg/Image or foxglove.RawImage)",
+                    });
                 }
             }
             if disparity_topic.is_none() {
                 disparity_topic = pick(chs, disparity_score, "disparity", "--disparity-topic")?;
                 if disparity_topic.is_none() {
-                    return Err(Error::Invalid(format!(
-                        "no disparity topic found (stereo_msgs/msg/DisparityImage, or an image topic named *disp*); the log has: {}",
-                        list()
-                    )));
+                    return Err(Error::NoDisparityTopic { available: list() });
                 }
             }
             if mask_topic.is_none() {
