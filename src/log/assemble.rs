@@ -1108,6 +1108,58 @@ mod tests {
         assert_eq!(d.data, vec![0.0, 9.0, 0.0, 0.0]);
     }
 
+    fn camera(topic: &str, frame_id: &str, fx: f64, baseline: f64, right: bool) -> CameraRecord {
+        let tx = if right { -fx * baseline } else { 0.0 };
+        CameraRecord {
+            topic: topic.into(),
+            frame_id: frame_id.into(),
+            p: [fx, 0.0, 8.0, tx, 0.0, fx, 4.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+            width: 16,
+            height: 8,
+        }
+    }
+
+    fn pending(topic: &str, frame_id: &str) -> Pending {
+        Pending {
+            log_time: 0,
+            stamp: 0,
+            topic: topic.into(),
+            frame_id: frame_id.into(),
+            disparity: Disparity::new(16, 8),
+            f_t: None,
+            mask: None,
+        }
+    }
+
+    #[test]
+    fn with_two_rigs_a_frame_takes_its_own_rig_by_frame_id_or_namespace_and_an_open_choice_is_an_error(
+    ) {
+        let mut a = Assembler::new(AssemblerConfig::default(), None).unwrap();
+        a.cameras = vec![
+            camera("/rig1/left/camera_info", "rig1_left", 500.0, 0.25, false),
+            camera("/rig1/right/camera_info", "rig1_right", 500.0, 0.25, true),
+            camera("/rig2/left/camera_info", "rig2_left", 800.0, 0.12, false),
+            camera("/rig2/right/camera_info", "rig2_right", 800.0, 0.12, true),
+        ];
+        // By frame_id, whatever the topic.
+        let cam = a.camera_for(&pending("/disparity", "rig2_left")).unwrap();
+        assert_eq!((cam.fx, cam.baseline), (800.0, 0.12));
+        // By namespace when the frame_id names no camera.
+        let cam = a
+            .camera_for(&pending("/rig1/stereo/disparity", ""))
+            .unwrap();
+        assert_eq!((cam.fx, cam.baseline), (500.0, 0.25));
+        // Neither: the candidates are listed.
+        let e = a
+            .camera_for(&pending("/disparity", "other"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/rig1/left/camera_info") && e.contains("/rig2/left/camera_info"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn closest_respects_the_tolerance() {
         assert_eq!(closest([100u64, 205, 300].into_iter(), 200, 10), Some(1));
