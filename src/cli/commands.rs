@@ -458,9 +458,10 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         let gt = disparity::read_pfm(&mb.join("disp0.pfm"))?;
         for side in [64usize, 128] {
             datasets.push((
+                // Named by the scene's folder, so reports do not depend on where it lies.
                 format!(
                     "{} ({} random {side}×{side} holes, seed {})",
-                    mb.display(),
+                    mb.file_name().unwrap_or(mb.as_os_str()).to_string_lossy(),
                     a.holes,
                     a.seed
                 ),
