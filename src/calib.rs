@@ -6,6 +6,8 @@
 
 use std::path::Path;
 
+use nalgebra::{Matrix3, Matrix3x4};
+
 use crate::error::{Error, Result};
 
 /// Left rectified camera of a stereo pair. Depth Z = fx·B / (d + doffs).
@@ -78,20 +80,45 @@ impl StereoCamera {
     /// From ROS projection matrices (row-major 3×4) of the left and right rectified cameras:
     /// right P[3] = −fx·B.
     pub fn from_projections(p_left: &[f64; 12], p_right: &[f64; 12]) -> Result<Self> {
-        let fx = p_left[0];
-        if fx == 0.0 {
+        // Row-major 3×4, as ROS CameraInfo and KITTI store P = K [I | t].
+        let (pl, pr) = (
+            Matrix3x4::from_row_slice(p_left),
+            Matrix3x4::from_row_slice(p_right),
+        );
+        let k = pl.fixed_view::<3, 3>(0, 0);
+        if k[(0, 0)] == 0.0 {
             return Err(Error::Calib("left projection has fx = 0".into()));
         }
         let cam = StereoCamera {
-            fx,
-            fy: p_left[5],
-            cx: p_left[2],
-            cy: p_left[6],
-            baseline: (p_left[3] - p_right[3]) / p_right[0],
-            doffs: p_right[2] - p_left[2],
+            fx: k[(0, 0)],
+            fy: k[(1, 1)],
+            cx: k[(0, 2)],
+            cy: k[(1, 2)],
+            // P[0,3] = −fx·B for the right camera of a rectified pair.
+            baseline: (pl[(0, 3)] - pr[(0, 3)]) / pr[(0, 0)],
+            doffs: pr[(0, 2)] - pl[(0, 2)],
         };
         cam.validate()?;
         Ok(cam)
+    }
+
+    /// The intrinsic matrix K of the left rectified camera, or of the right one (whose
+    /// principal point is `doffs` further right).
+    pub fn intrinsics(&self, right: bool) -> Matrix3<f64> {
+        let cx = if right { self.cx + self.doffs } else { self.cx };
+        Matrix3::new(self.fx, 0.0, cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
+    }
+
+    /// The projection P = K [I | t] of the left (t = 0) or right (t = (−B, 0, 0)) rectified
+    /// camera, in the ROS CameraInfo convention.
+    pub fn projection(&self, right: bool) -> Matrix3x4<f64> {
+        let mut p = Matrix3x4::zeros();
+        p.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&self.intrinsics(right));
+        if right {
+            p[(0, 3)] = -self.fx * self.baseline;
+        }
+        p
     }
 
     /// From a `stereo_msgs/DisparityImage`'s focal length `f` and baseline `t`; the principal
@@ -314,6 +341,35 @@ mod tests {
         let c = StereoCamera::load(&sample("ros_camera_info.yaml")).unwrap();
         assert!((c.baseline - 0.12).abs() < 1e-9, "{}", c.baseline);
         assert_eq!(c.fx, 700.0);
+    }
+
+    #[test]
+    fn a_camera_survives_its_own_projection_matrices() {
+        let cam = StereoCamera {
+            fx: 721.5,
+            fy: 720.0,
+            cx: 609.6,
+            cy: 172.9,
+            baseline: 0.54,
+            doffs: 3.0,
+        };
+        let row_major = |right| {
+            let p: [f64; 12] = cam
+                .projection(right)
+                .transpose()
+                .as_slice()
+                .try_into()
+                .unwrap();
+            p
+        };
+        let back = StereoCamera::from_projections(&row_major(false), &row_major(true)).unwrap();
+        assert!((back.baseline - cam.baseline).abs() < 1e-12, "{back:?}");
+        assert_eq!(
+            (back.fx, back.fy, back.cx, back.cy),
+            (cam.fx, cam.fy, cam.cx, cam.cy)
+        );
+        assert!((back.doffs - cam.doffs).abs() < 1e-12);
+        assert_eq!(cam.intrinsics(true)[(0, 2)], cam.cx + cam.doffs);
     }
 
     #[test]

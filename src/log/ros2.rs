@@ -268,21 +268,18 @@ pub fn camera_info_for(
     header: Header,
     right: bool,
 ) -> CameraInfo {
-    let (fx, fy, cx, cy) = (cam.fx, cam.fy, cam.cx, cam.cy);
-    let (cx_p, tx) = if right {
-        (cx + cam.doffs, -fx * cam.baseline)
-    } else {
-        (cx, 0.0)
-    };
+    // The message stores them row-major; nalgebra is column-major, so transpose first.
+    let k = cam.intrinsics(right).transpose();
+    let p = cam.projection(right).transpose();
     CameraInfo {
         header,
         height: height as u32,
         width: width as u32,
         distortion_model: "plumb_bob".into(),
         d: vec![0.0; 5],
-        k: [fx, 0.0, cx_p, 0.0, fy, cy, 0.0, 0.0, 1.0],
+        k: k.as_slice().try_into().expect("3×3"),
         r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [fx, 0.0, cx_p, tx, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        p: p.as_slice().try_into().expect("3×4"),
         binning_x: 0,
         binning_y: 0,
         roi: RegionOfInterest::default(),
