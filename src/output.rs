@@ -118,6 +118,11 @@ pub fn partial_name(path: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// Flushes a finished file to the disk before it is renamed into place.
+fn sync_file(p: &Path) -> std::io::Result<()> {
+    File::open(p)?.sync_all()
+}
+
 fn sync_dir(dir: &Path) {
     // Makes the rename durable; a folder that cannot be opened for syncing (some network
     // file systems) still has the rename, just not its durability guarantee.
@@ -193,9 +198,7 @@ impl StagedFile {
 
     fn take(&mut self) -> Result<tempfile::TempPath> {
         let temp = self.temp.take().expect("committed once");
-        File::open(&temp)
-            .and_then(|f| f.sync_all())
-            .map_err(|e| Error::io(&self.target, e))?;
+        sync_file(&temp).map_err(|e| Error::io(&self.target, e))?;
         Ok(temp)
     }
 
@@ -232,13 +235,6 @@ impl StagedFile {
     pub fn discard(mut self) {
         self.temp.take();
     }
-}
-
-/// Writes a small file through a staged temporary (summaries, single-image outputs).
-pub fn write_atomically(target: &Path, bytes: &[u8], no_clobber: bool) -> Result<()> {
-    let staged = StagedFile::new(target, no_clobber)?;
-    std::fs::write(staged.path(), bytes).map_err(|e| Error::io(target, e))?;
-    staged.commit().map(|_| ())
 }
 
 /// Name of the lock file that marks a folder in use by a run.
@@ -359,10 +355,6 @@ impl StagedDir {
         self.staging.join(name)
     }
 
-    pub fn dir(&self) -> &Path {
-        &self.dir
-    }
-
     /// The hidden folder files are written to during the run.
     pub fn staging(&self) -> &Path {
         &self.staging
@@ -382,9 +374,7 @@ impl StagedDir {
     pub fn commit(self) -> Result<usize> {
         let files = self.entries()?;
         for f in &files {
-            File::open(f)
-                .and_then(|h| h.sync_all())
-                .map_err(|e| Error::io(f, e))?;
+            sync_file(f).map_err(|e| Error::io(f, e))?;
         }
         if self.no_clobber {
             if let Some(f) = files

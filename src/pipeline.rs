@@ -135,6 +135,17 @@ enum Staged {
     None,
 }
 
+impl Staged {
+    /// Where the sink writes during the run: the temporary file, or the staging folder.
+    fn path(&self) -> &std::path::Path {
+        match self {
+            Staged::File(f) => f.path(),
+            Staged::Dir(d) => d.staging(),
+            Staged::None => std::path::Path::new(""),
+        }
+    }
+}
+
 struct Output {
     name: &'static str,
     target: PathBuf,
@@ -145,6 +156,27 @@ struct Output {
 }
 
 impl Output {
+    /// An output whose sink `make` creates (at the staged path); its error names the target.
+    fn open<S: Sink + 'static>(
+        name: &'static str,
+        target: PathBuf,
+        staged: Staged,
+        make: impl FnOnce(&Staged) -> Result<S>,
+    ) -> Result<Self> {
+        let sink = make(&staged).map_err(|e| Error::Output {
+            name,
+            path: target.clone(),
+            err: Box::new(e),
+        })?;
+        Ok(Output {
+            name,
+            target,
+            staged,
+            sink: Some(Box::new(sink)),
+            failed: false,
+        })
+    }
+
     fn fail(&mut self, err: Error) -> Error {
         self.failed = true;
         Error::Output {
@@ -186,55 +218,31 @@ fn stage_outputs(opts: &RunOptions) -> Result<(Vec<Output>, Option<output::Stage
         .transpose()?;
     let mut outputs: Vec<Output> = Vec::new();
     if let Some(t) = &opts.rerun {
-        let (staged, target, sink_target) = match t {
+        let (staged, target) = match t {
             sinks::rerun::RerunTarget::File(p) => {
-                let s = output::StagedFile::new(p, nc)?;
-                let tmp = sinks::rerun::RerunTarget::File(s.path().to_path_buf());
-                (Staged::File(s), p.clone(), tmp)
+                (Staged::File(output::StagedFile::new(p, nc)?), p.clone())
             }
-            other => (Staged::None, PathBuf::from("(viewer)"), other.clone()),
+            _ => (Staged::None, PathBuf::from("(viewer)")),
         };
-        let sink = sinks::rerun::RerunSink::new(&sink_target, opts.mesh_config.max_depth).map_err(
-            |e| Error::Output {
-                name: "rerun",
-                path: target.clone(),
-                err: Box::new(e),
-            },
-        )?;
-        outputs.push(Output {
-            name: "rerun",
-            target,
-            staged,
-            sink: Some(Box::new(sink)),
-            failed: false,
-        });
+        outputs.push(Output::open("rerun", target, staged, |s| {
+            let to = match s {
+                Staged::File(f) => sinks::rerun::RerunTarget::File(f.path().to_path_buf()),
+                _ => t.clone(),
+            };
+            sinks::rerun::RerunSink::new(&to, opts.mesh_config.max_depth)
+        })?);
     }
     if let Some(p) = &opts.out_mcap {
-        let s = output::StagedFile::new(p, nc)?;
-        let sink = sinks::mcap::McapSink::create(s.path(), &opts.out_prefix, opts.compression)
-            .map_err(|e| Error::Output {
-                name: "mcap",
-                path: p.clone(),
-                err: Box::new(e),
-            })?;
-        outputs.push(Output {
-            name: "mcap",
-            target: p.clone(),
-            staged: Staged::File(s),
-            sink: Some(Box::new(sink)),
-            failed: false,
-        });
+        let staged = Staged::File(output::StagedFile::new(p, nc)?);
+        outputs.push(Output::open("mcap", p.clone(), staged, |s| {
+            sinks::mcap::McapSink::create(s.path(), &opts.out_prefix, opts.compression)
+        })?);
     }
     if let Some(d) = &opts.ply_dir {
-        let s = output::StagedDir::new(d, nc)?;
-        let sink = sinks::ply::PlySink::new(s.staging());
-        outputs.push(Output {
-            name: "ply",
-            target: d.clone(),
-            staged: Staged::Dir(s),
-            sink: Some(Box::new(sink)),
-            failed: false,
-        });
+        let staged = Staged::Dir(output::StagedDir::new(d, nc)?);
+        outputs.push(Output::open("ply", d.clone(), staged, |s| {
+            Ok(sinks::ply::PlySink::new(s.path()))
+        })?);
     }
     Ok((outputs, summary))
 }
@@ -325,7 +333,6 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         .map_err(|e| spawn_err("geometry", e))?;
 
     let mut progress = opts.progress;
-    let mut done = 0u64;
     let mut summary = RunSummary::default();
     let mut sink_seconds = 0.0;
     let mut sink_error = None;
@@ -397,9 +404,8 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                 }
             }
         }
-        done += 1;
         if let Some(p) = progress.as_mut() {
-            p(done, expected);
+            p(summary.frames_read, expected);
         }
     }
     drop(rx_geo);
@@ -412,7 +418,8 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let geo_s = geo_thread.join().map_err(|_| thread_panicked("geometry"))?;
     for o in outputs.iter_mut() {
         let t = Instant::now();
-        let Some(sink) = o.sink.as_mut() else {
+        // Taken, so the sink is dropped (and its file closed) before the file moves.
+        let Some(mut sink) = o.sink.take() else {
             continue;
         };
         if let Err(e) = sink.finish() {
@@ -420,11 +427,8 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
             tracing::error!("{e}");
             sink_error.get_or_insert(e);
         }
+        drop(sink);
         sink_seconds += t.elapsed().as_secs_f64();
-    }
-    // Sinks close their files when dropped; the files are complete before they move.
-    for o in outputs.iter_mut() {
-        o.sink = None;
     }
     if let Some(e) = sink_error {
         let (_, partial, _) = settle(outputs, false);

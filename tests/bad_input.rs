@@ -323,11 +323,7 @@ fn interrupt_with(signal: &str) {
     assert!(clouds > 0 && clouds < 300, "{clouds} clouds");
     // The independent reader decodes every message of it.
     if let Some(py) = python() {
-        let read = json(&run_ok(
-            std::process::Command::new(&py)
-                .arg(root().join("tests/python/read_output.py"))
-                .arg(&out),
-        ));
+        let read = read_output(&py, &out);
         let points = read["topics"]["/depthfill/points"]["points"]
             .as_array()
             .unwrap()

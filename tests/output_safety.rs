@@ -337,11 +337,7 @@ fn the_output_prefix_is_normalised_to_a_ros2_name() {
             .args(["--no-rerun", "--out-prefix", "x//y/", "--out"])
             .arg(&out),
     );
-    let read = json(&run_ok(
-        Command::new(&py)
-            .arg(root().join("tests/python/read_output.py"))
-            .arg(&out),
-    ));
+    let read = read_output(&py, &out);
     let mut topics: Vec<&String> = read["topics"].as_object().unwrap().keys().collect();
     topics.sort();
     assert_eq!(

@@ -158,11 +158,7 @@ fn each_frame_takes_the_calibration_of_its_own_rig() {
     let out = dir.path().join("out.mcap");
     let r = run(&input, &["--out", out.to_str().unwrap()]);
     assert_eq!(r.code, Some(0), "{}", r.err);
-    let read = json(&run_ok(
-        Command::new(&py)
-            .arg(root().join("tests/python/read_output.py"))
-            .arg(&out),
-    ));
+    let read = read_output(&py, &out);
     let t = &read["topics"];
     // Rig 1: fx 500, B 0.25; the scene's smallest disparity is 20 px, so the farthest
     // point is at fx·B/20 = 6.25 m (rig 2's fx 800, B 0.12 would put it at 4.8 m).
@@ -182,12 +178,7 @@ fn values_a_message_calls_invalid_never_become_points_and_outputs_stay_finite() 
             &["--inpainter", inpainter, "--out", out.to_str().unwrap()],
         );
         assert_eq!(r.code, Some(0), "{}", r.err);
-        json(&run_ok(
-            Command::new(&py)
-                .arg(root().join("tests/python/read_output.py"))
-                .arg(&out),
-        ))["topics"]
-            .clone()
+        read_output(&py, &out)["topics"].clone()
     };
     // min_disparity 25: of the 64×48 scene (d = 20 + 0.05u + 0.1v, obstacle +15), only
     // pixels at or above 25 are measured; the filled obstacle adds its own points.

@@ -39,11 +39,7 @@ fn round_trip(kind: &str) {
             .arg(&summary),
     );
 
-    let read = json(&run_ok(
-        std::process::Command::new(&py)
-            .arg(root().join("tests/python/read_output.py"))
-            .arg(&out),
-    ));
+    let read = read_output(&py, &out);
     let pc = &read["topics"]["/depthfill/points"];
     assert_eq!(pc["schema"], "sensor_msgs/msg/PointCloud2");
     assert_eq!(
@@ -232,11 +228,7 @@ fn the_demo_writes_a_recording_and_an_output_log_with_the_shipped_model() {
         );
     }
     let Some(py) = python() else { return };
-    let read = json(&run_ok(
-        std::process::Command::new(&py)
-            .arg(root().join("tests/python/read_output.py"))
-            .arg(dir.path().join("demo_filled.mcap")),
-    ));
+    let read = read_output(&py, &dir.path().join("demo_filled.mcap"));
     assert_eq!(
         read["topics"]["/depthfill/points"]["points"]
             .as_array()
@@ -376,11 +368,7 @@ fn the_output_log_can_use_lz4_or_no_chunk_compression_and_stays_readable() {
     for (flag, expect) in [("lz4", "lz4"), ("none", "")] {
         let out = dir.path().join(format!("out_{flag}.mcap"));
         run_ok(row_fill_run(&log, &out).args(["--no-rerun", "--compression", flag]));
-        let read = json(&run_ok(
-            std::process::Command::new(&py)
-                .arg(root().join("tests/python/read_output.py"))
-                .arg(&out),
-        ));
+        let read = read_output(&py, &out);
         assert_eq!(
             read["chunk_compression"],
             serde_json::json!([expect]),

@@ -88,11 +88,9 @@ fn disparity_score(c: &ChannelInfo) -> u8 {
         0
     }
 }
-fn mask_score(c: &ChannelInfo) -> u8 {
-    if !is_image_schema(&c.schema_name) || is_ground_truth(&c.topic) {
-        return 0;
-    }
-    let t = c.topic.to_ascii_lowercase();
+/// How much a topic's name suggests a mask: 2 for *mask*, 1 for instance/label/seg/obstacle.
+fn mask_name_score(topic: &str) -> u8 {
+    let t = topic.to_ascii_lowercase();
     if t.contains("mask") {
         2
     } else if ["instance", "label", "seg", "obstacle"]
@@ -103,6 +101,12 @@ fn mask_score(c: &ChannelInfo) -> u8 {
     } else {
         0
     }
+}
+fn mask_score(c: &ChannelInfo) -> u8 {
+    if !is_image_schema(&c.schema_name) || is_ground_truth(&c.topic) {
+        return 0;
+    }
+    mask_name_score(&c.topic)
 }
 
 /// For an image topic of a type depthfill does not read (compressed images, say) whose name
@@ -115,13 +119,9 @@ fn unreadable_image_role(c: &ChannelInfo) -> Option<&'static str> {
     {
         return None;
     }
-    let t = c.topic.to_ascii_lowercase();
-    if ["mask", "instance", "label", "seg", "obstacle"]
-        .iter()
-        .any(|k| t.contains(k))
-    {
+    if mask_name_score(&c.topic) > 0 {
         Some("mask")
-    } else if t.contains("disp") {
+    } else if c.topic.to_ascii_lowercase().contains("disp") {
         Some("disparity")
     } else {
         None
@@ -314,11 +314,13 @@ impl Assembler {
             if mask_topic.is_none() {
                 mask_topic = pick(chs, mask_score, "mask", "--mask-topic")?;
             }
-            for c in chs.iter().filter(|c| unreadable_image_role(c).is_some()) {
+            for (c, role) in chs
+                .iter()
+                .filter_map(|c| Some((c, unreadable_image_role(c)?)))
+            {
                 tracing::warn!(
-                    "topic {} looks like a {} but carries {}, which depthfill does not read; it is ignored",
+                    "topic {} looks like a {role} but carries {}, which depthfill does not read; it is ignored",
                     c.topic,
-                    unreadable_image_role(c).unwrap_or_default(),
                     c.schema_name
                 );
             }
@@ -702,13 +704,8 @@ impl Assembler {
         }
     }
 
-    fn buffered_bytes(&self) -> usize {
-        let frames: usize = self
-            .pending
-            .iter()
-            .map(|p| p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len()))
-            .sum();
-        frames + self.masks.iter().map(|m| m.mask.data.len()).sum::<usize>()
+    fn pending_bytes(p: &Pending) -> usize {
+        p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len())
     }
 
     /// Emits pending frames, in stamp order, once their mask is known or cannot come any more
@@ -718,13 +715,16 @@ impl Assembler {
         let now = self.newest_log_time;
         let expired = |log_time: u64| now > log_time.saturating_add(window);
         let no_masks = self.mask_topic.is_none() && !self.discovered;
+        // Bytes held for pairing, counted once and kept up to date as items leave.
+        let mut held: usize = self.pending.iter().map(Self::pending_bytes).sum::<usize>()
+            + self.masks.iter().map(|m| m.mask.data.len()).sum::<usize>();
         while let Some(front) = self.pending.front() {
             // A mask with the very same stamp cannot be bettered.
             let exact = front
                 .mask
                 .as_ref()
                 .is_some_and(|(ms, _)| *ms == front.stamp);
-            let full = self.buffered_bytes() > PAIR_BUFFER_BYTES;
+            let full = held > PAIR_BUFFER_BYTES;
             if !(all || no_masks || exact || expired(front.log_time) || full) {
                 break;
             }
@@ -738,13 +738,15 @@ impl Assembler {
                 );
             }
             let p = self.pending.pop_front().expect("front exists");
+            held -= Self::pending_bytes(&p);
             let ev = self.make_frame(p);
             self.out.push_back(ev);
         }
         while let Some(m) = self.masks.front() {
-            if !(all || expired(m.log_time) || self.buffered_bytes() > PAIR_BUFFER_BYTES) {
+            if !(all || expired(m.log_time) || held > PAIR_BUFFER_BYTES) {
                 break;
             }
+            held -= m.mask.data.len();
             self.masks.pop_front();
         }
     }

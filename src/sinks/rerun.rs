@@ -47,7 +47,6 @@ pub struct RerunSink {
     /// Frames and estimated bytes logged since the last flush.
     pending_frames: u64,
     pending_bytes: usize,
-    frames: u64,
     /// The last pinhole logged, as (fx, fy, cx, cy, width, height).
     pinhole: Option<[f32; 6]>,
     /// Depths beyond this (m) are left out of the pictures, as they are of the points and meshes;
@@ -174,7 +173,6 @@ impl RerunSink {
             file,
             pending_frames: 0,
             pending_bytes: 0,
-            frames: 0,
             pinhole: None,
             max_depth,
         })
@@ -436,7 +434,6 @@ impl Sink for RerunSink {
             )
             .map_err(rerr)?;
         }
-        self.frames += 1;
         self.pending_frames += 1;
         self.pending_bytes += logged_bytes(p);
         if self.pending_frames >= FLUSH_MAX_FRAMES

@@ -63,6 +63,16 @@ pub fn run_ok(cmd: &mut Command) -> Output {
     out
 }
 
+/// What the independent Python reader (`tests/python/read_output.py`) decodes of an output
+/// MCAP: per topic, stamps, point counts, filled flags, depths, and the camera's P.
+pub fn read_output(py: &Path, mcap: &Path) -> serde_json::Value {
+    json(&run_ok(
+        Command::new(py)
+            .arg(root().join("tests/python/read_output.py"))
+            .arg(mcap),
+    ))
+}
+
 pub fn json(out: &Output) -> serde_json::Value {
     serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
