@@ -571,7 +571,8 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
         json!({ format!("peak_rss_mib_{small_short}_frames"): ra,
                 format!("peak_rss_mib_{small_long}_frames"): rb,
                 "long_over_short": rb / ra.max(1e-9),
-                "bytes_per_frame": (rb - ra) * 1048576.0 / (small_long as f64 - small_short as f64).max(1.0) }),
+                "bytes_per_frame": (rb - ra) * 1048576.0
+                    / (small_long as f64 - small_short as f64).max(1.0) }),
     );
     Ok(Value::Object(out))
 }

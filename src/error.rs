@@ -75,7 +75,10 @@ pub enum Error {
         schema: String,
         expected: &'static str,
     },
-    #[error("no disparity topic found (stereo_msgs/msg/DisparityImage, or an image topic named *disp*); the log has: {available}")]
+    #[error(
+        "no disparity topic found (stereo_msgs/msg/DisparityImage, or an image topic named \
+         *disp*); the log has: {available}"
+    )]
     NoDisparityTopic { available: String },
     /// Two images that must agree in size do not.
     #[error("{what} is {}×{}, {other} is {}×{}", got.0, got.1, expected.0, expected.1)]

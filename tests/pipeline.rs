@@ -102,6 +102,17 @@ fn round_trip(kind: &str) {
         .count();
     assert_eq!(views, 4, "one 3-D and three 2-D views in the blueprint");
     assert!(text.contains("BlueprintActivationCommand"));
+    assert!(
+        text.contains("EyeControls3D:position") && text.contains("EyeControls3D:look_target"),
+        "the 3-D view opens at a set eye"
+    );
+    for entity in ["/world/points/measured", "/world/points/generated"] {
+        assert!(
+            text.lines()
+                .any(|l| l.contains(entity) && l.contains("Points3D:positions")),
+            "{entity} holds points"
+        );
+    }
 }
 
 #[test]

@@ -119,8 +119,8 @@ depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out fi
     /// Inpaint one disparity image (PFM or PNG) with a mask image.
     #[command(after_help = "Examples:\n  \
 depthfill inpaint --disparity disp0.pfm --mask mask.png --out filled.pfm\n  \
-depthfill inpaint --disparity disp.png --png-scale cityscapes --mask labels.png --mask-labels 26,27 \\\n      \
---out filled.png --calib camera.json --ply filled.ply")]
+depthfill inpaint --disparity disp.png --png-scale cityscapes --mask labels.png \\\n      \
+--mask-labels 26,27 --out filled.png --calib camera.json --ply filled.ply")]
     Inpaint(InpaintArgs),
     /// Render procedural urban stereo sequences with exact ground truth behind the obstacles.
     #[command(after_help = "Examples:\n  \
@@ -143,7 +143,8 @@ Middlebury PFMs (random rectangle and stroke holes, original values as ground tr
     /// Compare inpainters on the same holes with the paper's metrics (JSON + Markdown).
     #[command(after_help = "Examples:\n  \
 depthfill eval --out eval/\n  \
-depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic --middlebury path/to/middlebury/Motorcycle\n\n\
+depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic \\\n      \
+--middlebury path/to/middlebury/Motorcycle\n\n\
 Datasets: the synth test split (obstacle masks, exact hidden background) and, with --middlebury, \
 seeded random 64×64 and 128×128 holes over valid ground truth.")]
     Eval(EvalArgs),
@@ -163,7 +164,10 @@ struct EvalArgs {
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "gan:models/depthfill-urban-v1.safetensors,classical:harmonic,classical:telea,classical:row"
+        default_value = concat!(
+            "gan:models/depthfill-urban-v1.safetensors,",
+            "classical:harmonic,classical:telea,classical:row"
+        )
     )]
     methods: Vec<InpainterSpec>,
     /// Output folder for results.json and results.md.

@@ -215,13 +215,30 @@ pub fn figures_caption(tag: &str, methods: &[String]) -> String {
 
 pub fn markdown(dataset: &str, reports: &[Report]) -> String {
     let mut s = format!(
-        "### {dataset}\n\n| method | pixels | MSE px² | MSE (0–255) | MAE px | bad-2 | VE | depth JS | depth W1 | depth HI | surface JS | surface KL | surface W1 | surface HI | surface corr | s/case |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "### {dataset}\n\n| method | pixels | MSE px² | MSE (0–255) | MAE px | bad-2 | VE | \
+         depth JS | depth W1 | depth HI | surface JS | surface KL | surface W1 | surface HI | \
+         surface corr | s/case |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for r in reports {
         s += &format!(
-            "| {} | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.4} | {:.4} | {:.3} | {:.3} | {:.4} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} |\n",
-            r.method, r.pixels, r.mse_px2, r.mse_255, r.mae_px, r.bad2, r.ve, r.depth.js, r.depth.wasserstein, r.depth.intersection,
-            r.surface.js, r.surface.kl, r.surface.wasserstein, r.surface.intersection, r.surface.correlation, r.seconds_per_case
+            "| {} | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.4} | {:.4} | {:.3} | {:.3} | {:.4} | \
+             {:.4} | {:.4} | {:.3} | {:.3} | {:.3} |\n",
+            r.method,
+            r.pixels,
+            r.mse_px2,
+            r.mse_255,
+            r.mae_px,
+            r.bad2,
+            r.ve,
+            r.depth.js,
+            r.depth.wasserstein,
+            r.depth.intersection,
+            r.surface.js,
+            r.surface.kl,
+            r.surface.wasserstein,
+            r.surface.intersection,
+            r.surface.correlation,
+            r.seconds_per_case
         );
     }
     s

@@ -65,7 +65,8 @@ impl std::str::FromStr for InpainterSpec {
             Some(("classical", "telea")) => Ok(InpainterSpec::Telea),
             Some(("gan", path)) if !path.is_empty() => Ok(InpainterSpec::Gan(path.into())),
             _ => Err(format!(
-                "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, classical:row, classical:telea or none"
+                "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, \
+                 classical:row, classical:telea or none"
             )),
         }
     }

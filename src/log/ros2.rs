@@ -165,8 +165,10 @@ const SEP: &str =
 
 const HEADER_DEPS: &str = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
 const TIME_DEF: &str = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
-const ROI_DEF: &str = "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n";
-const IMAGE_BODY: &str = "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n";
+const ROI_DEF: &str = "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\n\
+                       uint32 height\nuint32 width\nbool do_rectify\n";
+const IMAGE_BODY: &str = "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n\
+                          uint8 is_bigendian\nuint32 step\nuint8[] data\n";
 
 pub const IMAGE_NAME: &str = "sensor_msgs/msg/Image";
 pub const DISPARITY_NAME: &str = "stereo_msgs/msg/DisparityImage";
@@ -181,7 +183,8 @@ pub fn disparity_schema() -> String {
     format!(
         "std_msgs/Header header\nsensor_msgs/Image image\nfloat32 f\nfloat32 t\n\
          sensor_msgs/RegionOfInterest valid_window\nfloat32 min_disparity\nfloat32 max_disparity\n\
-         float32 delta_d\n{SEP}{HEADER_DEPS}{SEP}{TIME_DEF}{SEP}MSG: sensor_msgs/Image\n{IMAGE_BODY}{SEP}{ROI_DEF}"
+         float32 delta_d\n{SEP}{HEADER_DEPS}{SEP}{TIME_DEF}{SEP}MSG: sensor_msgs/Image\n\
+         {IMAGE_BODY}{SEP}{ROI_DEF}"
     )
 }
 

@@ -19,7 +19,8 @@ pub fn write_cloud(path: &Path, c: &Cloud) -> Result<()> {
     write!(
         f,
         "ply\nformat binary_little_endian 1.0\ncomment depthfill point cloud (camera optical frame, metres)\n\
-         element vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar filled\nend_header\n",
+         element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
+         property uchar filled\nend_header\n",
         c.len()
     )
     .map_err(io)?;

@@ -4,20 +4,17 @@
 //! ```text
 //! world                      view coordinates RDF (x right, y down, z forward)
 //! world/camera               pinhole of the left rectified camera (logged when it changes)
-//! world/camera/depth/input   measured depth (m), obstacles removed = holes; under the
-//!                            pinhole the viewer also shows it in 3-D as the measured points
+//! world/camera/depth/input   measured depth (m), obstacles removed = holes
 //! world/camera/depth/filled  depth after inpainting
 //! world/camera/mask          obstacle mask (segmentation)
 //! world/camera/normals       surface normals of the filled disparity (RGB)
-//! world/points/filled        reconstructed points (orange)
-//! world/mesh                 triangulated surface
+//! world/points/measured      measured points, coloured by depth (class ids of a depth ramp)
+//! world/points/generated     inpainted points (magenta)
+//! world/mesh                 triangulated surface, generated vertices magenta
 //! ```
 //!
-//! The recording opens in the layout of [`default_layout`].
-//!
-//! The measured points are not logged a second time as `Points3D`: the depth image already
-//! carries them at 4 bytes a pixel against 12 + colour, and the viewer back-projects it
-//! through the pinhole.
+//! The recording opens in the layout of [`send_layout`], its 3-D eye behind and above the
+//! camera.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -82,47 +79,141 @@ fn batcher() -> rerun::log::ChunkBatcherConfig {
 
 /// The viewer's layout: the 3-D scene beside one 2-D view per picture. The viewer's own
 /// heuristic stacks every image under the pinhole into one view, where the top layer hides
-/// the rest.
-fn default_layout() -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{Blueprint, Horizontal, Spatial2DView, Spatial3DView, Vertical};
-    let picture = |name: &str, contents: &[&str]| {
-        Spatial2DView::new(name)
-            .with_origin("world/camera")
-            .with_contents(contents.iter().map(|c| format!("+ /world/camera/{c}")))
-            .into()
+/// the rest, and its default 3-D eye looks down on the scene from far away.
+///
+/// The SDK's `Blueprint` builder cannot set a view's eye, so the blueprint archetypes are
+/// logged here directly, to a blueprint stream of their own, under fixed view ids.
+fn send_layout(rec: &RecordingStream) -> Result<()> {
+    use rerun::blueprint::components::{
+        ColumnShare, ContainerKind, IncludedContent, QueryExpression, RootContainer, ViewClass,
     };
-    Blueprint::new(
-        Horizontal::new([
-            Spatial3DView::new("scene: measured depth, filled points, mesh")
-                .with_origin("world")
-                .into(),
-            Vertical::new([
-                picture("input depth and obstacle mask", &["depth/input", "mask"]),
-                picture("filled depth", &["depth/filled"]),
-                picture("surface normals of the filled disparity", &["normals"]),
-            ])
-            .into(),
-        ])
-        .with_column_shares([3.0, 2.0]),
-    )
+    use rerun::external::re_log_types::BlueprintActivationCommand;
+    use rerun::external::re_sdk_types::blueprint::archetypes::{
+        ContainerBlueprint, EyeControls3D, ViewBlueprint, ViewContents, ViewportBlueprint,
+    };
+
+    let (bp, storage) = rerun::RecordingStreamBuilder::new("depthfill")
+        .blueprint()
+        .memory()
+        .map_err(rerr)?;
+    // The viewer finds blueprint data on this timeline.
+    bp.set_time_sequence("blueprint", 0);
+    let id = |n: u128| uuid::Uuid::from_u128(LAYOUT_ID_BASE + n);
+    let view = |n: u128, class: &str, name: &str, origin: &str, contents: Vec<String>| {
+        let path = format!("view/{}", id(n));
+        bp.log(
+            format!("{path}/ViewContents"),
+            &ViewContents::new(contents.into_iter().map(|q| QueryExpression(q.into()))),
+        )?;
+        bp.log(
+            path.as_str(),
+            &ViewBlueprint::new(ViewClass(class.into()))
+                .with_display_name(name)
+                .with_space_origin(origin),
+        )?;
+        Ok::<_, rerun::RecordingStreamError>(IncludedContent(path.into()))
+    };
+    let container = |n: u128, kind: ContainerKind, contents: Vec<IncludedContent>| {
+        let path = format!("container/{}", id(n));
+        let mut arch = ContainerBlueprint::new(kind).with_contents(contents);
+        if kind == ContainerKind::Horizontal {
+            arch = arch.with_col_shares([ColumnShare(3.0.into()), ColumnShare(2.0.into())]);
+        }
+        bp.log(path.as_str(), &arch)?;
+        Ok::<_, rerun::RecordingStreamError>(IncludedContent(path.into()))
+    };
+    let picture = |n: u128, name: &str, contents: &[&str]| {
+        let contents = contents.iter().map(|c| format!("+ /world/camera/{c}"));
+        view(n, "2D", name, "/world/camera", contents.collect())
+    };
+    (|| {
+        // The depth pictures stay out of the 3-D view: the measured points are an entity of
+        // their own there.
+        let scene = view(
+            1,
+            "3D",
+            "scene: measured and generated points, mesh",
+            "/world",
+            ["+ $origin/**", "- /world/camera/**", "+ /world/camera"]
+                .map(String::from)
+                .to_vec(),
+        )?;
+        // In the camera's optical frame (x right, y down, z forward): behind and above the
+        // camera, looking down the road.
+        bp.log(
+            format!("view/{}/EyeControls3D", id(1)),
+            &EyeControls3D::new()
+                .with_position([0.0, -4.0, -8.0])
+                .with_look_target([0.0, 1.0, 15.0])
+                .with_eye_up([0.0, -1.0, 0.0]),
+        )?;
+        let pictures = vec![
+            picture(2, "input depth and obstacle mask", &["depth/input", "mask"])?,
+            picture(3, "filled depth", &["depth/filled"])?,
+            picture(4, "surface normals of the filled disparity", &["normals"])?,
+        ];
+        let column = container(5, ContainerKind::Vertical, pictures)?;
+        container(6, ContainerKind::Horizontal, vec![scene, column])?;
+        bp.log(
+            "viewport",
+            &ViewportBlueprint::new().with_root_container(RootContainer(id(6).into())),
+        )
+    })()
+    .map_err(rerr)?;
+    bp.flush_blocking().map_err(rerr)?;
+    let msgs = storage.take();
+    let blueprint_id = match msgs.first() {
+        Some(m) => m.store_id().clone(),
+        None => return Err(Error::Rerun("empty blueprint".into())),
+    };
+    rec.send_blueprint(
+        msgs,
+        BlueprintActivationCommand {
+            blueprint_id,
+            make_active: true,
+            make_default: true,
+        },
+    );
+    Ok(())
+}
+
+/// Ids of the layout's containers and views (any fixed UUIDs would do).
+const LAYOUT_ID_BASE: u128 = 0xd3f7_0000_0000_4000_8000_0000_0000_0000;
+
+/// Measured points are coloured by depth through this many bins of a turbo ramp, as class ids
+/// of an annotation context: 2 bytes a point instead of 4 for a colour.
+const DEPTH_BINS: u16 = 256;
+
+/// The depth bins' colours and labels, over [0, max_depth].
+fn depth_classes(max_depth: f32) -> rerun::AnnotationContext {
+    rerun::AnnotationContext::new((0..DEPTH_BINS).map(
+        |b| -> rerun::datatypes::ClassDescriptionMapElem {
+            let t = (b as f64 + 0.5) / DEPTH_BINS as f64;
+            let c = colorous::TURBO.eval_continuous(t);
+            let label = format!("measured, {:.1} m", t * max_depth as f64);
+            (b, label.as_str(), rerun::Rgba32::from_rgb(c.r, c.g, c.b)).into()
+        },
+    ))
 }
 
 const NORMALS_VIEW_GAIN: f32 = 8.0;
-const FILLED_COLOR: [u8; 3] = [255, 140, 0];
+/// Generated (inpainted) points: one fixed colour, apart from the measured points' ramp.
+const GENERATED_COLOR: [u8; 3] = [255, 0, 200];
 
 fn rerr(e: impl std::fmt::Display) -> Error {
     Error::Rerun(e.to_string())
 }
 
 /// About the bytes one frame adds to the recording: two depth pictures, the mask, the
-/// normals, the filled points and the mesh.
+/// normals, the points (12 bytes, plus a 2-byte class id when measured) and the mesh.
 fn logged_bytes(p: &Processed) -> usize {
     let px = p.filled.filled.data.len();
     let mesh = p
         .mesh
         .as_ref()
         .map_or(0, |m| m.vertices.len() * 16 + m.triangles.len() * 12);
-    px * (4 + 4 + 1 + 3) + p.cloud.filled_count() * 12 + mesh
+    let points = p.cloud.len() * 14 - p.cloud.filled_count() * 2;
+    px * (4 + 4 + 1 + 3) + points + mesh
 }
 
 impl RerunSink {
@@ -151,8 +242,8 @@ impl RerunSink {
             RerunTarget::Spawn => b.spawn().map_err(rerr)?,
             RerunTarget::Connect(url) => b.connect_grpc_opts(url.clone()).map_err(rerr)?,
         };
-        default_layout()
-            .send(&rec, rerun::blueprint::BlueprintActivation::default())
+        send_layout(&rec)?;
+        rec.log_static("world/points/measured", &depth_classes(max_depth))
             .map_err(rerr)?;
         rec.log_static("world", &rerun::ViewCoordinates::RDF())
             .map_err(rerr)?;
@@ -400,24 +491,36 @@ impl Sink for RerunSink {
         )
         .map_err(rerr)?;
 
-        let filled = p
-            .cloud
-            .points
-            .iter()
-            .zip(&p.cloud.filled)
-            .filter(|(_, fl)| **fl != 0)
-            .map(|(pt, _)| *pt);
+        // Measured points take the depth ramp, generated ones a colour of their own.
+        let c = &p.cloud;
+        let bin = |z: f32| ((z / self.max_depth * DEPTH_BINS as f32) as u16).min(DEPTH_BINS - 1);
+        let (mut measured, mut bins, mut generated) = (Vec::new(), Vec::new(), Vec::new());
+        for (pt, &fl) in c.points.iter().zip(&c.filled) {
+            if fl != 0 {
+                generated.push(*pt);
+            } else {
+                measured.push(*pt);
+                bins.push(bin(pt[2]));
+            }
+        }
         rec.log(
-            "world/points/filled",
-            &rerun::Points3D::new(filled)
-                .with_colors([FILLED_COLOR])
+            "world/points/measured",
+            &rerun::Points3D::new(measured)
+                .with_class_ids(bins)
+                .with_radii([-2.0f32]),
+        )
+        .map_err(rerr)?;
+        rec.log(
+            "world/points/generated",
+            &rerun::Points3D::new(generated)
+                .with_colors([GENERATED_COLOR])
                 .with_radii([-2.0f32]),
         )
         .map_err(rerr)?;
         if let Some(m) = &p.mesh {
             let colors = m.filled.iter().map(|&fl| {
                 if fl != 0 {
-                    FILLED_COLOR
+                    GENERATED_COLOR
                 } else {
                     [180, 180, 180]
                 }

@@ -280,7 +280,10 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
 /// Cityscapes camera JSON for the synth rig.
 pub fn camera_json(cam: &StereoCamera) -> String {
     serde_json::to_string_pretty(&serde_json::json!({
-        "extrinsic": {"baseline": cam.baseline, "pitch": 0.0, "roll": 0.0, "yaw": 0.0, "x": 0.0, "y": 0.0, "z": 0.0},
+        "extrinsic": {
+            "baseline": cam.baseline,
+            "pitch": 0.0, "roll": 0.0, "yaw": 0.0, "x": 0.0, "y": 0.0, "z": 0.0
+        },
         "intrinsic": {"fx": cam.fx, "fy": cam.fy, "u0": cam.cx, "v0": cam.cy}
     }))
     .expect("JSON of numbers")

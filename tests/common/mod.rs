@@ -33,9 +33,16 @@ pub fn python() -> Option<PathBuf> {
         return Some(py);
     }
     if std::env::var_os("CI").is_some() {
-        panic!("{}: the Python test packages are missing (set DEPTHFILL_PYTHON; .ci/run installs them)", py.display());
+        panic!(
+            "{}: the Python test packages are missing (set DEPTHFILL_PYTHON; .ci/run installs them)",
+            py.display()
+        );
     }
-    eprintln!("SKIPPED: {} lacks mcap / mcap-ros2-support / mcap-protobuf-support / plyfile; set DEPTHFILL_PYTHON", py.display());
+    eprintln!(
+        "SKIPPED: {} lacks mcap / mcap-ros2-support / mcap-protobuf-support / plyfile; \
+         set DEPTHFILL_PYTHON",
+        py.display()
+    );
     None
 }
 

@@ -48,8 +48,9 @@ pub fn attention_matrix(matching: &Tensor, mask: &Tensor) -> Result<(Tensor, usi
     let u = unfold(&f, 3, 1, 1, 1)?.squeeze(0)?; // [C·9, L]
     let norm = u.sqr()?.sum_keepdim(0)?.sqrt()?.clamp(1e-4, f64::MAX)?; // [1, L]
     let patches = u.broadcast_div(&norm)?.t()?; // [L, C·9]
-    let scores = patches.matmul(&u)?.t()?; // [P (fg), L (bg)]
-                                           // A background patch is usable when its 3×3 window holds no hole pixel.
+                                                // [P (fg), L (bg)]
+    let scores = patches.matmul(&u)?.t()?;
+    // A background patch is usable when its 3×3 window holds no hole pixel.
     let touched = unfold(&m, 3, 1, 1, 1)?.squeeze(0)?.sum_keepdim(0)?; // [1, L]
     let valid = touched.le(1e-6)?.to_dtype(DType::F32)?;
     let s = scores.broadcast_mul(&valid)?;

@@ -8,8 +8,8 @@ use rayon::prelude::*;
 
 /// A "same"-padded convolution (padding = dilation·(k − 1)/2), computed as im2col and one
 /// matrix product. candle's CPU conv2d backward goes through a direct transposed convolution
-/// that dominated training time; this form's backward is matrix products and col2im. Weights have candle-nn's layout and names (`weight` [out, in, k, k],
-/// `bias`).
+/// that dominated training time; this form's backward is matrix products and col2im. Weights
+/// have candle-nn's layout and names (`weight` [out, in, k, k], `bias`).
 pub struct Conv {
     weight: Tensor,
     bias: Tensor,
