@@ -237,7 +237,7 @@ pub fn write_pfm(path: &Path, d: &Disparity) -> Result<()> {
     std::fs::write(path, buf).map_err(|e| Error::io(path, e))
 }
 
-fn decode_image(path: &Path) -> Result<image::DynamicImage> {
+pub fn decode_image(path: &Path) -> Result<image::DynamicImage> {
     image::ImageReader::open(path)
         .map_err(|e| Error::io(path, e))?
         .with_guessed_format()

@@ -17,6 +17,7 @@ pub mod log;
 pub mod output;
 pub mod pipeline;
 pub mod sinks;
+pub mod stereo;
 pub mod stats;
 pub mod surface;
 pub mod synth;

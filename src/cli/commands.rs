@@ -198,6 +198,95 @@ fn frame_progress() -> pipeline::Progress {
     })
 }
 
+impl MatcherArgs {
+    pub(crate) fn config(&self, width: usize) -> depthfill::stereo::StereoConfig {
+        let mut c = depthfill::stereo::StereoConfig::for_width(width);
+        if let Some(d) = self.disparities {
+            c.disparities = d.div_ceil(16).max(1) * 16;
+        }
+        c.p1 = self.p1;
+        c.p2 = self.p2;
+        c.uniqueness = self.uniqueness;
+        c.lr_max_diff = self.lr_max_diff;
+        c.speckle_size = self.speckle_size;
+        c
+    }
+}
+
+pub(super) fn cmd_stereo(a: StereoArgs) -> Result<ExitCode> {
+    use depthfill::output::{self, Role};
+    use depthfill::stereo;
+    let mut roles = vec![
+        Role {
+            role: "--left",
+            path: &a.left,
+        },
+        Role {
+            role: "--right",
+            path: &a.right,
+        },
+        Role {
+            role: "--out",
+            path: &a.out,
+        },
+    ];
+    if let Some(p) = &a.confidence {
+        roles.push(Role {
+            role: "--confidence",
+            path: p,
+        });
+    }
+    output::check_input(&a.left)?;
+    output::check_input(&a.right)?;
+    output::check_distinct(&roles)?;
+    let cam = load_calib(&a.calib)?;
+    let left = stereo::grey::read(&a.left)?;
+    let right = stereo::grey::read(&a.right)?;
+    let cfg = a.matcher.config(left.width);
+    let t = std::time::Instant::now();
+    let m = stereo::match_pair(&left, &right, &cfg)
+        .with_context(|| format!("matching {} with {}", a.left.display(), a.right.display()))?;
+    let secs = t.elapsed().as_secs_f64();
+    let staged = output::StagedFile::new(&a.out, false)?;
+    disparity::write_disparity(staged.path(), &m.disparity, PngScale::from(a.png_scale))?;
+    let conf = match &a.confidence {
+        Some(p) => {
+            let s = output::StagedFile::new(p, false)?;
+            let bytes = m.confidence.data.iter().map(|c| (c * 255.0).round() as u8).collect();
+            disparity::write_mask_png(s.path(), &depthfill::Grid::from_vec(left.width, left.height, bytes)?)?;
+            Some(s)
+        }
+        None => None,
+    };
+    staged.commit()?;
+    if let Some(s) = conf {
+        s.commit()?;
+    }
+    let valid = m.disparity.valid_count();
+    let range = m
+        .disparity
+        .valid_range()
+        .map_or("no valid pixel".to_string(), |(lo, hi)| match cam {
+            Some(c) => format!(
+                "disparity {lo:.1}–{hi:.1} px, depth {:.1}–{:.1} m",
+                c.depth(hi).unwrap_or(f32::NAN),
+                c.depth(lo).unwrap_or(f32::NAN)
+            ),
+            None => format!("disparity {lo:.1}–{hi:.1} px"),
+        });
+    eprintln!(
+        "{}: {}×{}, {} disparities, {:.1} % valid, {range}, {:.3} s → {}",
+        a.left.display(),
+        left.width,
+        left.height,
+        cfg.disparities,
+        100.0 * valid as f64 / m.disparity.data.len() as f64,
+        secs,
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
 pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
     use depthfill::output::{self, Role};
     let mut roles = vec![

@@ -122,6 +122,14 @@ depthfill inpaint --disparity disp0.pfm --mask mask.png --out filled.pfm\n  \
 depthfill inpaint --disparity disp.png --png-scale cityscapes --mask labels.png \\\n      \
 --mask-labels 26,27 --out filled.png --calib camera.json --ply filled.ply")]
     Inpaint(InpaintArgs),
+    /// Match one rectified stereo pair (semi-global matching) to a left disparity image.
+    #[command(after_help = "Examples:\n  \
+depthfill stereo --left left.png --right right.png --calib calib_cam_to_cam.txt --out disp.pfm\n  \
+depthfill stereo --left im0.png --right im1.png --disparities 64 --out disp.png \\\n      \
+--confidence conf.png\n\n\
+Output: .pfm (float, Middlebury layout) or .png (16-bit, --png-scale); 0 = no trustworthy match. \
+The confidence image is 8-bit (255 = the winning cost beats every other disparity by 100 %).")]
+    Stereo(StereoArgs),
     /// Render procedural urban stereo sequences with exact ground truth behind the obstacles.
     #[command(after_help = "Examples:\n  \
 depthfill synth --out street.mcap --frames 100\n  \
@@ -406,6 +414,54 @@ struct RunArgs {
 }
 
 #[derive(Args)]
+pub(crate) struct MatcherArgs {
+    /// Disparities searched, 0..N (rounded up to a multiple of 16; default: 128 at 1242 px
+    /// wide, scaled with the width).
+    #[arg(long)]
+    pub(crate) disparities: Option<usize>,
+    /// Penalty for 1 px disparity steps between neighbours (census cost units, 0–62).
+    #[arg(long, default_value_t = 10)]
+    pub(crate) p1: u16,
+    /// Penalty for larger steps.
+    #[arg(long, default_value_t = 120)]
+    pub(crate) p2: u16,
+    /// Uniqueness margin in percent: a winner must beat every other disparity by this much.
+    #[arg(long, default_value_t = 10)]
+    pub(crate) uniqueness: u32,
+    /// Largest left-right disagreement (px) a match may have.
+    #[arg(long, default_value_t = 1)]
+    pub(crate) lr_max_diff: u16,
+    /// Regions of similar disparity smaller than this many pixels are removed (0: off).
+    #[arg(long, default_value_t = 100)]
+    pub(crate) speckle_size: usize,
+}
+
+#[derive(Args)]
+struct StereoArgs {
+    /// Left (reference) image, rectified: PNG or JPEG, grey or colour, 8 or 16 bit.
+    #[arg(long)]
+    left: PathBuf,
+    /// Right image, rectified, the same size.
+    #[arg(long)]
+    right: PathBuf,
+    /// Calibration (as for `run`): refused when it says the images are not rectified; with it
+    /// the summary gives the depth range.
+    #[arg(long)]
+    calib: Option<PathBuf>,
+    /// Output disparity: .pfm or .png (16-bit, --png-scale).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the confidence image (8-bit PNG).
+    #[arg(long)]
+    confidence: Option<PathBuf>,
+    /// Scale of a 16-bit PNG output.
+    #[arg(long, value_enum, default_value = "kitti")]
+    png_scale: PngScaleArg,
+    #[command(flatten)]
+    matcher: MatcherArgs,
+}
+
+#[derive(Args)]
 struct InpaintArgs {
     /// Disparity image: .pfm, or .png (16-bit with --png-scale, or 8-bit integer pixels).
     #[arg(long)]
@@ -480,6 +536,7 @@ pub(crate) fn dispatch(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Run(a) => cmd_run(a),
         Command::Inpaint(a) => cmd_inpaint(a),
+        Command::Stereo(a) => cmd_stereo(a),
         Command::Synth(a) => cmd_synth(a),
         Command::Demo(a) => cmd_demo(a),
         Command::Train(a) => cmd_train(a),
