@@ -17,8 +17,8 @@ pub mod log;
 pub mod output;
 pub mod pipeline;
 pub mod sinks;
-pub mod stereo;
 pub mod stats;
+pub mod stereo;
 pub mod surface;
 pub mod synth;
 

@@ -1,6 +1,7 @@
 //! The commands: each turns its arguments into library calls and reports the result.
 
 use super::*;
+use std::path::Path;
 
 fn load_calib(p: &Option<PathBuf>) -> Result<Option<StereoCamera>> {
     p.as_ref()
@@ -204,6 +205,8 @@ impl MatcherArgs {
         if let Some(d) = self.disparities {
             c.disparities = d.div_ceil(16).max(1) * 16;
         }
+        c.paths = self.paths;
+        c.cost_radius = self.cost_radius as usize;
         c.p1 = self.p1;
         c.p2 = self.p2;
         c.uniqueness = self.uniqueness;
@@ -211,6 +214,142 @@ impl MatcherArgs {
         c.speckle_size = self.speckle_size;
         c
     }
+}
+
+/// The OpenCV reference's figures for a KITTI- or Middlebury-layout folder, or why not.
+fn sgbm_reference(
+    py: &Path,
+    script: &Path,
+    dir: &Path,
+) -> std::result::Result<serde_json::Value, String> {
+    if !script.is_file() {
+        return Err(format!("{} not found", script.display()));
+    }
+    let out = std::process::Command::new(py)
+        .arg(script)
+        .arg(dir)
+        .args(["--time", "5"])
+        .output()
+        .map_err(|e| format!("{}: {e}", py.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(err.lines().last().unwrap_or("failed").to_string());
+    }
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).map_err(|e| format!("reference output: {e}"))?;
+    Ok(v["sgbm"].clone())
+}
+
+pub(super) fn cmd_eval_stereo(a: EvalStereoArgs) -> Result<ExitCode> {
+    use depthfill::eval::stereo as es;
+    use depthfill::stereo::Matcher;
+    use depthfill::synth::{Sequence, SynthConfig, SynthInput};
+    let py = a
+        .python
+        .clone()
+        .or_else(|| std::env::var_os("DEPTHFILL_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("python3"));
+    let scratch = tempfile::tempdir().context("scratch folder")?;
+    // (name, kind, folder the reference reads, our figures, our seconds)
+    let mut rows = Vec::new();
+    let mut matcher = Matcher::new();
+    let mut judge = |name: String,
+                     kind: &str,
+                     dir: PathBuf,
+                     l: &depthfill::stereo::Grey,
+                     r: &depthfill::stereo::Grey,
+                     truth: &depthfill::Disparity|
+     -> Result<()> {
+        let cfg = a.matcher.config(l.width);
+        matcher.run(l, r, &cfg)?;
+        let t = std::time::Instant::now();
+        let m = matcher.run(l, r, &cfg)?;
+        let secs = t.elapsed().as_secs_f64();
+        let ours = es::figures(&m.disparity, truth);
+        let reference = sgbm_reference(&py, &a.reference, &dir);
+        eprintln!(
+            "{name}: D1 {:.3}, density {:.3}, MAE {:.2} px, {:.0} ms{}",
+            ours.d1,
+            ours.density,
+            ours.mae_px,
+            secs * 1e3,
+            match &reference {
+                Ok(v) => format!(
+                    " | SGBM D1 {:.3}, density {:.3}",
+                    v["d1"].as_f64().unwrap_or(f64::NAN),
+                    v["density"].as_f64().unwrap_or(f64::NAN)
+                ),
+                Err(e) => format!(" | no SGBM reference: {e}"),
+            }
+        );
+        rows.push(serde_json::json!({
+            "dataset": name, "kind": kind, "ours": ours, "ours_seconds": secs,
+            "disparities": cfg.disparities,
+            "sgbm": reference.as_ref().ok(), "sgbm_missing": reference.err(),
+        }));
+        Ok(())
+    };
+    for dir in &a.real {
+        let p = es::load_real(dir).with_context(|| format!("reading {}", dir.display()))?;
+        judge(
+            p.name.clone(),
+            "real",
+            dir.clone(),
+            &p.left,
+            &p.right,
+            &p.truth,
+        )?;
+    }
+    for k in 0..a.synth_scenes {
+        let seq = Sequence::new(SynthConfig {
+            width: a.width,
+            height: a.height,
+            frames: 40,
+            seed: Split::from(a.split).seed_offset() + k as u64,
+            input: SynthInput::Matcher,
+            ..SynthConfig::default()
+        })?;
+        let f = seq.frame(20);
+        let (l, r) = f.images.as_ref().expect("matcher input renders images");
+        let dir = scratch.path().join(format!("synth_{k}"));
+        es::write_kitti_layout(&dir, l, r, &f.visible)?;
+        let name = format!("synth {} scene {k}", Split::from(a.split).name());
+        judge(name, "synth", dir, l, r, &f.visible)?;
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let doc = serde_json::json!({ "rows": rows });
+    let json_path = a.out.join("results.json");
+    std::fs::write(&json_path, serde_json::to_string_pretty(&doc)? + "\n")
+        .with_context(|| format!("writing {}", json_path.display()))?;
+    let mut md = String::from(
+        "| dataset | ours D1 | ours density | ours MAE px | ours ms | SGBM D1 | SGBM density | \
+         SGBM MAE px | SGBM ms |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in &rows {
+        let f = |v: &serde_json::Value, k: &str, p: usize| {
+            v.get(k)
+                .and_then(|x| x.as_f64())
+                .map_or("–".into(), |x| format!("{x:.p$}"))
+        };
+        let (o, s) = (&r["ours"], &r["sgbm"]);
+        let ms = |v: Option<f64>| v.map_or("–".into(), |x| format!("{:.0}", x * 1e3));
+        md += &format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r["dataset"].as_str().unwrap_or(""),
+            f(o, "d1", 3),
+            f(o, "density", 3),
+            f(o, "mae_px", 2),
+            ms(r["ours_seconds"].as_f64()),
+            f(s, "d1", 3),
+            f(s, "density", 3),
+            f(s, "mae_px", 2),
+            ms(s.get("seconds_median").and_then(|x| x.as_f64())),
+        );
+    }
+    let md_path = a.out.join("results.md");
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    print!("{md}");
+    Ok(Exit::Success.into())
 }
 
 pub(super) fn cmd_stereo(a: StereoArgs) -> Result<ExitCode> {
@@ -252,8 +391,16 @@ pub(super) fn cmd_stereo(a: StereoArgs) -> Result<ExitCode> {
     let conf = match &a.confidence {
         Some(p) => {
             let s = output::StagedFile::new(p, false)?;
-            let bytes = m.confidence.data.iter().map(|c| (c * 255.0).round() as u8).collect();
-            disparity::write_mask_png(s.path(), &depthfill::Grid::from_vec(left.width, left.height, bytes)?)?;
+            let bytes = m
+                .confidence
+                .data
+                .iter()
+                .map(|c| (c * 255.0).round() as u8)
+                .collect();
+            disparity::write_mask_png(
+                s.path(),
+                &depthfill::Grid::from_vec(left.width, left.height, bytes)?,
+            )?;
             Some(s)
         }
         None => None,
@@ -263,17 +410,17 @@ pub(super) fn cmd_stereo(a: StereoArgs) -> Result<ExitCode> {
         s.commit()?;
     }
     let valid = m.disparity.valid_count();
-    let range = m
-        .disparity
-        .valid_range()
-        .map_or("no valid pixel".to_string(), |(lo, hi)| match cam {
-            Some(c) => format!(
-                "disparity {lo:.1}–{hi:.1} px, depth {:.1}–{:.1} m",
-                c.depth(hi).unwrap_or(f32::NAN),
-                c.depth(lo).unwrap_or(f32::NAN)
-            ),
-            None => format!("disparity {lo:.1}–{hi:.1} px"),
-        });
+    let range =
+        m.disparity
+            .valid_range()
+            .map_or("no valid pixel".to_string(), |(lo, hi)| match cam {
+                Some(c) => format!(
+                    "disparity {lo:.1}–{hi:.1} px, depth {:.1}–{:.1} m",
+                    c.depth(hi).unwrap_or(f32::NAN),
+                    c.depth(lo).unwrap_or(f32::NAN)
+                ),
+                None => format!("disparity {lo:.1}–{hi:.1} px"),
+            });
     eprintln!(
         "{}: {}×{}, {} disparities, {:.1} % valid, {range}, {:.3} s → {}",
         a.left.display(),
@@ -386,6 +533,8 @@ pub(super) fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
         seed: Split::from(a.split).seed_offset() + a.seed,
         fps: a.fps,
         speed: a.speed,
+        input: a.input.into(),
+        images: a.images,
         ..SynthConfig::default()
     };
     let seq = Sequence::new(cfg)?;

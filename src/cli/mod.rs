@@ -42,7 +42,7 @@ macro_rules! cli_enum {
 
 use depthfill::geometry::MeshMode as LibMeshMode;
 use depthfill::log::ChunkCompression;
-use depthfill::synth::Split;
+use depthfill::synth::{Split, SynthInput};
 
 cli_enum!(MeshArg => LibMeshMode {
     /// No mesh.
@@ -54,6 +54,12 @@ cli_enum!(MeshArg => LibMeshMode {
 });
 cli_enum!(CompressionArg => ChunkCompression { Zstd, Lz4, None });
 cli_enum!(SplitArg => Split { Train, Val, Test });
+cli_enum!(SynthInputArg => SynthInput {
+    /// Exact disparity with drawn artefacts (occlusion bands, noise, speckles).
+    Noise,
+    /// Semi-global matching of the rendered image pair.
+    Matcher,
+});
 cli_enum!(PngScaleArg => PngScale {
     /// d = (p − 1) / 256 for p > 0, p = 0 invalid.
     Cityscapes,
@@ -130,6 +136,18 @@ depthfill stereo --left im0.png --right im1.png --disparities 64 --out disp.png 
 Output: .pfm (float, Middlebury layout) or .png (16-bit, --png-scale); 0 = no trustworthy match. \
 The confidence image is 8-bit (255 = the winning cost beats every other disparity by 100 %).")]
     Stereo(StereoArgs),
+    /// Judge the stereo matcher: D1, density and MAE on real frames and synth pairs, beside
+    /// OpenCV StereoSGBM (through eval/stereo_reference.py, when Python has OpenCV).
+    #[command(
+        name = "eval-stereo",
+        after_help = "Examples:\n  \
+depthfill eval-stereo --real data/kitti2015-000005 --real data/middlebury-motorcycle\n  \
+depthfill eval-stereo --synth-scenes 5 --out eval/stereo --python .venv/bin/python\n\n\
+A real folder holds a KITTI frame (left.png, right.png, gt_disp.png) or a Middlebury scene \
+(im0.png, im1.png, disp0.pfm). Synth pairs are judged against the exact disparity of what the \
+camera sees."
+    )]
+    EvalStereo(EvalStereoArgs),
     /// Render procedural urban stereo sequences with exact ground truth behind the obstacles.
     #[command(after_help = "Examples:\n  \
 depthfill synth --out street.mcap --frames 100\n  \
@@ -276,6 +294,14 @@ struct SynthArgs {
     /// Camera speed, m/s.
     #[arg(long, default_value_t = 8.0)]
     speed: f32,
+    /// Input disparity: `noise` (exact disparity with drawn artefacts) or `matcher` (our
+    /// semi-global matcher on the rendered, textured image pair).
+    #[arg(long, value_enum, default_value = "noise")]
+    input: SynthInputArg,
+    /// Also render the left and right camera images (always with --input matcher): image
+    /// topics in the log, left/ and right/ in the dataset.
+    #[arg(long)]
+    images: bool,
 }
 
 #[derive(Args)]
@@ -419,6 +445,12 @@ pub(crate) struct MatcherArgs {
     /// wide, scaled with the width).
     #[arg(long)]
     pub(crate) disparities: Option<usize>,
+    /// Aggregation paths: 4 (horizontal, vertical) or 8 (and diagonals).
+    #[arg(long, default_value_t = 4, value_parser = parse_paths)]
+    pub(crate) paths: usize,
+    /// Census costs are summed over a (2·R + 1)² window before aggregation (0: none).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(0..=3))]
+    pub(crate) cost_radius: u8,
     /// Penalty for 1 px disparity steps between neighbours (census cost units, 0–62).
     #[arg(long, default_value_t = 10)]
     pub(crate) p1: u16,
@@ -434,6 +466,35 @@ pub(crate) struct MatcherArgs {
     /// Regions of similar disparity smaller than this many pixels are removed (0: off).
     #[arg(long, default_value_t = 100)]
     pub(crate) speckle_size: usize,
+}
+
+#[derive(Args)]
+struct EvalStereoArgs {
+    /// Real rectified frames with truth (KITTI or Middlebury layout); repeatable.
+    #[arg(long)]
+    real: Vec<PathBuf>,
+    /// Synth scenes (one frame each, from the middle of the sequence).
+    #[arg(long, default_value_t = 3)]
+    synth_scenes: usize,
+    /// Synth split: `test` for reported figures, `val` for choosing settings.
+    #[arg(long, value_enum, default_value = "test")]
+    split: SplitArg,
+    #[arg(long, default_value_t = 1242)]
+    width: usize,
+    #[arg(long, default_value_t = 375)]
+    height: usize,
+    /// Python with OpenCV for the StereoSGBM reference (default: $DEPTHFILL_PYTHON, else
+    /// python3); without it the reference columns are left out.
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// The reference script.
+    #[arg(long, default_value = "eval/stereo_reference.py")]
+    reference: PathBuf,
+    /// Output folder for results.json and results.md.
+    #[arg(long, default_value = "eval/stereo")]
+    out: PathBuf,
+    #[command(flatten)]
+    matcher: MatcherArgs,
 }
 
 #[derive(Args)]
@@ -503,6 +564,14 @@ fn parse_duration_ns(s: &str) -> Result<u64, String> {
     Ok((v * scale).round() as u64)
 }
 
+fn parse_paths(s: &str) -> Result<usize, String> {
+    match s.trim() {
+        "4" => Ok(4),
+        "8" => Ok(8),
+        _ => Err(format!("{s:?}: expected 4 or 8")),
+    }
+}
+
 fn parse_max_depth(s: &str) -> Result<f32, String> {
     let v: f32 = s
         .trim()
@@ -537,6 +606,7 @@ pub(crate) fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Run(a) => cmd_run(a),
         Command::Inpaint(a) => cmd_inpaint(a),
         Command::Stereo(a) => cmd_stereo(a),
+        Command::EvalStereo(a) => cmd_eval_stereo(a),
         Command::Synth(a) => cmd_synth(a),
         Command::Demo(a) => cmd_demo(a),
         Command::Train(a) => cmd_train(a),

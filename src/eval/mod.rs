@@ -3,6 +3,7 @@
 
 pub mod figures;
 pub mod metrics;
+pub mod stereo;
 
 use std::sync::Arc;
 

@@ -71,13 +71,126 @@ multiversion!(census_row, census_row_avx2, census_row_body,
     (img: &Grid<u16>, y: isize, h: isize, bits: &mut [u64]));
 multiversion!(cost_row, cost_row_avx2, cost_row_body,
     (out: &mut [u8], l: &[u64], r: &[u64], disparities: usize));
+multiversion!(add_row, add_row_avx2, add_row_body, (acc: &mut [u16], row: &[u8]));
+multiversion!(sub_row, sub_row_avx2, sub_row_body, (acc: &mut [u16], row: &[u8]));
+multiversion!(box_row, box_row_avx2, box_row_body,
+    (colsum: &[u16], out: &mut [u8], d: usize, radius: usize, shift: u32));
 
 /// Costs `[y][x][d]` for d in 0..`disparities`: the Hamming distance between left (x) and
-/// right (x − d). Where x − d falls outside the right image the cost is [`MAX_COST`].
+/// right (x − d), summed over a (2·`radius` + 1)² window and divided by [`box_divisor`].
+/// Where x − d falls outside the right image the Hamming distance is [`MAX_COST`].
 /// `costs` is overwritten.
-pub fn cost_volume(left: &[u64], right: &[u64], width: usize, disparities: usize, costs: &mut [u8]) {
+///
+/// Rows are split into bands, one task each; a band slides its window down the rows, keeping
+/// the window's raw cost rows in a ring and their column sums, so no raw volume is stored.
+pub fn cost_volume(
+    left: &[u64],
+    right: &[u64],
+    width: usize,
+    disparities: usize,
+    radius: usize,
+    costs: &mut [u8],
+) {
+    let d = disparities;
+    if radius == 0 {
+        costs
+            .par_chunks_mut(width * d)
+            .zip(left.par_chunks(width).zip(right.par_chunks(width)))
+            .for_each(|(out, (l, r))| cost_row(out, l, r, d));
+        return;
+    }
+    let height = left.len() / width;
+    let band = height
+        .div_ceil(rayon::current_num_threads().max(1) * 4)
+        .max(1);
+    let shift = box_divisor(radius).trailing_zeros();
     costs
-        .par_chunks_mut(width * disparities)
-        .zip(left.par_chunks(width).zip(right.par_chunks(width)))
-        .for_each(|(out, (l, r))| cost_row(out, l, r, disparities));
+        .par_chunks_mut(band * width * d)
+        .enumerate()
+        .for_each(|(b, out)| {
+            let y0 = b * band;
+            let rows = out.len() / (width * d);
+            let k = 2 * radius + 1;
+            let raw_of = |y: isize, buf: &mut [u8]| {
+                let y = y.clamp(0, height as isize - 1) as usize;
+                cost_row(
+                    buf,
+                    &left[y * width..(y + 1) * width],
+                    &right[y * width..(y + 1) * width],
+                    d,
+                );
+            };
+            let mut ring = vec![0u8; k * width * d];
+            let mut colsum = vec![0u16; width * d];
+            for (i, slot) in ring.chunks_exact_mut(width * d).enumerate() {
+                raw_of(y0 as isize - radius as isize + i as isize, slot);
+                add_row(&mut colsum, slot);
+            }
+            for (j, o) in out.chunks_exact_mut(width * d).enumerate() {
+                box_row(&colsum, o, d, radius, shift);
+                if j + 1 == rows {
+                    break;
+                }
+                // Slide: the oldest row leaves, the row radius + 1 below enters.
+                let slot = &mut ring[(j % k) * width * d..(j % k + 1) * width * d];
+                sub_row(&mut colsum, slot);
+                raw_of((y0 + j + radius + 1) as isize, slot);
+                add_row(&mut colsum, slot);
+            }
+        });
+}
+
+/// The divisor that keeps a window's sum of Hamming distances within a byte: a power of two,
+/// so the division is a shift that vectorises.
+pub fn box_divisor(radius: usize) -> u16 {
+    let n = (2 * radius + 1) * (2 * radius + 1);
+    ((MAX_COST as usize * n).div_ceil(255).max(1) as u16).next_power_of_two()
+}
+
+/// The largest cost of a window of `radius`.
+pub fn max_cost(radius: usize) -> u8 {
+    let n = (2 * radius + 1) * (2 * radius + 1);
+    (MAX_COST as usize * n / box_divisor(radius) as usize) as u8
+}
+
+#[inline(always)]
+fn add_row_body(acc: &mut [u16], row: &[u8]) {
+    for (a, &v) in acc.iter_mut().zip(row) {
+        *a += v as u16;
+    }
+}
+
+#[inline(always)]
+fn sub_row_body(acc: &mut [u16], row: &[u8]) {
+    for (a, &v) in acc.iter_mut().zip(row) {
+        *a -= v as u16;
+    }
+}
+
+/// Horizontal window sums of the column sums, divided into bytes.
+#[inline(always)]
+fn box_row_body(colsum: &[u16], out: &mut [u8], d: usize, radius: usize, shift: u32) {
+    let w = colsum.len() / d;
+    let mut sum = vec![0u16; d];
+    let px = |x: isize| {
+        let x = x.clamp(0, w as isize - 1) as usize;
+        &colsum[x * d..(x + 1) * d]
+    };
+    for x in -(radius as isize)..=radius as isize {
+        for (s, &v) in sum.iter_mut().zip(px(x)) {
+            *s += v;
+        }
+    }
+    for x in 0..w {
+        for (o, &s) in out[x * d..(x + 1) * d].iter_mut().zip(&sum) {
+            *o = (s >> shift) as u8;
+        }
+        let (leave, enter) = (
+            px(x as isize - radius as isize),
+            px((x + radius + 1) as isize),
+        );
+        for ((s, &a), &b) in sum.iter_mut().zip(enter).zip(leave) {
+            *s = *s + a - b;
+        }
+    }
 }

@@ -59,8 +59,12 @@ mod tests {
     #[test]
     fn a_slanted_surface_is_one_region() {
         // Steps of 0.5 px between neighbours stay within range: one region of 100 pixels.
-        let mut d = Grid::from_vec(10, 10, (0..100).map(|i| 5.0 + (i % 10) as f32 * 0.5).collect())
-            .unwrap();
+        let mut d = Grid::from_vec(
+            10,
+            10,
+            (0..100).map(|i| 5.0 + (i % 10) as f32 * 0.5).collect(),
+        )
+        .unwrap();
         remove_speckles(&mut d, 50, 1.0);
         assert_eq!(d.valid_count(), 100);
     }

@@ -25,6 +25,23 @@ pub fn from_dynamic(img: &image::DynamicImage) -> Grey {
 /// Reads an image file (PNG, JPEG) as grey levels.
 pub fn read(path: &std::path::Path) -> crate::Result<Grey> {
     let img = crate::disparity::decode_image(path)?;
-    crate::disparity::check_size(img.width() as usize, img.height() as usize, &path.display().to_string())?;
+    crate::disparity::check_size(
+        img.width() as usize,
+        img.height() as usize,
+        &path.display().to_string(),
+    )?;
     Ok(from_dynamic(&img))
+}
+
+/// The high byte of each grey level, one byte a pixel.
+pub fn to_u8(img: &Grey) -> Vec<u8> {
+    img.data.iter().map(|&v| (v >> 8) as u8).collect()
+}
+
+/// Writes an 8-bit grey PNG.
+pub fn write_png8(path: &std::path::Path, img: &Grey) -> crate::Result<()> {
+    image::GrayImage::from_raw(img.width as u32, img.height as u32, to_u8(img))
+        .expect("size matches")
+        .save(path)
+        .map_err(|e| crate::Error::format(path, e.to_string()))
 }

@@ -44,6 +44,10 @@ pub(crate) use multiversion;
 pub struct StereoConfig {
     /// Disparities searched: 0..`disparities` (a multiple of 16).
     pub disparities: usize,
+    /// Aggregation paths: 4 (horizontal and vertical) or 8 (and the diagonals).
+    pub paths: usize,
+    /// Matching costs are summed over a (2·r + 1)² window first (0: single pixels).
+    pub cost_radius: usize,
     /// Penalty for a 1 px disparity change between neighbours (census cost units, 0..62).
     pub p1: u16,
     /// Penalty for larger changes.
@@ -65,6 +69,8 @@ impl StereoConfig {
         let d = (128.0 * width as f64 / 1242.0).ceil() as usize;
         StereoConfig {
             disparities: d.div_ceil(16).max(1) * 16,
+            paths: 4,
+            cost_radius: 2,
             p1: 10,
             p2: 120,
             uniqueness: 10,
@@ -79,6 +85,18 @@ impl StereoConfig {
             return Err(Error::Invalid(format!(
                 "stereo: {} disparities; expected 1 to 1024",
                 self.disparities
+            )));
+        }
+        if self.paths != 4 && self.paths != 8 {
+            return Err(Error::Invalid(format!(
+                "stereo: {} aggregation paths; expected 4 or 8",
+                self.paths
+            )));
+        }
+        if self.cost_radius > 3 {
+            return Err(Error::Invalid(format!(
+                "stereo: cost window radius {}; expected 0 to 3",
+                self.cost_radius
             )));
         }
         if self.p1 == 0 || self.p2 < self.p1 || self.p2 > 1000 {
@@ -134,8 +152,13 @@ impl Matcher {
         let (cl, cr) = rayon::join(|| census::census(left), || census::census(right));
         self.cost.resize(w * h * d, 0);
         self.acc.resize(w * h * d, 0);
-        census::cost_volume(&cl, &cr, w, d, &mut self.cost);
-        sgm::aggregate(&self.cost, w, d, cfg.p1, cfg.p2, &mut self.acc);
+        census::cost_volume(&cl, &cr, w, d, cfg.cost_radius, &mut self.cost);
+        // The penalties are in single-pixel census units; window sums are on a larger scale.
+        let n = ((2 * cfg.cost_radius + 1) * (2 * cfg.cost_radius + 1)) as u32;
+        let div = census::box_divisor(cfg.cost_radius) as u32;
+        let scale = |p: u16| (p as u32 * n).div_ceil(div).min(4000) as u16;
+        let (p1, p2) = (scale(cfg.p1), scale(cfg.p2));
+        sgm::aggregate(&self.cost, w, d, p1, p2, cfg.paths == 8, &mut self.acc);
         let rows = sgm::choose(&self.acc, w, d, cfg.uniqueness);
         Ok(finish(rows, w, h, cfg))
     }

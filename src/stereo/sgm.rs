@@ -1,8 +1,9 @@
-//! Semi-global aggregation (Hirschmüller 2008) along four paths, and the disparity choice.
+//! Semi-global aggregation (Hirschmüller 2008) along four or eight paths, and the disparity
+//! choice.
 //!
 //! Along each path r the cost L_r(p, d) = C(p, d) + min(L_r(p−r, d), L_r(p−r, d±1) + P1,
-//! min_k L_r(p−r, k) + P2) − min_k L_r(p−r, k). The four paths (left to right, right to left,
-//! top down, bottom up) are summed into S, and each pixel takes the d of least S.
+//! min_k L_r(p−r, k) + P2) − min_k L_r(p−r, k). The paths (left to right, right to left,
+//! top down, bottom up, and optionally the four diagonals) are summed into S, and each pixel takes the d of least S.
 //!
 //! Costs are `u8` and path costs `u16`, the per-disparity loops run over contiguous slices
 //! with no branches, so the compiler vectorises them (16 disparities an AVX2 instruction;
@@ -106,9 +107,91 @@ fn vertical_stripe_body(
             for (x, m) in mins.iter_mut().enumerate() {
                 let s = x * stride..(x + 1) * stride;
                 let r = x * d..(x + 1) * d;
-                *m = step::<true>(&row[r.clone()], &prev[s.clone()], *m, &mut cur[s], &mut acc[r], p);
+                *m = step::<true>(
+                    &row[r.clone()],
+                    &prev[s.clone()],
+                    *m,
+                    &mut cur[s],
+                    &mut acc[r],
+                    p,
+                );
             }
             std::mem::swap(&mut prev, &mut cur);
+        }
+    }
+}
+
+/// One row of the two diagonal paths of a sweep (down or up): path 0 comes from the pixel
+/// up-left (down-left when sweeping up), path 1 from up-right. `prev` and `prev_min` hold the
+/// previous row's path costs as [x][path][D + 2] and [x][path] (None: this is the first row);
+/// this chunk of the row starts at column `x0`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn diagonal_row_body(
+    cost: &[u8],
+    x0: usize,
+    width: usize,
+    prev: Option<(&[u16], &[u16])>,
+    cur: &mut [u16],
+    cur_min: &mut [u16],
+    acc: &mut [u16],
+    d: usize,
+    p: (u16, u16),
+) {
+    let stride = d + 2;
+    let mut zero = vec![0u16; stride];
+    start(&mut zero);
+    let n = acc.len() / d;
+    for j in 0..n {
+        let x = x0 + j;
+        let c = &cost[j * d..(j + 1) * d];
+        let a = &mut acc[j * d..(j + 1) * d];
+        for (path, src) in [
+            (0usize, x.checked_sub(1)),
+            (1, (x + 1 < width).then_some(x + 1)),
+        ] {
+            let (pv, pm): (&[u16], u16) = match (prev, src) {
+                (Some((pv, pm)), Some(sx)) => {
+                    let k = sx * 2 + path;
+                    (&pv[k * stride..(k + 1) * stride], pm[k])
+                }
+                _ => (&zero, 0),
+            };
+            let k = j * 2 + path;
+            let out = &mut cur[k * stride..(k + 1) * stride];
+            out[0] = PAD;
+            out[d + 1] = PAD;
+            cur_min[k] = step::<true>(c, pv, pm, out, a, p);
+        }
+    }
+}
+
+/// Adds the four diagonal paths to `acc`: a sweep down and a sweep up, each row split among
+/// the threads (a row needs only the row before it).
+fn diagonals(cost: &[u8], width: usize, height: usize, d: usize, p: (u16, u16), acc: &mut [u16]) {
+    let stride = d + 2;
+    let mut prev = vec![0u16; width * 2 * stride];
+    let mut cur = vec![0u16; width * 2 * stride];
+    let mut prev_min = vec![0u16; width * 2];
+    let mut cur_min = vec![0u16; width * 2];
+    let chunk = width.div_ceil(rayon::current_num_threads().max(1)).max(1);
+    for up in [false, true] {
+        for i in 0..height {
+            let y = if up { height - 1 - i } else { i };
+            let row = y * width * d..(y + 1) * width * d;
+            let (crow, arow) = (&cost[row.clone()], &mut acc[row]);
+            let prev_ref = (i > 0).then_some((&prev[..], &prev_min[..]));
+            arow.par_chunks_mut(chunk * d)
+                .zip(cur.par_chunks_mut(chunk * 2 * stride))
+                .zip(cur_min.par_chunks_mut(chunk * 2))
+                .enumerate()
+                .for_each(|(k, ((a, c), m))| {
+                    let x0 = k * chunk;
+                    let cr = &crow[x0 * d..(x0 * d + a.len())];
+                    diagonal_row(cr, x0, width, prev_ref, c, m, a, d, p);
+                });
+            std::mem::swap(&mut prev, &mut cur);
+            std::mem::swap(&mut prev_min, &mut cur_min);
         }
     }
 }
@@ -156,7 +239,11 @@ fn choose_row_body(s: &[u16], d: usize, uniqueness: u32, out: &mut RowChoice) {
         } else {
             let (a, b, c) = (px[bd - 1] as f32, best as f32, px[bd + 1] as f32);
             let den = a + c - 2.0 * b;
-            let off = if den > 0.0 { (a - c) / (2.0 * den) } else { 0.0 };
+            let off = if den > 0.0 {
+                (a - c) / (2.0 * den)
+            } else {
+                0.0
+            };
             bd as f32 + off.clamp(-0.5, 0.5)
         };
     }
@@ -197,12 +284,23 @@ multiversion!(horizontal_row, horizontal_row_avx2, horizontal_row_body,
     (cost: &[u8], acc: &mut [u16], d: usize, p: (u16, u16)));
 multiversion!(vertical_stripe, vertical_stripe_avx2, vertical_stripe_body,
     (cost: &[u8], width: usize, x0: usize, acc_rows: &mut [&mut [u16]], d: usize, p: (u16, u16)));
+multiversion!(diagonal_row, diagonal_row_avx2, diagonal_row_body,
+    (cost: &[u8], x0: usize, width: usize, prev: Option<(&[u16], &[u16])>, cur: &mut [u16],
+     cur_min: &mut [u16], acc: &mut [u16], d: usize, p: (u16, u16)));
 multiversion!(choose_row, choose_row_avx2, choose_row_body,
     (s: &[u16], d: usize, uniqueness: u32, out: &mut RowChoice));
 
-/// Sums the four path costs of the volume `cost` ([y][x][d], `d` disparities) into `acc`
-/// (same layout; overwritten).
-pub fn aggregate(cost: &[u8], width: usize, d: usize, p1: u16, p2: u16, acc: &mut [u16]) {
+/// Sums the path costs of the volume `cost` ([y][x][d], `d` disparities) into `acc` (same
+/// layout; overwritten): four paths, or eight with the diagonals.
+pub fn aggregate(
+    cost: &[u8],
+    width: usize,
+    d: usize,
+    p1: u16,
+    p2: u16,
+    eight: bool,
+    acc: &mut [u16],
+) {
     let p = (p1, p2.max(p1));
     acc.par_chunks_mut(width * d)
         .zip(cost.par_chunks(width * d))
@@ -210,7 +308,8 @@ pub fn aggregate(cost: &[u8], width: usize, d: usize, p1: u16, p2: u16, acc: &mu
     // Columns in stripes, one task each; a stripe runs down and then up all rows.
     let stripes = rayon::current_num_threads().max(1) * 2;
     let stripe_w = width.div_ceil(stripes).max(1);
-    let mut per_stripe: Vec<Vec<&mut [u16]>> = (0..width.div_ceil(stripe_w)).map(|_| Vec::new()).collect();
+    let mut per_stripe: Vec<Vec<&mut [u16]>> =
+        (0..width.div_ceil(stripe_w)).map(|_| Vec::new()).collect();
     for row in acc.chunks_mut(width * d) {
         for (k, part) in row.chunks_mut(stripe_w * d).enumerate() {
             per_stripe[k].push(part);
@@ -220,6 +319,9 @@ pub fn aggregate(cost: &[u8], width: usize, d: usize, p1: u16, p2: u16, acc: &mu
         .par_iter_mut()
         .enumerate()
         .for_each(|(k, rows)| vertical_stripe(cost, width, k * stripe_w, rows, d, p));
+    if eight {
+        diagonals(cost, width, acc.len() / (width * d), d, p, acc);
+    }
 }
 
 /// Chooses every row's disparities from S (see [`RowChoice`]).

@@ -4,6 +4,7 @@
 
 pub mod render;
 pub mod scene;
+pub mod texture;
 
 use std::path::Path;
 
@@ -11,6 +12,8 @@ use crate::calib::StereoCamera;
 use crate::disparity::{self, Disparity, Grid, Mask, PngScale};
 use crate::error::{Error, Result};
 use crate::log::ros2::{self, Header, Time};
+use crate::stereo::{self, Grey};
+use rand::Rng;
 
 /// Seeds of the dataset splits are offset so they never overlap: scene seed = offset + `--seed`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -37,6 +40,18 @@ impl Split {
     }
 }
 
+/// Where a synth frame's input disparity comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum SynthInput {
+    /// The exact disparity with matcher-like artefacts drawn at random: occlusion bands,
+    /// Gaussian noise, speckle holes.
+    #[default]
+    Noise,
+    /// Our semi-global matcher run on the rendered, textured image pair: a real matcher's
+    /// streaks, edge fattening and invalid patches, with the truth still exact.
+    Matcher,
+}
+
 #[derive(Clone, Debug)]
 pub struct SynthConfig {
     pub width: usize,
@@ -53,6 +68,10 @@ pub struct SynthConfig {
     pub speckle: f64,
     /// Farthest valid depth, m (stereo range).
     pub max_range: f32,
+    pub input: SynthInput,
+    /// Render the camera images even when the input does not need them (for logs and
+    /// datasets that carry them).
+    pub images: bool,
 }
 
 impl Default for SynthConfig {
@@ -67,6 +86,8 @@ impl Default for SynthConfig {
             noise_sigma: 0.08,
             speckle: 0.002,
             max_range: 150.0,
+            input: SynthInput::Noise,
+            images: false,
         }
     }
 }
@@ -79,10 +100,15 @@ pub struct SynthFrame {
     pub disparity: Disparity,
     /// Exact disparity of the scene without obstacles.
     pub ground_truth: Disparity,
+    /// Exact disparity of what the camera sees, obstacles included (what a perfect matcher
+    /// would measure).
+    pub visible: Disparity,
     pub mask: Mask,
     /// Cityscapes-style instance ids: class·1000 + instance, 0 = background.
     pub instances: Grid<u16>,
     pub camera: StereoCamera,
+    /// The rectified camera images (left, right), when rendered.
+    pub images: Option<(Grey, Grey)>,
 }
 
 /// First stamp of every sequence (2024-01-01T00:00:00Z), so logs are reproducible.
@@ -92,6 +118,8 @@ pub struct Sequence {
     pub cfg: SynthConfig,
     pub scene: scene::Scene,
     pub camera: StereoCamera,
+    /// The scene's look in rendered images.
+    pub style: texture::Style,
 }
 
 impl Sequence {
@@ -109,7 +137,13 @@ impl Sequence {
         let length = cfg.frames as f32 * cfg.speed / cfg.fps + 60.0;
         let scene = scene::generate(cfg.seed, length);
         let camera = StereoCamera::cityscapes_like(cfg.width, cfg.height);
-        Ok(Sequence { cfg, scene, camera })
+        let style = texture::Style::random(&mut render::frame_rng(cfg.seed, u64::MAX));
+        Ok(Sequence {
+            cfg,
+            scene,
+            camera,
+            style,
+        })
     }
 
     pub fn pose(&self, i: usize) -> render::Pose {
@@ -136,16 +170,34 @@ impl Sequence {
                 0.0
             }
         };
-        let mut input: Vec<f32> = r.depth.iter().map(|&z| to_disp(z)).collect();
         let gt: Vec<f32> = r.depth_static.iter().map(|&z| to_disp(z)).collect();
-        let mut rng = render::frame_rng(self.cfg.seed, i as u64);
-        render::stereo_effects(
-            &mut input,
-            w,
-            self.cfg.noise_sigma,
-            self.cfg.speckle,
-            &mut rng,
-        );
+        let visible: Vec<f32> = r.depth.iter().map(|&z| to_disp(z)).collect();
+        let images = (self.cfg.images || self.cfg.input == SynthInput::Matcher).then(|| {
+            let seed = render::frame_rng(self.cfg.seed, i as u64).random();
+            let (p, c) = (self.pose(i), &self.camera);
+            render::render_images(&self.scene, c, p, t, w, h, &self.style, seed)
+        });
+        let input = match (&images, self.cfg.input) {
+            (Some((l, r)), SynthInput::Matcher) => {
+                let cfg = stereo::StereoConfig::for_width(w);
+                stereo::match_pair(l, r, &cfg)
+                    .expect("the rendered pair has one size and the settings are valid")
+                    .disparity
+                    .data
+            }
+            _ => {
+                let mut input = visible.clone();
+                let mut rng = render::frame_rng(self.cfg.seed, i as u64);
+                render::stereo_effects(
+                    &mut input,
+                    w,
+                    self.cfg.noise_sigma,
+                    self.cfg.speckle,
+                    &mut rng,
+                );
+                input
+            }
+        };
         let mask: Vec<u8> = r
             .obstacle
             .iter()
@@ -176,6 +228,11 @@ impl Sequence {
                 height: h,
                 data: gt,
             },
+            visible: Grid {
+                width: w,
+                height: h,
+                data: visible,
+            },
             mask: Grid {
                 width: w,
                 height: h,
@@ -187,6 +244,7 @@ impl Sequence {
                 data: instances,
             },
             camera: self.camera,
+            images,
         }
     }
 }
@@ -299,7 +357,11 @@ pub fn write_dataset(
     mut progress: impl FnMut(usize),
 ) -> Result<()> {
     let root = dir.join(split.name());
-    for sub in ["disparity", "ground_truth", "mask", "instances", "camera"] {
+    let mut subs = vec!["disparity", "ground_truth", "mask", "instances", "camera"];
+    if seq.cfg.images || seq.cfg.input == SynthInput::Matcher {
+        subs.extend(["left", "right"]);
+    }
+    for sub in subs {
         let p = root.join(sub);
         std::fs::create_dir_all(&p).map_err(|e| Error::io(&p, e))?;
     }
@@ -328,6 +390,12 @@ pub fn write_dataset(
         .map_err(|e| Error::format(&p, e.to_string()))?;
         let p = root.join("camera").join(format!("{name}.json"));
         std::fs::write(&p, camera_json(&f.camera)).map_err(|e| Error::io(&p, e))?;
+        if let Some((l, r)) = &f.images {
+            for (side, img) in [("left", l), ("right", r)] {
+                let p = root.join(side).join(format!("{name}.png"));
+                stereo::grey::write_png8(&p, img)?;
+            }
+        }
         progress(i + 1);
     }
     Ok(())

@@ -6,7 +6,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::scene::{Ground, Scene, Shape, V3};
+use super::texture::{self, Style, Surface};
 use crate::calib::StereoCamera;
+use crate::stereo::Grey;
 
 /// Camera pose: position in the world and downward pitch (radians).
 #[derive(Clone, Copy, Debug)]
@@ -208,26 +210,29 @@ fn hit_ground(g: &Ground, o: V3, d: V3) -> Option<f32> {
     best.is_finite().then_some(best)
 }
 
-/// Renders depth with and without obstacles at time `time` (seconds; moving objects advance).
-pub fn render(
-    scene: &Scene,
+/// An object in view, with its screen rows/columns (conservative) and time offset.
+struct Vis<'a> {
+    idx: usize,
+    parts: &'a [Shape],
+    obstacle: bool,
+    offset: V3,
+    u0: usize,
+    u1: usize,
+    v0: usize,
+    v1: usize,
+    /// Nearest depth of its bounding box (m).
+    z_near: f32,
+}
+
+/// The objects the camera at `pose` sees at `time`.
+fn visible<'a>(
+    scene: &'a Scene,
     cam: &StereoCamera,
     pose: Pose,
     time: f32,
     width: usize,
     height: usize,
-) -> Raster {
-    // Visible objects with their screen rows/columns (conservative) and time offset.
-    struct Vis<'a> {
-        idx: usize,
-        parts: &'a [Shape],
-        obstacle: bool,
-        offset: V3,
-        u0: usize,
-        u1: usize,
-        v0: usize,
-        v1: usize,
-    }
+) -> Vec<Vis<'a>> {
     let mut vis = Vec::new();
     for (idx, obj) in scene.objects.iter().enumerate() {
         let offset = [
@@ -287,8 +292,22 @@ pub fn render(
             u1,
             v0,
             v1,
+            z_near: zs.0.max(0.05),
         });
     }
+    vis
+}
+
+/// Renders depth with and without obstacles at time `time` (seconds; moving objects advance).
+pub fn render(
+    scene: &Scene,
+    cam: &StereoCamera,
+    pose: Pose,
+    time: f32,
+    width: usize,
+    height: usize,
+) -> Raster {
+    let vis = visible(scene, cam, pose, time, width, height);
     let mut depth = vec![f32::INFINITY; width * height];
     let mut depth_static = vec![f32::INFINITY; width * height];
     let mut obstacle = vec![0u32; width * height];
@@ -390,4 +409,176 @@ pub fn frame_rng(seed: u64, frame: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(
         seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ frame.wrapping_add(0x1234_5678),
     )
+}
+
+/// Outward unit normal of shape `s` at its surface point `p` (object frame).
+fn shape_normal(s: &Shape, p: V3) -> V3 {
+    let unit = |v: V3| {
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-9);
+        v.map(|c| c / n)
+    };
+    match s {
+        Shape::Box { min, max } | Shape::Facade { min, max, .. } => {
+            // The face the point lies closest to.
+            let mut best = (f32::INFINITY, [0.0; 3]);
+            for k in 0..3 {
+                for (plane, sign) in [(min[k], -1.0), (max[k], 1.0)] {
+                    let dist = (p[k] - plane).abs();
+                    if dist < best.0 {
+                        let mut n = [0.0; 3];
+                        n[k] = sign;
+                        best = (dist, n);
+                    }
+                }
+            }
+            best.1
+        }
+        Shape::Cylinder { x, z, y1, .. } => {
+            if (p[1] - y1).abs() < 1e-3 {
+                [0.0, 1.0, 0.0]
+            } else {
+                unit([p[0] - x, 0.0, p[2] - z])
+            }
+        }
+        Shape::Ellipsoid { c, r } => unit([
+            (p[0] - c[0]) / (r[0] * r[0]),
+            (p[1] - c[1]) / (r[1] * r[1]),
+            (p[2] - c[2]) / (r[2] * r[2]),
+        ]),
+    }
+}
+
+/// Which part of the ground a point on it is, and its normal.
+fn ground_surface(g: &Ground, p: V3) -> (Surface, V3) {
+    let ax = p[0].abs();
+    if ax <= g.half && (p[1] - g.road_y(p[0])).abs() < 1e-3 {
+        let n = [2.0 * g.camber * p[0], 1.0, 0.0];
+        let l = (n[0] * n[0] + 1.0).sqrt();
+        (Surface::Road, [n[0] / l, 1.0 / l, 0.0])
+    } else if (p[1] - g.sidewalk_y()).abs() < 1e-3 {
+        (Surface::Sidewalk, [0.0, 1.0, 0.0])
+    } else {
+        (Surface::Curb, [-p[0].signum(), 0.0, 0.0])
+    }
+}
+
+/// Renders the left and right camera images of the scene at `time` (8-bit grey levels held as
+/// 16-bit, see [`crate::stereo::Grey`]): the right camera sits `baseline` to the right of the
+/// left one with the same orientation and intrinsics (its principal point offset by `doffs`),
+/// so the images form a rectified pair whose true disparity is [`StereoCamera::disparity`].
+#[allow(clippy::too_many_arguments)]
+pub fn render_images(
+    scene: &Scene,
+    cam: &StereoCamera,
+    pose: Pose,
+    time: f32,
+    width: usize,
+    height: usize,
+    style: &Style,
+    noise_seed: u64,
+) -> (Grey, Grey) {
+    let vis = visible(scene, cam, pose, time, width, height);
+    let eye = |right: bool| -> Grey {
+        let shift = if right { cam.baseline as f32 } else { 0.0 };
+        let origin = [pose.origin[0] + shift, pose.origin[1], pose.origin[2]];
+        let cx = if right { cam.cx + cam.doffs } else { cam.cx };
+        let ax: Vec<f32> = (0..width)
+            .map(|u| ((u as f64 - cx) / cam.fx) as f32)
+            .collect();
+        let mut img = vec![0u16; width * height];
+        img.par_chunks_mut(width).enumerate().for_each(|(v, row)| {
+            let mut rng = frame_rng(noise_seed ^ (right as u64) << 40, v as u64);
+            let normal = rand_distr::Normal::new(0.0f32, 1.0).expect("valid normal");
+            let b = ((v as f64 - cam.cy) / cam.fy) as f32;
+            for (u, px) in row.iter_mut().enumerate() {
+                let d = pose.dir(ax[u], b);
+                let mut best = f32::INFINITY;
+                let mut hit: Option<(usize, usize)> = None;
+                if let Some(t) = hit_ground(&scene.ground, origin, d) {
+                    best = t;
+                }
+                for (k, o) in vis.iter().enumerate() {
+                    // The right view sees each object shifted left by its disparity.
+                    let reach = if right {
+                        (cam.fx as f32 * cam.baseline as f32 / o.z_near) as usize + 2
+                    } else {
+                        0
+                    };
+                    if v < o.v0 || v >= o.v1 || u < o.u0.saturating_sub(reach) || u >= o.u1 {
+                        continue;
+                    }
+                    let oo = [
+                        origin[0] - o.offset[0],
+                        origin[1] - o.offset[1],
+                        origin[2] - o.offset[2],
+                    ];
+                    for (pi, p) in o.parts.iter().enumerate() {
+                        if let Some(t) = hit_shape(p, oo, d) {
+                            if t < best {
+                                best = t;
+                                hit = Some((k, pi));
+                            }
+                        }
+                    }
+                }
+                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let footprint = best * len / cam.fx as f32;
+                let value = if !best.is_finite() {
+                    let a = texture::albedo(
+                        Surface::Sky,
+                        origin,
+                        d.map(|c| c / len),
+                        1.0,
+                        scene.lane_width,
+                        scene.ground.half,
+                        style,
+                    );
+                    texture::shade(a, [0.0, 1.0, 0.0], true, style)
+                } else {
+                    let pw = at(origin, d, best);
+                    let (surface, n, pt) = match hit {
+                        None => {
+                            let (s, n) = ground_surface(&scene.ground, pw);
+                            (s, n, pw)
+                        }
+                        Some((k, pi)) => {
+                            let o = &vis[k];
+                            let po = [
+                                pw[0] - o.offset[0],
+                                pw[1] - o.offset[1],
+                                pw[2] - o.offset[2],
+                            ];
+                            let class = scene.objects[o.idx].class;
+                            let s = Surface::Object {
+                                index: o.idx,
+                                class,
+                                part: pi,
+                            };
+                            (s, shape_normal(&o.parts[pi], po), po)
+                        }
+                    };
+                    let a = texture::albedo(
+                        surface,
+                        pt,
+                        n,
+                        footprint,
+                        scene.lane_width,
+                        scene.ground.half,
+                        style,
+                    );
+                    texture::shade(a, n, false, style)
+                };
+                let gain = if right { style.right_gain } else { 1.0 };
+                let noisy = value * gain + style.noise * rng.sample::<f32, _>(normal);
+                *px = (noisy.round().clamp(0.0, 255.0) as u16) * 257;
+            }
+        });
+        Grey {
+            width,
+            height,
+            data: img,
+        }
+    };
+    let (l, r) = rayon::join(|| eye(false), || eye(true));
+    (l, r)
 }
