@@ -2,7 +2,18 @@
 //! geometry (`Cloud`, `Mesh`).
 
 use crate::calib::StereoCamera;
-use crate::disparity::{Disparity, Mask};
+use crate::disparity::{Disparity, Grid, Mask};
+use crate::stereo::Grey;
+
+/// A rectified camera pair, for logs that carry images rather than disparity: the matching
+/// stage turns it into the frame's disparity.
+#[derive(Clone, Debug)]
+pub struct StereoImages {
+    pub left: Grey,
+    pub right: Grey,
+    /// The left image's colour (RGB per pixel, row-major); None for grey images.
+    pub colour: Option<Vec<[u8; 3]>>,
+}
 
 /// One disparity image with its obstacle mask and calibration, as read from a log.
 #[derive(Clone, Debug)]
@@ -22,6 +33,11 @@ pub struct Frame {
     /// went missing (counted and reported), not one of a log without segmentation.
     pub mask_expected: bool,
     pub camera: StereoCamera,
+    /// The image pair the disparity is (or is to be) matched from (boxed: most frames of
+    /// disparity logs have none, and frames move between stages by value).
+    pub images: Option<Box<StereoImages>>,
+    /// The matcher's confidence per pixel (0–1), once matched.
+    pub confidence: Option<Box<Grid<f32>>>,
 }
 
 /// A frame after inpainting.

@@ -89,7 +89,7 @@ pub fn message(data: &[u8]) -> usize {
         topics: crate::log::TopicFlags {
             disparity: Some("/disparity".into()),
             mask: Some("/mask".into()),
-            camera_info: Vec::new(),
+            ..Default::default()
         },
         ..AssemblerConfig::default()
     };

@@ -28,6 +28,8 @@ pub struct RunOptions {
     pub input: PathBuf,
     pub assembler: AssemblerConfig,
     pub inpainter: Arc<dyn Inpainter>,
+    /// Settings of the stereo matcher, for logs whose frames are image pairs.
+    pub matcher: crate::stereo::StereoConfig,
     /// Also fill invalid (no-measurement) pixels, not only the masked obstacles.
     pub fill_invalid: bool,
     pub mesh: MeshMode,
@@ -296,6 +298,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     });
 
     let (tx_frames, rx_frames) = bounded::<Item<Frame>>(DEPTH);
+    let (tx_matched, rx_matched) = bounded::<Item<Frame>>(DEPTH);
     let (tx_filled, rx_filled) = bounded::<Item<FilledFrame>>(DEPTH);
     let (tx_geo, rx_geo) = bounded::<Item<Processed>>(DEPTH);
 
@@ -310,11 +313,16 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         .name("read".into())
         .spawn(move || read_stage(reader, assembler, tx_frames, stop, max_frames, path))
         .map_err(|e| spawn_err("reader", e))?;
+    let matcher = opts.matcher;
+    let match_thread = std::thread::Builder::new()
+        .name("match".into())
+        .spawn(move || match_stage(rx_frames, tx_matched, matcher))
+        .map_err(|e| spawn_err("match", e))?;
     let inpainter = opts.inpainter.clone();
     let fill_invalid = opts.fill_invalid;
     let inpaint_thread = std::thread::Builder::new()
         .name("inpaint".into())
-        .spawn(move || inpaint_stage(rx_frames, tx_filled, inpainter, fill_invalid))
+        .spawn(move || inpaint_stage(rx_matched, tx_filled, inpainter, fill_invalid))
         .map_err(|e| spawn_err("inpaint", e))?;
     let (mesh_mode, mesh_cfg) = (opts.mesh, opts.mesh_config);
     // Geometry's parallel loops get their own pool of half the workers: in the shared pool
@@ -412,6 +420,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let reader_report = reader_thread
         .join()
         .map_err(|_| thread_panicked("reader"))?;
+    let match_s = match_thread.join().map_err(|_| thread_panicked("match"))?;
     let inpaint_s = inpaint_thread
         .join()
         .map_err(|_| thread_panicked("inpaint"))?;
@@ -447,6 +456,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     summary.log_error = reader_report.log_error;
     summary.interrupted = reader_report.interrupted;
     summary.seconds.read = reader_report.seconds;
+    summary.seconds.matching = match_s;
     summary.seconds.inpaint = inpaint_s;
     summary.seconds.geometry = geo_s;
     summary.seconds.sinks = sink_seconds;
@@ -632,6 +642,43 @@ pub fn fill(inpainter: &dyn Inpainter, d: &Disparity, hole: &Mask) -> Result<(Di
         }
     }
     Ok((filled, filled_px))
+}
+
+/// Matches the image pair of each frame that has one into its disparity (and confidence);
+/// frames that carry disparity pass through. One matcher keeps its buffers for the run.
+fn match_stage(
+    rx: Receiver<Item<Frame>>,
+    tx: Sender<Item<Frame>>,
+    cfg: crate::stereo::StereoConfig,
+) -> f64 {
+    let mut matcher = crate::stereo::Matcher::new();
+    let mut seconds = 0.0;
+    for item in rx.iter() {
+        let out = match item {
+            Item::Ok(mut frame) if frame.images.is_some() => {
+                let t = Instant::now();
+                let im = frame.images.as_ref().expect("checked");
+                let r = matcher.run(&im.left, &im.right, &cfg);
+                seconds += t.elapsed().as_secs_f64();
+                match r {
+                    Ok(m) => {
+                        frame.disparity = m.disparity;
+                        frame.confidence = Some(Box::new(m.confidence));
+                        Item::Ok(frame)
+                    }
+                    Err(e) => Item::Skipped {
+                        reason: SkipReason::MatchingFailed,
+                        error: Error::message(&frame.topic, frame.stamp, e.to_string()),
+                    },
+                }
+            }
+            other => other,
+        };
+        if tx.send(out).is_err() {
+            break;
+        }
+    }
+    seconds
 }
 
 fn inpaint_stage(

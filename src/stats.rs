@@ -16,6 +16,14 @@ pub enum SkipReason {
     /// A chunk of the log failed its CRC, names an unknown compression or holds corrupt records.
     DamagedChunk,
     InpaintingFailed,
+    /// A camera image that could not be decoded (corrupt payload, unsupported encoding).
+    UndecodableImage,
+    /// A left image with no right image within the stamp tolerance.
+    UnpairedImage,
+    ImageSizeMismatch,
+    /// Camera images whose calibration says they are not rectified.
+    Unrectified,
+    MatchingFailed,
 }
 
 impl SkipReason {
@@ -29,6 +37,11 @@ impl SkipReason {
             SkipReason::MaskSizeMismatch => "mask size differs from disparity",
             SkipReason::DamagedChunk => "damaged chunk",
             SkipReason::InpaintingFailed => "inpainting failed",
+            SkipReason::UndecodableImage => "undecodable camera image",
+            SkipReason::UnpairedImage => "left image without a right image",
+            SkipReason::ImageSizeMismatch => "left and right images differ in size",
+            SkipReason::Unrectified => "images not rectified",
+            SkipReason::MatchingFailed => "stereo matching failed",
         }
     }
 }
@@ -71,6 +84,9 @@ impl std::fmt::Display for UnfilledReason {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct StageSeconds {
     pub read: f64,
+    /// Stereo matching of image pairs (0 for logs with disparity).
+    #[serde(default, rename = "match")]
+    pub matching: f64,
     pub inpaint: f64,
     pub geometry: f64,
     pub sinks: f64,

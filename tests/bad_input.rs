@@ -154,7 +154,7 @@ fn bad_frames_are_skipped_with_topic_stamp_and_reason_and_the_rest_is_processed(
     let (code, err) = run(&input, &["--out", out.to_str().unwrap()]);
     assert_eq!(code, Some(2), "partial success: {err}");
     for needle in [
-        "unsupported image encoding \"rgb8\"",
+        "\"rgb8\" is not a disparity encoding",
         "step 64 is smaller than width 32",
         "data length 400 does not match",
         "mask is 16×24, disparity is 32×24",

@@ -233,20 +233,12 @@ fn values_a_message_calls_invalid_never_become_points_and_outputs_stay_finite() 
 }
 
 #[test]
-fn an_image_topic_of_an_unread_type_that_looks_like_a_mask_is_named_in_a_warning() {
+fn a_png_compressed_mask_topic_is_read_like_a_raw_one() {
     let Some(py) = python() else { return };
     let dir = tempfile::tempdir().unwrap();
     let input = hostile(&py, dir.path(), "compressed-mask", &[]);
     let r = run(&input, &[]);
-    assert!(
-        r.err.contains("topic /seg/obstacle_mask looks like a mask but carries sensor_msgs/msg/CompressedImage"),
-        "{}",
-        r.err
-    );
-    assert_eq!(
-        n(&r.summary["frames_unfilled"]["no_mask_topic"]),
-        10,
-        "{}",
-        r.summary
-    );
+    assert_eq!(r.code, Some(0), "{}", r.err);
+    assert!(r.err.contains("mask /seg/obstacle_mask"), "{}", r.err);
+    assert_eq!(n(&r.summary["frames_filled"]), 10, "{}", r.summary);
 }

@@ -25,7 +25,7 @@ fn stop_on_signal() -> Arc<AtomicBool> {
     stop
 }
 
-pub(super) fn cmd_run(a: RunArgs) -> Result<ExitCode> {
+pub(super) fn cmd_run(a: Box<RunArgs>) -> Result<ExitCode> {
     let stop = stop_on_signal();
     let rerun = if a.no_rerun {
         None
@@ -43,7 +43,11 @@ pub(super) fn cmd_run(a: RunArgs) -> Result<ExitCode> {
                 disparity: a.disparity_topic,
                 mask: a.mask_topic,
                 camera_info: a.camera_info_topic,
+                left: a.left_topic,
+                right: a.right_topic,
             },
+            stereo: a.stereo,
+            assume_rectified: a.assume_rectified,
             stamp_tolerance_ns: a.stamp_tolerance,
             pair_window_ns: a.pair_window,
             calib: load_calib(&a.common.calib)?,
@@ -51,6 +55,7 @@ pub(super) fn cmd_run(a: RunArgs) -> Result<ExitCode> {
             mask_labels: a.common.mask_labels.clone(),
         },
         inpainter: a.common.inpainter.build()?,
+        matcher: a.matcher.config_for_any_width(),
         fill_invalid: a.common.fill_invalid,
         mesh: a.mesh.into(),
         mesh_config: MeshConfig {
@@ -201,18 +206,22 @@ fn frame_progress() -> pipeline::Progress {
 
 impl MatcherArgs {
     pub(crate) fn config(&self, width: usize) -> depthfill::stereo::StereoConfig {
-        let mut c = depthfill::stereo::StereoConfig::for_width(width);
-        if let Some(d) = self.disparities {
-            c.disparities = d.div_ceil(16).max(1) * 16;
+        self.config_for_any_width().resolved(width)
+    }
+
+    /// Settings whose disparity count, unless given, follows each frame's width.
+    pub(crate) fn config_for_any_width(&self) -> depthfill::stereo::StereoConfig {
+        depthfill::stereo::StereoConfig {
+            disparities: self.disparities.map_or(0, |d| d.div_ceil(16).max(1) * 16),
+            paths: self.paths,
+            cost_radius: self.cost_radius as usize,
+            p1: self.p1,
+            p2: self.p2,
+            uniqueness: self.uniqueness,
+            lr_max_diff: self.lr_max_diff,
+            speckle_size: self.speckle_size,
+            ..Default::default()
         }
-        c.paths = self.paths;
-        c.cost_radius = self.cost_radius as usize;
-        c.p1 = self.p1;
-        c.p2 = self.p2;
-        c.uniqueness = self.uniqueness;
-        c.lr_max_diff = self.lr_max_diff;
-        c.speckle_size = self.speckle_size;
-        c
     }
 }
 
@@ -499,7 +508,7 @@ pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
     if let (Some(ply), Some(cam)) = (&a.ply, cam) {
         let cloud = geometry::reproject(&filled, &cam, Some(&filled_px), a.common.max_depth);
         let staged = output::StagedFile::new(ply, false)?;
-        depthfill::sinks::ply::write_cloud(staged.path(), &cloud)?;
+        depthfill::sinks::ply::write_cloud(staged.path(), &cloud, None)?;
         staged.commit()?;
         eprintln!(
             "{}: {} points ({} filled)",
@@ -593,6 +602,7 @@ pub(super) fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
         input,
         assembler: AssemblerConfig::default(),
         inpainter: a.inpainter.build()?,
+        matcher: Default::default(),
         fill_invalid: false,
         mesh: MeshMode::Adaptive,
         mesh_config: MeshConfig::default(),

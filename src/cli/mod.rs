@@ -120,8 +120,9 @@ depthfill run drive.mcap --disparity-topic /stereo/disparity --mask-topic /seg/m
 --camera-info-topic /stereo/left/camera_info --camera-info-topic /stereo/right/camera_info\n  \
 depthfill run kitti.mcap --calib calib/kitti_calib_cam_to_cam.txt --mesh grid --ply-dir ply/\n  \
 depthfill run drive.mcap --spawn --inpainter classical:row\n  \
+depthfill run cameras.mcap --left-topic /stereo/left/image_rect --right-topic /stereo/right/image_rect\n  \
 depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap")]
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// Inpaint one disparity image (PFM or PNG) with a mask image.
     #[command(after_help = "Examples:\n  \
 depthfill inpaint --disparity disp0.pfm --mask mask.png --out filled.pfm\n  \
@@ -386,6 +387,22 @@ struct RunArgs {
     /// Camera info topics (left and/or right); repeat for both.
     #[arg(long)]
     camera_info_topic: Vec<String>,
+    /// Match the left and right camera images into disparity, even when the log has a
+    /// disparity topic (a log without one is matched anyway).
+    #[arg(long)]
+    stereo: bool,
+    /// Left camera image topic (default: an image topic named *left*, *rect* preferred).
+    #[arg(long)]
+    left_topic: Option<String>,
+    /// Right camera image topic (default: an image topic named *right*, *rect* preferred).
+    #[arg(long)]
+    right_topic: Option<String>,
+    /// Take the camera images as rectified even though their CameraInfo has a distortion
+    /// D ≠ 0 or a rotation R ≠ I (image_rect topics often keep the raw camera's CameraInfo).
+    #[arg(long)]
+    assume_rectified: bool,
+    #[command(flatten)]
+    matcher: MatcherArgs,
     /// Largest header-stamp difference for a mask to pair with a disparity, inclusive (e.g.
     /// 5ms, 0.01s).
     #[arg(long, default_value = "5ms", value_parser = parse_duration_ns)]

@@ -7,14 +7,15 @@ use std::collections::{HashMap, VecDeque};
 use prost::Message as _;
 
 use super::foxglove;
-use super::image::RawImageRef;
+use super::image::{decode_compressed, AnyImage, RawImageRef};
 use super::reader::ChannelInfo;
 use super::ros2;
 use crate::calib::StereoCamera;
 use crate::disparity::{Disparity, Mask, PngScale};
 use crate::error::{Error, Result};
-use crate::frame::Frame;
+use crate::frame::{Frame, StereoImages};
 use crate::stats::SkipReason;
+use crate::stereo::Grey;
 
 /// Topic choices from the command line; None = detect by schema name.
 #[derive(Clone, Debug, Default)]
@@ -23,6 +24,9 @@ pub struct TopicFlags {
     pub mask: Option<String>,
     /// Camera-info topics (left and/or right).
     pub camera_info: Vec<String>,
+    /// Left and right camera image topics (stereo input).
+    pub left: Option<String>,
+    pub right: Option<String>,
 }
 
 #[derive(Clone, Debug)]
@@ -38,6 +42,10 @@ pub struct AssemblerConfig {
     pub png_scale: PngScale,
     /// Instance/label ids that form the mask (empty = any non-zero).
     pub mask_labels: Vec<u16>,
+    /// Match image pairs even when the log has a disparity topic.
+    pub stereo: bool,
+    /// Take the images as rectified whatever their CameraInfo's D and R say.
+    pub assume_rectified: bool,
 }
 
 impl Default for AssemblerConfig {
@@ -49,6 +57,8 @@ impl Default for AssemblerConfig {
             calib: None,
             png_scale: PngScale::Kitti,
             mask_labels: Vec::new(),
+            stereo: false,
+            assume_rectified: false,
         }
     }
 }
@@ -58,6 +68,8 @@ enum Role {
     Disparity,
     Mask,
     CameraInfo,
+    Left,
+    Right,
 }
 
 /// What the assembler hands on: a frame, or a frame (or message) that had to be skipped.
@@ -67,8 +79,14 @@ pub enum Event {
     Skipped { reason: SkipReason, error: Error },
 }
 
-fn is_image_schema(schema: &str) -> bool {
+fn is_raw_image_schema(schema: &str) -> bool {
     schema == ros2::IMAGE_NAME || schema == foxglove::RAW_IMAGE_NAME
+}
+/// Raw or compressed images: what masks and camera images may be.
+fn is_image_schema(schema: &str) -> bool {
+    is_raw_image_schema(schema)
+        || schema == ros2::COMPRESSED_IMAGE_NAME
+        || schema == foxglove::COMPRESSED_IMAGE_NAME
 }
 fn is_camera_schema(schema: &str) -> bool {
     schema == ros2::CAMERA_INFO_NAME || schema == foxglove::CAMERA_CALIBRATION_NAME
@@ -82,7 +100,7 @@ fn disparity_score(c: &ChannelInfo) -> u8 {
         0
     } else if c.schema_name == ros2::DISPARITY_NAME {
         2
-    } else if is_image_schema(&c.schema_name) && c.topic.to_ascii_lowercase().contains("disp") {
+    } else if is_raw_image_schema(&c.schema_name) && c.topic.to_ascii_lowercase().contains("disp") {
         1
     } else {
         0
@@ -109,8 +127,32 @@ fn mask_score(c: &ChannelInfo) -> u8 {
     mask_name_score(&c.topic)
 }
 
-/// For an image topic of a type depthfill does not read (compressed images, say) whose name
-/// suggests a mask or disparity, the role it suggests.
+/// How much a topic looks like the `side` ("left" or "right") camera's images: 2 for a
+/// rectified image topic (`*rect*`), 1 for another image topic naming the side.
+fn camera_image_score(c: &ChannelInfo, side: &str) -> u8 {
+    let t = c.topic.to_ascii_lowercase();
+    let other = ["disp", "depth", "mask", "seg", "label", "instance", "info"];
+    if !is_image_schema(&c.schema_name)
+        || is_ground_truth(&t)
+        || other.iter().any(|k| t.contains(k))
+    {
+        return 0;
+    }
+    match (t.contains(side), t.contains("rect")) {
+        (true, true) => 2,
+        (true, false) => 1,
+        _ => 0,
+    }
+}
+fn left_score(c: &ChannelInfo) -> u8 {
+    camera_image_score(c, "left")
+}
+fn right_score(c: &ChannelInfo) -> u8 {
+    camera_image_score(c, "right")
+}
+
+/// For an image topic of a type depthfill does not read whose name suggests a mask or
+/// disparity, the role it suggests.
 fn unreadable_image_role(c: &ChannelInfo) -> Option<&'static str> {
     let schema = c.schema_name.to_ascii_lowercase();
     if !schema.contains("image")
@@ -162,6 +204,20 @@ struct CameraRecord {
     p: [f64; 12],
     width: u32,
     height: u32,
+    /// Why images of this camera are not rectified (D ≠ 0 or R ≠ I), if they are not.
+    unrectified: Option<String>,
+}
+
+/// Why a camera's images are not rectified according to its calibration, if they are not: a
+/// distortion D ≠ 0, or a rectification R that is neither identity nor unset (all zero).
+fn unrectified(d: &[f64], r: &[f64]) -> Option<String> {
+    let identity = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    if d.iter().any(|v| v.abs() > 1e-12) {
+        return Some(format!("distortion D = {d:?}"));
+    }
+    let unset = r.iter().all(|v| *v == 0.0);
+    let ident = r.len() == 9 && r.iter().zip(identity).all(|(a, b)| (a - b).abs() < 1e-9);
+    (!unset && !ident).then(|| format!("rectification R = {r:?}"))
 }
 
 impl CameraRecord {
@@ -220,12 +276,26 @@ struct Pending {
     disparity: Disparity,
     f_t: Option<(f32, f32)>,
     mask: Option<(u64, Mask)>,
+    /// Stereo input: the left image (and its colour) and, once paired, the right one.
+    pair: Option<PendingPair>,
+}
+
+struct PendingPair {
+    left: Grey,
+    colour: Option<Vec<[u8; 3]>>,
+    right: Option<(u64, Grey)>,
 }
 
 struct WaitingMask {
     stamp: u64,
     log_time: u64,
     mask: Mask,
+}
+
+struct WaitingRight {
+    stamp: u64,
+    log_time: u64,
+    image: Grey,
 }
 
 /// Most bytes of frames and masks held for pairing. The window bounds them in time; this
@@ -236,6 +306,9 @@ pub struct Assembler {
     cfg: AssemblerConfig,
     disparity_topic: Option<String>,
     mask_topic: Option<String>,
+    /// Stereo input: the left and right image topics (the disparity topic is then None).
+    left_topic: Option<String>,
+    right_topic: Option<String>,
     /// Decided role per channel id (None = not ours).
     roles: HashMap<u16, Option<Role>>,
     /// Whether topics were fixed up front (flags or summary) or are discovered as they come.
@@ -245,6 +318,7 @@ pub struct Assembler {
     /// Frames waiting for their mask, in stamp order.
     pending: VecDeque<Pending>,
     masks: VecDeque<WaitingMask>,
+    rights: VecDeque<WaitingRight>,
     /// Newest log time of a disparity or mask message: the pairing window's clock.
     newest_log_time: u64,
     warned_full: bool,
@@ -258,6 +332,8 @@ impl Assembler {
     pub fn new(cfg: AssemblerConfig, channels: Option<&[ChannelInfo]>) -> Result<Self> {
         let mut disparity_topic = cfg.topics.disparity.clone();
         let mut mask_topic = cfg.topics.mask.clone();
+        let mut left_topic = cfg.topics.left.clone();
+        let mut right_topic = cfg.topics.right.clone();
         if let Some(chs) = channels {
             let exists = |t: &str| chs.iter().any(|c| c.topic == t);
             let list = || {
@@ -269,6 +345,8 @@ impl Assembler {
             for t in disparity_topic
                 .iter()
                 .chain(mask_topic.iter())
+                .chain(left_topic.iter())
+                .chain(right_topic.iter())
                 .chain(cfg.topics.camera_info.iter())
             {
                 if !exists(t) {
@@ -301,13 +379,41 @@ impl Assembler {
                         flag: "--mask-topic",
                         topic: t.clone(),
                         schema: schema.to_string(),
-                        expected: "a mask image (sensor_msgs/msg/Image or foxglove.RawImage)",
+                        expected: "a mask image (sensor_msgs/msg/Image or CompressedImage, \
+                                   foxglove.RawImage or CompressedImage)",
                     });
                 }
             }
-            if disparity_topic.is_none() {
+            for (flag, t) in [
+                ("--left-topic", &left_topic),
+                ("--right-topic", &right_topic),
+            ] {
+                if let Some(t) = t {
+                    let schema = schema_of(t);
+                    if !is_image_schema(schema) {
+                        return Err(Error::TopicType {
+                            flag,
+                            topic: t.clone(),
+                            schema: schema.to_string(),
+                            expected: "a camera image (sensor_msgs/msg/Image or CompressedImage, \
+                                       foxglove.RawImage or CompressedImage)",
+                        });
+                    }
+                }
+            }
+            let stereo_wanted = cfg.stereo || left_topic.is_some() || right_topic.is_some();
+            if disparity_topic.is_none() && !stereo_wanted {
                 disparity_topic = pick(chs, disparity_score, "disparity", "--disparity-topic")?;
-                if disparity_topic.is_none() {
+            }
+            if disparity_topic.is_none() {
+                // No disparity: match the camera images.
+                if left_topic.is_none() {
+                    left_topic = pick(chs, left_score, "left image", "--left-topic")?;
+                }
+                if right_topic.is_none() {
+                    right_topic = pick(chs, right_score, "right image", "--right-topic")?;
+                }
+                if left_topic.is_none() || right_topic.is_none() {
                     return Err(Error::NoDisparityTopic { available: list() });
                 }
             }
@@ -326,7 +432,11 @@ impl Assembler {
             }
             tracing::info!(
                 "topics: disparity {}, mask {}",
-                disparity_topic.as_deref().unwrap_or("-"),
+                match (&disparity_topic, &left_topic, &right_topic) {
+                    (Some(d), _, _) => d.clone(),
+                    (None, Some(l), Some(r)) => format!("matched from {l} and {r}"),
+                    _ => "-".into(),
+                },
                 mask_topic
                     .as_deref()
                     .unwrap_or("(none: frames pass through unfilled)")
@@ -337,10 +447,13 @@ impl Assembler {
             cfg,
             disparity_topic,
             mask_topic,
+            left_topic,
+            right_topic,
             roles: HashMap::new(),
             cameras: Vec::new(),
             pending: VecDeque::new(),
             masks: VecDeque::new(),
+            rights: VecDeque::new(),
             newest_log_time: 0,
             warned_full: false,
             next_index: 0,
@@ -348,8 +461,11 @@ impl Assembler {
         })
     }
 
+    /// The topic whose messages become frames: the disparity, or the left images.
     pub fn disparity_topic(&self) -> Option<&str> {
-        self.disparity_topic.as_deref()
+        self.disparity_topic
+            .as_deref()
+            .or(self.left_topic.as_deref())
     }
 
     fn role_of(&mut self, channel: &mcap::Channel) -> Option<Role> {
@@ -370,6 +486,10 @@ impl Assembler {
         let t = info.topic.as_str();
         let role = if Some(t) == self.disparity_topic.as_deref() {
             Some(Role::Disparity)
+        } else if Some(t) == self.left_topic.as_deref() {
+            Some(Role::Left)
+        } else if Some(t) == self.right_topic.as_deref() {
+            Some(Role::Right)
         } else if Some(t) == self.mask_topic.as_deref() {
             Some(Role::Mask)
         } else if is_camera_schema(&info.schema_name)
@@ -415,6 +535,8 @@ impl Assembler {
             Role::Disparity => self.on_disparity(msg, topic, encoding, schema),
             Role::Mask => self.on_mask(msg, topic, encoding, schema),
             Role::CameraInfo => self.on_camera(msg, topic, encoding, schema),
+            Role::Left => self.on_left(msg, topic, encoding, schema),
+            Role::Right => self.on_right(msg, topic, encoding, schema),
         };
         if let Err((reason, error)) = result {
             self.out.push_back(Event::Skipped { reason, error });
@@ -477,7 +599,7 @@ impl Assembler {
             _ => return Err((SkipReason::WrongSchema, Error::message(topic, msg.log_time, format!(
                 "schema {schema:?} with encoding {encoding:?} is not a disparity image (expected stereo_msgs/msg/DisparityImage or sensor_msgs/msg/Image in cdr, foxglove.RawImage in protobuf)"))))
         };
-        let mut p = Pending {
+        self.add_pending(Pending {
             log_time: msg.log_time,
             stamp,
             topic: topic.to_string(),
@@ -485,7 +607,107 @@ impl Assembler {
             disparity,
             f_t,
             mask: None,
+            pair: None,
+        });
+        Ok(())
+    }
+
+    /// The left image of a pair starts a frame; its disparity comes from matching.
+    fn on_left(
+        &mut self,
+        msg: &mcap::Message,
+        topic: &str,
+        encoding: &str,
+        schema: &str,
+    ) -> Result<(), (SkipReason, Error)> {
+        let (stamp, frame_id, (left, colour)) = with_image(
+            msg,
+            topic,
+            encoding,
+            schema,
+            "camera",
+            SkipReason::UndecodableImage,
+            |img| img.to_grey(),
+        )?;
+        let mut pair = PendingPair {
+            left,
+            colour,
+            right: None,
         };
+        if let Some(i) = closest(
+            self.rights.iter().map(|r| r.stamp),
+            stamp,
+            self.cfg.stamp_tolerance_ns,
+        ) {
+            let r = self.rights.remove(i).expect("index from the buffer");
+            pair.right = Some((r.stamp, r.image));
+        }
+        self.add_pending(Pending {
+            log_time: msg.log_time,
+            stamp,
+            topic: topic.to_string(),
+            frame_id,
+            disparity: Disparity::new(pair.left.width, pair.left.height),
+            f_t: None,
+            mask: None,
+            pair: Some(pair),
+        });
+        Ok(())
+    }
+
+    /// A right image goes to the waiting left image closest in stamp (taking it from a
+    /// farther one), or waits for one.
+    fn on_right(
+        &mut self,
+        msg: &mcap::Message,
+        topic: &str,
+        encoding: &str,
+        schema: &str,
+    ) -> Result<(), (SkipReason, Error)> {
+        let (stamp, _, (image, _)) = with_image(
+            msg,
+            topic,
+            encoding,
+            schema,
+            "camera",
+            SkipReason::UndecodableImage,
+            |img| img.to_grey(),
+        )?;
+        let tol = self.cfg.stamp_tolerance_ns;
+        let best = self
+            .pending
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| {
+                let pair = p.pair.as_ref()?;
+                let d = p.stamp.abs_diff(stamp);
+                let better = pair
+                    .right
+                    .as_ref()
+                    .is_none_or(|(rs, _)| rs.abs_diff(p.stamp) > d);
+                (d <= tol && better).then_some((i, d))
+            })
+            .min_by_key(|(_, d)| *d);
+        let unpaired = match best {
+            Some((i, _)) => {
+                let pair = self.pending[i].pair.as_mut().expect("filtered on pairs");
+                pair.right.replace((stamp, image))
+            }
+            None => Some((stamp, image)),
+        };
+        if let Some((stamp, image)) = unpaired {
+            self.rights.push_back(WaitingRight {
+                stamp,
+                log_time: msg.log_time,
+                image,
+            });
+        }
+        Ok(())
+    }
+
+    /// Queues a new frame in stamp order, with the waiting mask closest in stamp.
+    fn add_pending(&mut self, mut p: Pending) {
+        let stamp = p.stamp;
         if let Some(i) = closest(
             self.masks.iter().map(|m| m.stamp),
             stamp,
@@ -497,7 +719,6 @@ impl Assembler {
         // Kept in stamp order, so frames leave in stamp order whatever the file order.
         let at = self.pending.partition_point(|q| q.stamp <= p.stamp);
         self.pending.insert(at, p);
-        Ok(())
     }
 
     fn on_mask(
@@ -507,23 +728,16 @@ impl Assembler {
         encoding: &str,
         schema: &str,
     ) -> Result<(), (SkipReason, Error)> {
-        let fail =
-            |stamp: u64, m: String| (SkipReason::UndecodableMask, Error::message(topic, stamp, m));
         let labels = &self.cfg.mask_labels;
-        let (stamp, mask) = match (encoding, schema) {
-            ("cdr", ros2::IMAGE_NAME) => {
-                let m: ros2::Image = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
-                let stamp = m.header.stamp.nanos();
-                (stamp, ros_image(&m).to_mask(labels).map_err(|e| fail(stamp, e))?)
-            }
-            ("protobuf", foxglove::RAW_IMAGE_NAME) => {
-                let m = foxglove::RawImage::decode(msg.data.as_ref()).map_err(|e| fail(msg.log_time, format!("protobuf: {e}")))?;
-                let stamp = m.timestamp.map(|t| t.nanos_since_epoch()).unwrap_or(msg.log_time);
-                (stamp, fox_image(&m).to_mask(labels).map_err(|e| fail(stamp, e))?)
-            }
-            _ => return Err((SkipReason::WrongSchema, Error::message(topic, msg.log_time, format!(
-                "schema {schema:?} with encoding {encoding:?} is not a mask image (expected sensor_msgs/msg/Image or foxglove.RawImage)"))))
-        };
+        let (stamp, _, mask) = with_image(
+            msg,
+            topic,
+            encoding,
+            schema,
+            "mask",
+            SkipReason::UndecodableMask,
+            |img| img.to_mask(labels),
+        )?;
         // The closest waiting disparity takes it, also from a farther mask it was given
         // earlier (which goes back to the buffer).
         let tol = self.cfg.stamp_tolerance_ns;
@@ -572,6 +786,7 @@ impl Assembler {
                 let m: ros2::CameraInfo = ros2::decode(&msg.data).map_err(fail)?;
                 CameraRecord {
                     topic: topic.to_string(),
+                    unrectified: unrectified(&m.d, &m.r),
                     frame_id: m.header.frame_id,
                     p: m.p,
                     width: m.width,
@@ -587,6 +802,7 @@ impl Assembler {
                         .map_err(|_| fail(format!("P has {} values, expected 12", m.p.len())))?;
                 CameraRecord {
                     topic: topic.to_string(),
+                    unrectified: unrectified(&m.d, &m.r),
                     frame_id: m.frame_id,
                     p,
                     width: m.width,
@@ -698,14 +914,26 @@ impl Assembler {
                 Ok(scale(StereoCamera::from_projections(&l.p, &rp)?, l))
             }
             (None, Some((f, t))) => StereoCamera::from_f_t(f as f64, t as f64, w, h),
+            (_, None) if p.pair.is_some() => Err(Error::Calib(
+                "no calibration: the log has no right CameraInfo, which gives the camera pair's \
+                 baseline; pass --calib FILE"
+                    .into(),
+            )),
             _ => Err(Error::Calib(
-                "no calibration: the log has no right CameraInfo and the disparity carries no f/t; pass --calib FILE".into(),
+                "no calibration: the log has no right CameraInfo and the disparity carries no \
+                 f/t; pass --calib FILE"
+                    .into(),
             )),
         }
     }
 
     fn pending_bytes(p: &Pending) -> usize {
-        p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len())
+        let pair = p.pair.as_ref().map_or(0, |q| {
+            q.left.data.len() * 2
+                + q.colour.as_ref().map_or(0, |c| c.len() * 3)
+                + q.right.as_ref().map_or(0, |r| r.1.data.len() * 2)
+        });
+        p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len()) + pair
     }
 
     /// Emits pending frames, in stamp order, once their mask is known or cannot come any more
@@ -717,15 +945,25 @@ impl Assembler {
         let no_masks = self.mask_topic.is_none() && !self.discovered;
         // Bytes held for pairing, counted once and kept up to date as items leave.
         let mut held: usize = self.pending.iter().map(Self::pending_bytes).sum::<usize>()
-            + self.masks.iter().map(|m| m.mask.data.len()).sum::<usize>();
+            + self.masks.iter().map(|m| m.mask.data.len()).sum::<usize>()
+            + self
+                .rights
+                .iter()
+                .map(|r| r.image.data.len() * 2)
+                .sum::<usize>();
         while let Some(front) = self.pending.front() {
-            // A mask with the very same stamp cannot be bettered.
-            let exact = front
+            // A mask (right image) with the very same stamp cannot be bettered.
+            let exact_mask = front
                 .mask
                 .as_ref()
                 .is_some_and(|(ms, _)| *ms == front.stamp);
+            let exact_right = front
+                .pair
+                .as_ref()
+                .is_none_or(|q| q.right.as_ref().is_some_and(|(rs, _)| *rs == front.stamp));
+            let exact = (no_masks || exact_mask) && exact_right;
             let full = held > PAIR_BUFFER_BYTES;
-            if !(all || no_masks || exact || expired(front.log_time) || full) {
+            if !(all || exact || expired(front.log_time) || full) {
                 break;
             }
             if full && !all && !exact && !expired(front.log_time) && !self.warned_full {
@@ -748,6 +986,13 @@ impl Assembler {
             }
             held -= m.mask.data.len();
             self.masks.pop_front();
+        }
+        while let Some(r) = self.rights.front() {
+            if !(all || expired(r.log_time) || held > PAIR_BUFFER_BYTES) {
+                break;
+            }
+            held -= r.image.data.len() * 2;
+            self.rights.pop_front();
         }
     }
 
@@ -776,6 +1021,13 @@ impl Assembler {
                 };
             }
         }
+        let images = match p.pair {
+            None => None,
+            Some(pair) => match self.stereo_images(&p.topic, p.stamp, &p.frame_id, pair) {
+                Ok(i) => Some(Box::new(i)),
+                Err((reason, error)) => return Event::Skipped { reason, error },
+            },
+        };
         let index = self.next_index;
         self.next_index += 1;
         Event::Frame(Frame {
@@ -788,7 +1040,144 @@ impl Assembler {
             mask: p.mask.map(|m| m.1),
             mask_expected: self.mask_topic.is_some(),
             camera,
+            images,
+            confidence: None,
         })
+    }
+
+    /// A complete, rectified pair of the same size, or why not.
+    fn stereo_images(
+        &self,
+        topic: &str,
+        stamp: u64,
+        frame_id: &str,
+        pair: PendingPair,
+    ) -> Result<StereoImages, (SkipReason, Error)> {
+        let right_topic = self
+            .right_topic
+            .as_deref()
+            .unwrap_or("the right image topic");
+        let Some((_, right)) = pair.right else {
+            return Err((
+                SkipReason::UnpairedImage,
+                Error::message(
+                    topic,
+                    stamp,
+                    format!(
+                        "no image on {right_topic} within ±{} ms of this stamp",
+                        self.cfg.stamp_tolerance_ns as f64 / 1e6
+                    ),
+                ),
+            ));
+        };
+        if !right.same_size(&pair.left) {
+            return Err((
+                SkipReason::ImageSizeMismatch,
+                Error::message(
+                    topic,
+                    stamp,
+                    format!(
+                        "left image is {}×{}, the right one on {right_topic} is {}×{}",
+                        pair.left.width, pair.left.height, right.width, right.height
+                    ),
+                ),
+            ));
+        }
+        if self.cfg.calib.is_none() && !self.cfg.assume_rectified {
+            let probe = Pending {
+                log_time: 0,
+                stamp,
+                topic: topic.to_string(),
+                frame_id: frame_id.to_string(),
+                disparity: Disparity::new(0, 0),
+                f_t: None,
+                mask: None,
+                pair: None,
+            };
+            let (l, r) = self.rig_for(&probe).unwrap_or((None, None));
+            for c in [l, r].into_iter().flatten() {
+                if let Some(why) = &c.unrectified {
+                    return Err((
+                        SkipReason::Unrectified,
+                        Error::message(
+                            topic,
+                            stamp,
+                            format!(
+                                "the images are not rectified ({} has {why}); depthfill matches \
+                                 rectified pairs only: read the image_rect topics, or pass \
+                                 --assume-rectified if they are rectified already",
+                                c.topic
+                            ),
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(StereoImages {
+            left: pair.left,
+            right,
+            colour: pair.colour,
+        })
+    }
+}
+
+/// Decodes an image message of any kind (raw or compressed, ROS 2 or Foxglove) and hands its
+/// pixels to `f`; returns the header stamp, frame id and what `f` made of them. Decoding
+/// failures carry `reason`; a schema that is no image is [`SkipReason::WrongSchema`].
+fn with_image<T>(
+    msg: &mcap::Message,
+    topic: &str,
+    encoding: &str,
+    schema: &str,
+    role: &str,
+    reason: SkipReason,
+    f: impl FnOnce(&AnyImage) -> Result<T, String>,
+) -> Result<(u64, String, T), (SkipReason, Error)> {
+    let fail = |stamp: u64, m: String| (reason, Error::message(topic, stamp, m));
+    let fox_stamp =
+        |t: Option<foxglove::Timestamp>| t.map_or(msg.log_time, |t| t.nanos_since_epoch());
+    match (encoding, schema) {
+        ("cdr", ros2::IMAGE_NAME) => {
+            let m: ros2::Image = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
+            let stamp = m.header.stamp.nanos();
+            let v = f(&AnyImage::Raw(ros_image(&m))).map_err(|e| fail(stamp, e))?;
+            Ok((stamp, m.header.frame_id, v))
+        }
+        ("cdr", ros2::COMPRESSED_IMAGE_NAME) => {
+            let m: ros2::CompressedImage =
+                ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
+            let stamp = m.header.stamp.nanos();
+            let img = decode_compressed(&m.format, m.data).map_err(|e| fail(stamp, e))?;
+            let v = f(&AnyImage::Decoded(img)).map_err(|e| fail(stamp, e))?;
+            Ok((stamp, m.header.frame_id, v))
+        }
+        ("protobuf", foxglove::RAW_IMAGE_NAME) => {
+            let m = foxglove::RawImage::decode(msg.data.as_ref())
+                .map_err(|e| fail(msg.log_time, format!("protobuf: {e}")))?;
+            let stamp = fox_stamp(m.timestamp);
+            let v = f(&AnyImage::Raw(fox_image(&m))).map_err(|e| fail(stamp, e))?;
+            Ok((stamp, m.frame_id, v))
+        }
+        ("protobuf", foxglove::COMPRESSED_IMAGE_NAME) => {
+            let m = foxglove::CompressedImage::decode(msg.data.as_ref())
+                .map_err(|e| fail(msg.log_time, format!("protobuf: {e}")))?;
+            let stamp = fox_stamp(m.timestamp);
+            let img = decode_compressed(&m.format, &m.data).map_err(|e| fail(stamp, e))?;
+            let v = f(&AnyImage::Decoded(img)).map_err(|e| fail(stamp, e))?;
+            Ok((stamp, m.frame_id, v))
+        }
+        _ => Err((
+            SkipReason::WrongSchema,
+            Error::message(
+                topic,
+                msg.log_time,
+                format!(
+                    "schema {schema:?} with encoding {encoding:?} is not a {role} image (expected \
+                     sensor_msgs/msg/Image or CompressedImage in cdr, foxglove.RawImage or \
+                     CompressedImage in protobuf)"
+                ),
+            ),
+        )),
     }
 }
 
@@ -1118,6 +1507,7 @@ mod tests {
             p: [fx, 0.0, 8.0, tx, 0.0, fx, 4.0, 0.0, 0.0, 0.0, 1.0, 0.0],
             width: 16,
             height: 8,
+            unrectified: None,
         }
     }
 
@@ -1130,6 +1520,7 @@ mod tests {
             disparity: Disparity::new(16, 8),
             f_t: None,
             mask: None,
+            pair: None,
         }
     }
 

@@ -1,4 +1,5 @@
-//! Foxglove protobuf schemas (`foxglove.RawImage`, `foxglove.CameraCalibration`), with the
+//! Foxglove protobuf schemas (`foxglove.RawImage`, `foxglove.CompressedImage`,
+//! `foxglove.CameraCalibration`), with the
 //! field numbers of the published `foxglove/schemas` .proto files.
 
 #[derive(Clone, Copy, PartialEq, prost::Message)]
@@ -34,6 +35,18 @@ pub struct RawImage {
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
+pub struct CompressedImage {
+    #[prost(message, optional, tag = "1")]
+    pub timestamp: Option<Timestamp>,
+    #[prost(string, tag = "4")]
+    pub frame_id: String,
+    #[prost(bytes = "vec", tag = "2")]
+    pub data: Vec<u8>,
+    #[prost(string, tag = "3")]
+    pub format: String,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
 pub struct CameraCalibration {
     #[prost(message, optional, tag = "1")]
     pub timestamp: Option<Timestamp>,
@@ -56,4 +69,5 @@ pub struct CameraCalibration {
 }
 
 pub const RAW_IMAGE_NAME: &str = "foxglove.RawImage";
+pub const COMPRESSED_IMAGE_NAME: &str = "foxglove.CompressedImage";
 pub const CAMERA_CALIBRATION_NAME: &str = "foxglove.CameraCalibration";

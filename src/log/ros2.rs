@@ -42,6 +42,15 @@ pub struct Image<'a> {
     pub data: &'a [u8],
 }
 
+/// `sensor_msgs/msg/CompressedImage`, borrowing its payload.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CompressedImage<'a> {
+    pub header: Header,
+    pub format: String,
+    #[serde(borrow, with = "serde_bytes")]
+    pub data: &'a [u8],
+}
+
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RegionOfInterest {
     pub x_offset: u32,
@@ -171,6 +180,7 @@ const IMAGE_BODY: &str = "std_msgs/Header header\nuint32 height\nuint32 width\ns
                           uint8 is_bigendian\nuint32 step\nuint8[] data\n";
 
 pub const IMAGE_NAME: &str = "sensor_msgs/msg/Image";
+pub const COMPRESSED_IMAGE_NAME: &str = "sensor_msgs/msg/CompressedImage";
 pub const DISPARITY_NAME: &str = "stereo_msgs/msg/DisparityImage";
 pub const CAMERA_INFO_NAME: &str = "sensor_msgs/msg/CameraInfo";
 pub const POINTCLOUD2_NAME: &str = "sensor_msgs/msg/PointCloud2";

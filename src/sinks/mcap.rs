@@ -1,6 +1,7 @@
-//! Output MCAP: densified `sensor_msgs/msg/PointCloud2` (x, y, z float32 + `filled` uint8),
-//! the inpainted `stereo_msgs/msg/DisparityImage` and the left `CameraInfo`, on the input's
-//! stamps, zstd-compressed chunks.
+//! Output MCAP: densified `sensor_msgs/msg/PointCloud2` (x, y, z float32 + `filled` uint8,
+//! and `rgb` when the frame came from camera images), the inpainted
+//! `stereo_msgs/msg/DisparityImage`, the left `CameraInfo` and, for matched frames, the
+//! matcher's confidence, on the input's stamps, zstd-compressed chunks.
 
 use std::path::Path;
 
@@ -14,10 +15,16 @@ pub struct McapSink {
     points: u16,
     disparity: u16,
     camera_info: u16,
+    prefix: String,
+    /// `<prefix>/confidence`, made when the first matched frame comes (so logs with
+    /// disparity get the same output as ever).
+    confidence: Option<u16>,
 }
 
 /// Point layout: x, y, z float32 at 0, 4, 8; filled uint8 at 12; 16 bytes per point.
 pub const POINT_STEP: usize = 16;
+/// With colour: `rgb` at 16, a float32 whose bits are 0x00RRGGBB (the PCL / RViz packing).
+pub const POINT_STEP_RGB: usize = 20;
 
 impl McapSink {
     /// Topics are `<prefix>/points`, `<prefix>/disparity`, `<prefix>/camera_info`.
@@ -36,18 +43,30 @@ impl McapSink {
             points,
             disparity,
             camera_info,
+            prefix: prefix.to_string(),
+            confidence: None,
         })
     }
 }
 
-pub fn point_cloud_bytes(p: &Processed) -> Vec<u8> {
-    let mut data = vec![0u8; p.cloud.len() * POINT_STEP];
+pub fn point_cloud_bytes(p: &Processed, colours: Option<&[[u8; 3]]>) -> Vec<u8> {
+    let step = if colours.is_some() {
+        POINT_STEP_RGB
+    } else {
+        POINT_STEP
+    };
+    let mut data = vec![0u8; p.cloud.len() * step];
     for (k, (pt, fl)) in p.cloud.points.iter().zip(&p.cloud.filled).enumerate() {
-        let o = k * POINT_STEP;
+        let o = k * step;
         data[o..o + 4].copy_from_slice(&pt[0].to_le_bytes());
         data[o + 4..o + 8].copy_from_slice(&pt[1].to_le_bytes());
         data[o + 8..o + 12].copy_from_slice(&pt[2].to_le_bytes());
         data[o + 12] = *fl;
+        if let Some(c) = colours {
+            let [r, g, b] = c[k];
+            let packed = (r as u32) << 16 | (g as u32) << 8 | b as u32;
+            data[o + 16..o + 20].copy_from_slice(&packed.to_le_bytes());
+        }
     }
     data
 }
@@ -65,19 +84,29 @@ impl Sink for McapSink {
             datatype,
             count: 1,
         };
-        let data = point_cloud_bytes(p);
+        let colours = super::point_colours(p);
+        let data = point_cloud_bytes(p, colours.as_deref());
+        let mut fields = vec![
+            field("x", 0, ros2::POINT_FIELD_FLOAT32),
+            field("y", 4, ros2::POINT_FIELD_FLOAT32),
+            field("z", 8, ros2::POINT_FIELD_FLOAT32),
+            field("filled", 12, ros2::POINT_FIELD_UINT8),
+        ];
+        if colours.is_some() {
+            fields.push(field("rgb", 16, ros2::POINT_FIELD_FLOAT32));
+        }
+        let step = if colours.is_some() {
+            POINT_STEP_RGB
+        } else {
+            POINT_STEP
+        };
         let cloud = ros2::PointCloud2 {
             header: header.clone(),
             height: 1,
             width: p.cloud.len() as u32,
-            fields: vec![
-                field("x", 0, ros2::POINT_FIELD_FLOAT32),
-                field("y", 4, ros2::POINT_FIELD_FLOAT32),
-                field("z", 8, ros2::POINT_FIELD_FLOAT32),
-                field("filled", 12, ros2::POINT_FIELD_UINT8),
-            ],
+            fields,
             is_bigendian: false,
-            point_step: POINT_STEP as u32,
+            point_step: step as u32,
             row_step: data.len() as u32,
             data: &data,
             is_dense: true,
@@ -90,6 +119,28 @@ impl Sink for McapSink {
         let disp = ros2::disparity_message(header.clone(), d, &bytes, &f.camera);
         let msg = ros2::encode_with_capacity(&disp, bytes.len() + 256);
         self.writer.write(self.disparity, f.log_time, &msg)?;
+        if let Some(c) = &f.confidence {
+            let ch = match self.confidence {
+                Some(ch) => ch,
+                None => {
+                    let topic = format!("{}/confidence", self.prefix);
+                    let ch = self.writer.channel(ros2::IMAGE_NAME, &topic)?;
+                    *self.confidence.insert(ch)
+                }
+            };
+            let bytes = ros2::f32_le_bytes(&c.data);
+            let img = ros2::Image {
+                header: header.clone(),
+                height: c.height as u32,
+                width: c.width as u32,
+                encoding: "32FC1".into(),
+                is_bigendian: 0,
+                step: c.width as u32 * 4,
+                data: &bytes,
+            };
+            let msg = ros2::encode_with_capacity(&img, bytes.len() + 128);
+            self.writer.write(ch, f.log_time, &msg)?;
+        }
         let info = ros2::camera_info_for(&f.camera, d.width, d.height, header, false);
         self.writer
             .write(self.camera_info, f.log_time, &ros2::encode(&info))

@@ -22,3 +22,13 @@ pub trait Sink {
     /// Writes summaries/footers and flushes; the output is complete after this.
     fn finish(&mut self) -> Result<()>;
 }
+
+/// The colour of each point: from the left camera image, for frames matched from images.
+pub fn point_colours(p: &Processed) -> Option<Vec<[u8; 3]>> {
+    let im = p.filled.frame.images.as_ref()?;
+    let at = |i: usize| match &im.colour {
+        Some(c) => c[i],
+        None => [(im.left.data[i] >> 8) as u8; 3],
+    };
+    Some(p.cloud.pixels.iter().map(|&i| at(i as usize)).collect())
+}

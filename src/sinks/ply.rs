@@ -1,4 +1,5 @@
-//! Binary little-endian PLY point clouds (x, y, z float, filled uchar) and meshes.
+//! Binary little-endian PLY point clouds (x, y, z float, filled uchar, and red, green, blue
+//! uchar for frames matched from camera images) and meshes.
 
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -13,22 +14,31 @@ fn create(path: &Path) -> Result<BufWriter<std::fs::File>> {
         .map_err(|e| Error::io(path, e))
 }
 
-pub fn write_cloud(path: &Path, c: &Cloud) -> Result<()> {
+/// Writes a cloud; `colours` (one per point) adds red, green and blue properties.
+pub fn write_cloud(path: &Path, c: &Cloud, colours: Option<&[[u8; 3]]>) -> Result<()> {
     let mut f = create(path)?;
     let io = |e| Error::io(path, e);
+    let rgb = if colours.is_some() {
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+    } else {
+        ""
+    };
     write!(
         f,
         "ply\nformat binary_little_endian 1.0\ncomment depthfill point cloud (camera optical frame, metres)\n\
          element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
-         property uchar filled\nend_header\n",
+         property uchar filled\n{rgb}end_header\n",
         c.len()
     )
     .map_err(io)?;
-    for (p, fl) in c.points.iter().zip(&c.filled) {
+    for (k, (p, fl)) in c.points.iter().zip(&c.filled).enumerate() {
         for v in p {
             f.write_all(&v.to_le_bytes()).map_err(io)?;
         }
         f.write_all(&[*fl]).map_err(io)?;
+        if let Some(cs) = colours {
+            f.write_all(&cs[k]).map_err(io)?;
+        }
     }
     f.flush().map_err(io)
 }
@@ -86,7 +96,12 @@ pub fn mesh_name(index: u64, stamp: u64) -> String {
 impl Sink for PlySink {
     fn write(&mut self, p: &Processed) -> Result<()> {
         let f = &p.filled.frame;
-        write_cloud(&self.dir.join(cloud_name(f.index, f.stamp)), &p.cloud)?;
+        let colours = super::point_colours(p);
+        write_cloud(
+            &self.dir.join(cloud_name(f.index, f.stamp)),
+            &p.cloud,
+            colours.as_deref(),
+        )?;
         if let Some(m) = &p.mesh {
             write_mesh(&self.dir.join(mesh_name(f.index, f.stamp)), m)?;
         }

@@ -4,11 +4,13 @@
 //! ```text
 //! world                      view coordinates RDF (x right, y down, z forward)
 //! world/camera               pinhole of the left rectified camera (logged when it changes)
+//! world/camera/image         left camera image (logs matched from camera images)
 //! world/camera/depth/input   measured depth (m), obstacles removed = holes
 //! world/camera/depth/filled  depth after inpainting
 //! world/camera/mask          obstacle mask (segmentation)
 //! world/camera/normals       surface normals of the filled disparity (RGB)
-//! world/points/measured      measured points, coloured by depth (class ids of a depth ramp)
+//! world/points/measured      measured points, coloured by depth (class ids of a depth ramp),
+//!                            or by the camera image for matched frames
 //! world/points/generated     inpainted points (magenta)
 //! world/mesh                 triangulated surface, generated vertices magenta
 //! ```
@@ -44,6 +46,8 @@ pub struct RerunSink {
     /// Frames and estimated bytes logged since the last flush.
     pending_frames: u64,
     pending_bytes: usize,
+    /// Whether the layout has the camera image's view (sent with the first matched frame).
+    image_layout: bool,
     /// The last pinhole logged, as (fx, fy, cx, cy, width, height).
     pinhole: Option<[f32; 6]>,
     /// Depths beyond this (m) are left out of the pictures, as they are of the points and meshes;
@@ -83,7 +87,7 @@ fn batcher() -> rerun::log::ChunkBatcherConfig {
 ///
 /// The SDK's `Blueprint` builder cannot set a view's eye, so the blueprint archetypes are
 /// logged here directly, to a blueprint stream of their own, under fixed view ids.
-fn send_layout(rec: &RecordingStream) -> Result<()> {
+fn send_layout(rec: &RecordingStream, camera_image: bool) -> Result<()> {
     use rerun::blueprint::components::{
         ColumnShare, ContainerKind, IncludedContent, QueryExpression, RootContainer, ViewClass,
     };
@@ -147,11 +151,15 @@ fn send_layout(rec: &RecordingStream) -> Result<()> {
                 .with_look_target([0.0, 1.0, 15.0])
                 .with_eye_up([0.0, -1.0, 0.0]),
         )?;
-        let pictures = vec![
+        let mut pictures = Vec::new();
+        if camera_image {
+            pictures.push(picture(7, "left camera image", &["image"])?);
+        }
+        pictures.extend([
             picture(2, "input depth and obstacle mask", &["depth/input", "mask"])?,
             picture(3, "filled depth", &["depth/filled"])?,
             picture(4, "surface normals of the filled disparity", &["normals"])?,
-        ];
+        ]);
         let column = container(5, ContainerKind::Vertical, pictures)?;
         container(6, ContainerKind::Horizontal, vec![scene, column])?;
         bp.log(
@@ -213,7 +221,8 @@ fn logged_bytes(p: &Processed) -> usize {
         .as_ref()
         .map_or(0, |m| m.vertices.len() * 16 + m.triangles.len() * 12);
     let points = p.cloud.len() * 14 - p.cloud.filled_count() * 2;
-    px * (4 + 4 + 1 + 3) + points + mesh
+    let image = p.filled.frame.images.as_ref().map_or(0, |_| px * 3);
+    px * (4 + 4 + 1 + 3) + points + mesh + image
 }
 
 impl RerunSink {
@@ -242,7 +251,7 @@ impl RerunSink {
             RerunTarget::Spawn => b.spawn().map_err(rerr)?,
             RerunTarget::Connect(url) => b.connect_grpc_opts(url.clone()).map_err(rerr)?,
         };
-        send_layout(&rec)?;
+        send_layout(&rec, false)?;
         rec.log_static("world/points/measured", &depth_classes(max_depth))
             .map_err(rerr)?;
         rec.log_static("world", &rerun::ViewCoordinates::RDF())
@@ -264,6 +273,7 @@ impl RerunSink {
             file,
             pending_frames: 0,
             pending_bytes: 0,
+            image_layout: false,
             pinhole: None,
             max_depth,
         })
@@ -452,6 +462,18 @@ impl Sink for RerunSink {
             .map_err(rerr)?;
             self.pinhole = Some(pinhole);
         }
+        if let Some(im) = &f.images {
+            if !self.image_layout {
+                send_layout(rec, true)?;
+                self.image_layout = true;
+            }
+            let size = [im.left.width as u32, im.left.height as u32];
+            let img = match &im.colour {
+                Some(c) => rerun::Image::from_rgb24(c.concat(), size),
+                None => rerun::Image::from_l8(crate::stereo::grey::to_u8(&im.left), size),
+            };
+            rec.log("world/camera/image", &img).map_err(rerr)?;
+        }
         // The input as the inpainter saw it: obstacle pixels removed.
         let input = match &f.mask {
             Some(m) => f.disparity.without(m),
@@ -503,13 +525,16 @@ impl Sink for RerunSink {
                 bins.push(bin(pt[2]));
             }
         }
-        rec.log(
-            "world/points/measured",
-            &rerun::Points3D::new(measured)
-                .with_class_ids(bins)
-                .with_radii([-2.0f32]),
-        )
-        .map_err(rerr)?;
+        // Points of matched frames take the camera's colours instead of the depth ramp.
+        let measured = rerun::Points3D::new(measured).with_radii([-2.0f32]);
+        let measured = match super::point_colours(p) {
+            Some(cs) => {
+                let cs = cs.iter().zip(&c.filled).filter(|(_, f)| **f == 0);
+                measured.with_colors(cs.map(|(c, _)| rerun::Color::from_rgb(c[0], c[1], c[2])))
+            }
+            None => measured.with_class_ids(bins),
+        };
+        rec.log("world/points/measured", &measured).map_err(rerr)?;
         rec.log(
             "world/points/generated",
             &rerun::Points3D::new(generated)

@@ -256,6 +256,8 @@ pub const TOPIC_INSTANCES: &str = "/stereo/instances";
 pub const TOPIC_GROUND_TRUTH: &str = "/stereo/ground_truth/disparity";
 pub const TOPIC_LEFT_INFO: &str = "/stereo/left/camera_info";
 pub const TOPIC_RIGHT_INFO: &str = "/stereo/right/camera_info";
+pub const TOPIC_LEFT_IMAGE: &str = "/stereo/left/image_rect";
+pub const TOPIC_RIGHT_IMAGE: &str = "/stereo/right/image_rect";
 
 /// Writes a ROS 2 MCAP log of the sequence (frames rendered in parallel batches).
 pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) -> Result<()> {
@@ -269,6 +271,14 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
     let ch_gt = w.channel(ros2::IMAGE_NAME, TOPIC_GROUND_TRUTH)?;
     let ch_left = w.channel(ros2::CAMERA_INFO_NAME, TOPIC_LEFT_INFO)?;
     let ch_right = w.channel(ros2::CAMERA_INFO_NAME, TOPIC_RIGHT_INFO)?;
+    let ch_images = if seq.cfg.images || seq.cfg.input == SynthInput::Matcher {
+        Some((
+            w.channel(ros2::IMAGE_NAME, TOPIC_LEFT_IMAGE)?,
+            w.channel(ros2::IMAGE_NAME, TOPIC_RIGHT_IMAGE)?,
+        ))
+    } else {
+        None
+    };
     for i in 0..seq.cfg.frames {
         let f = seq.frame(i);
         let header = Header {
@@ -329,6 +339,12 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
         ];
         for (ch, data) in msgs {
             w.write(ch, f.stamp_ns, &data)?;
+        }
+        if let (Some((cl, cr)), Some((l, r))) = (ch_images, &f.images) {
+            for (ch, img) in [(cl, l), (cr, r)] {
+                let bytes = stereo::grey::to_u8(img);
+                w.write(ch, f.stamp_ns, &image("mono8", wd, &bytes))?;
+            }
         }
         progress(i + 1);
     }

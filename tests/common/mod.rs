@@ -24,7 +24,7 @@ pub fn python() -> Option<PathBuf> {
     let ok = Command::new(&py)
         .args([
             "-c",
-            "import mcap, mcap_ros2, mcap_protobuf, foxglove_schemas_protobuf, plyfile",
+            "import mcap, mcap_ros2, mcap_protobuf, foxglove_schemas_protobuf, plyfile, numpy, cv2",
         ])
         .status()
         .map(|s| s.success())
@@ -39,8 +39,8 @@ pub fn python() -> Option<PathBuf> {
         );
     }
     eprintln!(
-        "SKIPPED: {} lacks mcap / mcap-ros2-support / mcap-protobuf-support / plyfile; \
-         set DEPTHFILL_PYTHON",
+        "SKIPPED: {} lacks mcap / mcap-ros2-support / mcap-protobuf-support / plyfile / numpy / \
+         opencv-python-headless; set DEPTHFILL_PYTHON",
         py.display()
     );
     None

@@ -13,7 +13,7 @@ cases:
                 disparity belongs to /rig1 (fx 500, B 0.25), by frame_id and namespace
   min-disparity DisparityImage min_disparity 25: the scene's pixels below it are invalid
   huge-values   a block of FLT_MAX and +inf disparities beside the obstacle
-  compressed-mask  the mask is a sensor_msgs/msg/CompressedImage topic
+  compressed-mask  the mask is a sensor_msgs/msg/CompressedImage topic (PNG)
   duplicate-stamps frames 2k and 2k+1 share a header stamp (log times differ)
 Prints {"stamps": [...], "pixels": N} like make_logs.py.
 """
@@ -21,10 +21,22 @@ import argparse
 import json
 import struct
 import sys
+import zlib
 
 from make_logs import CAMERA_INFO, DISPARITY, FX, BASELINE, IMAGE, projection, scene, stamp
 
 COMPRESSED = "std_msgs/Header header\nstring format\nuint8[] data\n" + "=" * 80 + "\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n" + "=" * 80 + "\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
+
+
+def png_grey8(w, h, pixels):
+    """An 8-bit grey PNG, written by hand (zlib and struct only)."""
+    raw = b"".join(b"\x00" + bytes(pixels[y * w:(y + 1) * w]) for y in range(h))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
 
 
 def camera_info(header, w, h, fx, baseline, right):
@@ -90,7 +102,7 @@ def main():
         mheader = {"stamp": {"sec": mns // 10**9, "nanosec": mns % 10**9}, "frame_id": frame_id}
         mlog = ns + 1000 + (a.late_ns if case == "late-masks" else 0)
         if case == "compressed-mask":
-            msgs.append((mlog, "/seg/obstacle_mask", "compressed", {"header": mheader, "format": "png", "data": b"\x89PNG"}))
+            msgs.append((mlog, "/seg/obstacle_mask", "compressed", {"header": mheader, "format": "png", "data": png_grey8(w, h, mask)}))
         else:
             msgs.append((mlog, "/seg/obstacle_mask", "img", {
                 "header": mheader, "height": h, "width": w, "encoding": "mono8", "is_bigendian": 0, "step": w, "data": bytes(mask),

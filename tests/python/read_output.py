@@ -1,7 +1,10 @@
 """Independent consumer of depthfill's output MCAP: decodes every message with mcap_ros2 and
 prints a JSON summary per topic (stamps, PointCloud2 fields and point counts, filled flags).
 
-usage: read_output.py OUT.mcap
+usage: read_output.py OUT.mcap [TRUTH.f32]
+
+With TRUTH (the exact disparity, little-endian float32, row-major, 0 = none), each disparity
+message is also compared with it: density (valid share of the pixels with truth) and MAE.
 """
 import json
 import math
@@ -14,6 +17,11 @@ from mcap_ros2.decoder import DecoderFactory
 
 def main():
     out = {}
+    truth = None
+    if len(sys.argv) > 2:
+        with open(sys.argv[2], "rb") as f:
+            raw = f.read()
+        truth = struct.unpack("<%df" % (len(raw) // 4), raw)
     with open(sys.argv[1], "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for schema, channel, message, msg in reader.iter_decoded_messages():
@@ -22,6 +30,10 @@ def main():
             t["log_times"].append(message.log_time)
             if schema.name == "sensor_msgs/msg/PointCloud2":
                 t["fields"] = [(fl.name, fl.offset, fl.datatype) for fl in msg.fields]
+                rgb = [fl.offset for fl in msg.fields if fl.name == "rgb"]
+                if rgb:
+                    cols = {bytes(msg.data[k * msg.point_step + rgb[0]:k * msg.point_step + rgb[0] + 4]) for k in range(0, msg.width, max(1, msg.width // 200))}
+                    t.setdefault("distinct_rgb", []).append(len(cols))
                 t.setdefault("points", []).append(msg.width * msg.height)
                 step = msg.point_step
                 filled = sum(msg.data[k * step + 12] for k in range(msg.width))
@@ -36,6 +48,16 @@ def main():
                 vals = struct.unpack_from("<%df" % n, bytes(msg.image.data))
                 t.setdefault("non_finite", []).append(sum(1 for v in vals if not math.isfinite(v)))
                 t.setdefault("max_disparity_value", []).append(max(vals) if vals else None)
+                if truth is not None and len(truth) == n:
+                    pairs = [(v, g) for v, g in zip(vals, truth) if g > 0]
+                    meas = [abs(v - g) for v, g in pairs if v > 0 and math.isfinite(v)]
+                    t.setdefault("density", []).append(len(meas) / max(1, len(pairs)))
+                    t.setdefault("mae", []).append(sum(meas) / max(1, len(meas)))
+            if schema.name == "sensor_msgs/msg/Image" and msg.encoding == "32FC1":
+                n = msg.width * msg.height
+                vals = struct.unpack_from("<%df" % n, bytes(msg.data))
+                t.setdefault("min_value", []).append(min(vals) if vals else None)
+                t.setdefault("max_value", []).append(max(vals) if vals else None)
             if schema.name == "sensor_msgs/msg/CameraInfo":
                 t.setdefault("p", list(msg.p))
         summary = reader.get_summary()
