@@ -52,6 +52,98 @@ pub struct BenchConfig {
     pub rss_small_frames: (usize, usize),
     /// Time spent repeating each micro-benchmark.
     pub budget: Duration,
+    /// Python with OpenCV, for the StereoSGBM reference timing; None leaves it out.
+    pub python: Option<PathBuf>,
+    /// The reference script (eval/stereo_reference.py).
+    pub stereo_reference: PathBuf,
+    /// Run only the stereo section.
+    pub only_stereo: bool,
+}
+
+/// Stereo matching of a 1242×375 rendered synth pair (128 disparities): our matcher (four and
+/// eight paths) in this process, its peak memory in a child `depthfill stereo`, and OpenCV
+/// StereoSGBM (3-way, the settings of eval/stereo_reference.py) timed on the same pair by the
+/// reference script, so the ratio comes from one run.
+pub fn stereo(cfg: &BenchConfig) -> Result<Value> {
+    use crate::stereo::{Matcher, StereoConfig};
+    let (w, h) = (1242, 375);
+    let seq = Sequence::new(SynthConfig {
+        width: w,
+        height: h,
+        frames: 40,
+        seed: Split::Test.seed_offset(),
+        images: true,
+        ..SynthConfig::default()
+    })?;
+    let f = seq.frame(20);
+    let (l, r) = f.images.as_ref().expect("images were asked for");
+    let dir = cfg.work_dir.join("stereo_pair");
+    crate::eval::stereo::write_kitti_layout(&dir, l, r, &f.visible)?;
+    let mut out = Map::new();
+    let mut matcher = Matcher::new();
+    for paths in [4, 8] {
+        let c = StereoConfig {
+            paths,
+            ..StereoConfig::for_width(w)
+        };
+        let s = median_seconds(cfg.budget, || {
+            std::hint::black_box(matcher.run(l, r, &c).expect("valid pair"));
+        });
+        let m = matcher.run(l, r, &c)?;
+        let fig = crate::eval::stereo::figures(&m.disparity, &f.visible);
+        out.insert(
+            format!("ours_{paths}_paths"),
+            json!({ "ms": s * 1e3, "d1": fig.d1, "density": fig.density, "mae_px": fig.mae_px }),
+        );
+    }
+    // Peak memory of a process that matches one pair (and reads and writes the files).
+    let summary = cfg.work_dir.join("stereo_summary.json");
+    let status = Command::new(&cfg.exe)
+        .arg("stereo")
+        .arg("--left")
+        .arg(dir.join("left.png"))
+        .arg("--right")
+        .arg(dir.join("right.png"))
+        .arg("--out")
+        .arg(cfg.work_dir.join("stereo_out.pfm"))
+        .arg("--summary-json")
+        .arg(&summary)
+        .status()
+        .map_err(|e| Error::io(&cfg.exe, e))?;
+    if status.success() {
+        let text = std::fs::read_to_string(&summary).map_err(|e| Error::io(&summary, e))?;
+        let v: Value =
+            serde_json::from_str(&text).map_err(|e| Error::format(&summary, e.to_string()))?;
+        out.insert("peak_rss_mib".into(), v["peak_rss_mib"].clone());
+    }
+    let sgbm = cfg.python.as_ref().and_then(|py| {
+        let o = Command::new(py)
+            .arg(&cfg.stereo_reference)
+            .arg(&dir)
+            .args(["--time", "10"])
+            .output()
+            .ok()?;
+        let v: Value = serde_json::from_slice(&o.stdout).ok()?;
+        Some(v["sgbm"].clone())
+    });
+    match sgbm {
+        Some(s) => {
+            let ms = s["seconds_median"].as_f64().unwrap_or(f64::NAN) * 1e3;
+            let ours = out["ours_4_paths"]["ms"].as_f64().unwrap_or(f64::NAN);
+            out.insert(
+                "opencv_sgbm_3way".into(),
+                json!({ "ms": ms, "d1": s["d1"], "density": s["density"], "mae_px": s["mae_px"] }),
+            );
+            out.insert("ours_4_paths_over_sgbm".into(), (ours / ms).into());
+        }
+        None => {
+            out.insert(
+                "opencv_sgbm_3way".into(),
+                "not measured: no Python with OpenCV (pass --python)".into(),
+            );
+        }
+    }
+    Ok(Value::Object(out))
 }
 
 /// Three holes the size of cars 10–15 m ahead, side by side at road level.
@@ -314,6 +406,11 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     let mut out = Map::new();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     out.insert("cores".into(), cores.into());
+    progress("stereo matching");
+    out.insert("stereo_1242x375_128".into(), stereo(cfg)?);
+    if cfg.only_stereo {
+        return Ok(Value::Object(out));
+    }
 
     // Logs: KITTI-sized for throughput, small ones for memory against log length.
     progress("synthesising logs");

@@ -430,6 +430,15 @@ pub(super) fn cmd_stereo(a: StereoArgs) -> Result<ExitCode> {
                 ),
                 None => format!("disparity {lo:.1}–{hi:.1} px"),
             });
+    if let Some(p) = &a.summary_json {
+        let s = serde_json::json!({
+            "width": left.width, "height": left.height, "disparities": cfg.disparities,
+            "valid": valid as f64 / m.disparity.data.len() as f64, "seconds": secs,
+            "peak_rss_mib": depthfill::peak_rss_mib(),
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&s)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
     eprintln!(
         "{}: {}×{}, {} disparities, {:.1} % valid, {range}, {:.3} s → {}",
         a.left.display(),
@@ -639,6 +648,7 @@ pub(super) fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
             width: a.synth_width,
             height: a.synth_width / 2,
             split: depthfill::synth::Split::Train,
+            input: a.synth_input.into(),
         },
     };
     let mut cfg = TrainConfig::new(model, source, a.out.clone());
@@ -687,12 +697,16 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut datasets: Vec<(String, Vec<eval::Case>)> = vec![(
         format!(
-            "synth {} split ({} scenes × {} frames, {}×{}, obstacle masks)",
+            "synth {} split ({} scenes × {} frames, {}×{}, obstacle masks{})",
             Split::from(a.split).name(),
             a.synth_scenes,
             a.synth_frames,
             a.width,
-            a.height
+            a.height,
+            match a.synth_input {
+                SynthInputArg::Noise => "",
+                SynthInputArg::Matcher => ", input: our matcher on the rendered pair",
+            }
         ),
         eval::synth_cases(
             a.split.into(),
@@ -700,6 +714,7 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             a.synth_frames,
             a.width,
             a.height,
+            a.synth_input.into(),
         )?,
     )];
     if let Some(mb) = &a.middlebury {
@@ -757,6 +772,12 @@ pub(super) fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
         rss_frames: (a.rss_frames[0], a.rss_frames[1]),
         rss_small_frames: (a.rss_small_frames[0], a.rss_small_frames[1]),
         budget: std::time::Duration::from_secs_f64(a.budget),
+        python: a
+            .python
+            .clone()
+            .or_else(|| std::env::var_os("DEPTHFILL_PYTHON").map(PathBuf::from)),
+        stereo_reference: a.stereo_reference.clone(),
+        only_stereo: a.only_stereo,
     };
     let bar = indicatif::ProgressBar::new_spinner();
     bar.enable_steady_tick(std::time::Duration::from_millis(200));

@@ -212,6 +212,10 @@ struct EvalArgs {
     synth_scenes: usize,
     #[arg(long, default_value_t = 2)]
     synth_frames: usize,
+    /// Input disparity of the synth cases: `noise` (drawn artefacts) or `matcher` (our
+    /// matcher on the rendered image pair).
+    #[arg(long, value_enum, default_value = "noise")]
+    synth_input: SynthInputArg,
     #[arg(long, default_value_t = 512)]
     width: usize,
     #[arg(long, default_value_t = 256)]
@@ -266,6 +270,10 @@ struct TrainArgs {
     /// Synth render width (height is half).
     #[arg(long, default_value_t = 512)]
     synth_width: usize,
+    /// Input disparity of the synth training pool: `noise` (drawn artefacts) or `matcher`
+    /// (our matcher on rendered, textured image pairs).
+    #[arg(long, value_enum, default_value = "noise")]
+    synth_input: SynthInputArg,
     /// Rerun recording of validation samples at each checkpoint.
     #[arg(long)]
     rrd: Option<PathBuf>,
@@ -329,6 +337,16 @@ struct BenchArgs {
     /// Rerun recording on (per-frame overheads dominate there).
     #[arg(long, num_args = 2, value_names = ["SHORT", "LONG"], default_values_t = [2000, 20000])]
     rss_small_frames: Vec<usize>,
+    /// Python with OpenCV for the StereoSGBM reference timing (default: $DEPTHFILL_PYTHON;
+    /// without one the reference is left out).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// The reference script.
+    #[arg(long, default_value = "eval/stereo_reference.py")]
+    stereo_reference: PathBuf,
+    /// Only the stereo matching figures.
+    #[arg(long)]
+    only_stereo: bool,
 }
 
 #[derive(Args)]
@@ -532,6 +550,9 @@ struct StereoArgs {
     /// Also write the confidence image (8-bit PNG).
     #[arg(long)]
     confidence: Option<PathBuf>,
+    /// Write a JSON summary (size, disparities, valid share, seconds, peak memory).
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
     /// Scale of a 16-bit PNG output.
     #[arg(long, value_enum, default_value = "kitti")]
     png_scale: PngScaleArg,

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::disparity::{Disparity, Mask};
 use crate::error::Result;
 use crate::inpaint::Inpainter;
-use crate::synth::{Sequence, Split, SynthConfig};
+use crate::synth::{Sequence, Split, SynthConfig, SynthInput};
 use metrics::{Accumulator, Report};
 
 /// One evaluation case: what the inpainter sees, where to fill, and the truth there.
@@ -30,6 +30,7 @@ pub fn synth_cases(
     frames_per_scene: usize,
     width: usize,
     height: usize,
+    input: SynthInput,
 ) -> Result<Vec<Case>> {
     let mut out = Vec::new();
     for k in 0..scenes {
@@ -38,6 +39,7 @@ pub fn synth_cases(
             height,
             frames: 40,
             seed: split.seed_offset() + k as u64,
+            input,
             ..SynthConfig::default()
         })?;
         for j in 0..frames_per_scene {

@@ -20,7 +20,7 @@ use super::save_weights;
 use crate::disparity::{self, Disparity, Mask, PngScale};
 use crate::error::{Error, Result};
 use crate::inpaint::Inpainter;
-use crate::synth::{Sequence, Split, SynthConfig};
+use crate::synth::{Sequence, Split, SynthConfig, SynthInput};
 
 /// Where training examples come from.
 #[derive(Clone, Debug)]
@@ -31,6 +31,8 @@ pub enum Source {
         width: usize,
         height: usize,
         split: Split,
+        /// Where the input disparity comes from (drawn artefacts or our matcher).
+        input: SynthInput,
     },
     /// A folder: a synth dataset split (`disparity/`, `ground_truth/`, `mask/`), a folder of
     /// Cityscapes 16-bit disparity PNGs, or Middlebury PFMs (random holes on real data).
@@ -100,6 +102,7 @@ pub fn load_samples(source: &Source, limit: usize) -> Result<Vec<Sample>> {
             width,
             height,
             split,
+            input,
         } => {
             let mut out = Vec::new();
             for k in 0..*scenes {
@@ -108,6 +111,7 @@ pub fn load_samples(source: &Source, limit: usize) -> Result<Vec<Sample>> {
                     height: *height,
                     frames: 40,
                     seed: split.seed_offset() + k as u64,
+                    input: *input,
                     ..SynthConfig::default()
                 })?;
                 for i in [0, 13, 26, 39] {
@@ -767,12 +771,14 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
             scenes,
             width,
             height,
+            input,
             ..
         } => Source::Synth {
             scenes: (*scenes / 10).clamp(2, 8),
             width: *width,
             height: *height,
             split: Split::Val,
+            input: *input,
         },
         other => other.clone(),
     };
@@ -931,6 +937,7 @@ mod tests {
                 width: 128,
                 height: 64,
                 split: Split::Train,
+                input: SynthInput::Noise,
             },
             PathBuf::from("/tmp/unused"),
         )
