@@ -14,7 +14,7 @@ use depthfill::eval::synth_cases;
 use depthfill::inpaint::classical::{RowBackground, Telea};
 use depthfill::inpaint::gan::GanInpainter;
 use depthfill::inpaint::Inpainter;
-use depthfill::synth::Split;
+use depthfill::synth::{Split, SynthInput};
 use depthfill::{Disparity, Mask};
 
 /// A method run on the mirrored frame, its result mirrored back: a method without a
@@ -40,7 +40,7 @@ impl Inpainter for Mirrored {
 }
 
 fn main() -> anyhow::Result<()> {
-    let cases = synth_cases(Split::Val, 8, 2, 512, 256)?;
+    let cases = synth_cases(Split::Val, 8, 2, 512, 256, SynthInput::Noise)?;
     let mut models: Vec<String> = std::env::args().skip(1).collect();
     if models.is_empty() {
         models.push(depthfill::inpaint::gan::SHIPPED_MODEL.into());
