@@ -183,3 +183,59 @@ fn the_stereo_command_matches_one_pair_of_png_files() {
     assert!(f.density > 0.9 && f.mae_px < 0.1, "{f:?}");
     assert!(dir.path().join("conf.png").is_file());
 }
+
+/// The KITTI frame of `../shared/data`, or None (with a message) where it is absent.
+fn kitti() -> Option<PathBuf> {
+    let p = root().join("../shared/data/kitti2015-000005");
+    if p.join("gt_disp.png").exists() {
+        Some(p)
+    } else {
+        eprintln!("SKIPPED: {} is absent", p.display());
+        None
+    }
+}
+
+#[test]
+fn the_kitti_protocol_fills_boxes_of_static_background_from_both_matchers_inputs() {
+    let (Some(py), Some(k)) = (python(), kitti()) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(
+        bin()
+            .arg("eval")
+            .arg("--kitti")
+            .arg(&k)
+            .args(["--synth-scenes", "0", "--methods", "classical:harmonic"])
+            .arg("--python")
+            .arg(&py)
+            .arg("--reference")
+            .arg(root().join("eval/stereo_reference.py"))
+            .arg("--out")
+            .arg(dir.path()),
+    );
+    let text = std::fs::read_to_string(dir.path().join("results.json")).unwrap();
+    let r: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let sets = r.as_object().unwrap();
+    assert_eq!(
+        sets.len(),
+        2,
+        "SGBM input and our matcher's: {:?}",
+        sets.keys()
+    );
+    for (name, reports) in sets {
+        assert!(name.starts_with("kitti2015-000005 ("), "{name}");
+        let (fill, floor) = (&reports[0], &reports[1]);
+        assert_eq!(fill["method"], "classical:harmonic");
+        assert_eq!(floor["method"], "floor: the matcher's own measurement");
+        // 3 seeds × 4 boxes of at least 120×50 px, a quarter of them with truth at least.
+        assert!(
+            fill["pixels"].as_u64().unwrap() > 3 * 4 * 1500,
+            "{name}: {fill}"
+        );
+        assert!(
+            floor["mae_px"].as_f64().unwrap() < fill["mae_px"].as_f64().unwrap(),
+            "the measurement beats a fill of it: {name}"
+        );
+    }
+}

@@ -695,28 +695,32 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         .map(|m| m.build())
         .collect::<depthfill::Result<Vec<_>>>()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut datasets: Vec<(String, Vec<eval::Case>)> = vec![(
-        format!(
-            "synth {} split ({} scenes × {} frames, {}×{}, obstacle masks{})",
-            Split::from(a.split).name(),
-            a.synth_scenes,
-            a.synth_frames,
-            a.width,
-            a.height,
-            match a.synth_input {
-                SynthInputArg::Noise => "",
-                SynthInputArg::Matcher => ", input: our matcher on the rendered pair",
-            }
-        ),
-        eval::synth_cases(
-            a.split.into(),
-            a.synth_scenes,
-            a.synth_frames,
-            a.width,
-            a.height,
-            a.synth_input.into(),
-        )?,
-    )];
+    let mut datasets: Vec<(String, Vec<eval::Case>)> = Vec::new();
+    // `--synth-scenes 0` evaluates the real data only.
+    if a.synth_scenes > 0 {
+        datasets.push((
+            format!(
+                "synth {} split ({} scenes × {} frames, {}×{}, obstacle masks{})",
+                Split::from(a.split).name(),
+                a.synth_scenes,
+                a.synth_frames,
+                a.width,
+                a.height,
+                match a.synth_input {
+                    SynthInputArg::Noise => "",
+                    SynthInputArg::Matcher => ", input: our matcher on the rendered pair",
+                }
+            ),
+            eval::synth_cases(
+                a.split.into(),
+                a.synth_scenes,
+                a.synth_frames,
+                a.width,
+                a.height,
+                a.synth_input.into(),
+            )?,
+        ));
+    }
     if let Some(mb) = &a.middlebury {
         let gt = disparity::read_pfm(&mb.join("disp0.pfm"))?;
         for side in [64usize, 128] {
@@ -732,6 +736,61 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             ));
         }
     }
+    // Real driving: each KITTI frame with a matcher's input, the floor being that matcher's
+    // own error on the hole pixels it measured.
+    let mut floors: Vec<Option<depthfill::Disparity>> = vec![None; datasets.len()];
+    let scratch = tempfile::tempdir().context("scratch folder")?;
+    let py = a
+        .python
+        .clone()
+        .or_else(|| std::env::var_os("DEPTHFILL_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("python3"));
+    for dir in &a.kitti {
+        use depthfill::eval::{kitti, stereo as es};
+        let p = es::load_real(dir).with_context(|| format!("reading {}", dir.display()))?;
+        let sgbm_path = scratch.path().join(format!("{}_sgbm.pfm", p.name));
+        let status = std::process::Command::new(&py)
+            .arg(&a.reference)
+            .arg(dir)
+            .arg("--sgbm-out")
+            .arg(&sgbm_path)
+            .output()
+            .with_context(|| format!("running {} {}", py.display(), a.reference.display()))?;
+        if !status.status.success() {
+            bail!(
+                "the SGBM input for {} failed (--python needs OpenCV): {}",
+                dir.display(),
+                String::from_utf8_lossy(&status.stderr)
+                    .lines()
+                    .last()
+                    .unwrap_or("")
+            );
+        }
+        let sgbm = disparity::read_pfm(&sgbm_path)?;
+        let ours = depthfill::stereo::match_pair(
+            &p.left,
+            &p.right,
+            &depthfill::stereo::StereoConfig::for_width(p.left.width),
+        )?
+        .disparity;
+        let cars = kitti::car_blobs(&p.truth, kitti::CAR_MARGIN);
+        let seeds: Vec<u64> = (0..3).map(|k| a.seed + k).collect();
+        for (matcher, input) in [("OpenCV StereoSGBM", sgbm), ("our matcher", ours)] {
+            let cases = kitti::box_cases(&input, &p.truth, &cars, &seeds);
+            datasets.push((
+                format!(
+                    "{} ({matcher} input, {} car-sized boxes of static background × seeds {}–{}, \
+                     LiDAR truth)",
+                    p.name,
+                    kitti::BOXES,
+                    seeds[0],
+                    seeds[seeds.len() - 1]
+                ),
+                cases,
+            ));
+            floors.push(Some(input));
+        }
+    }
     let figures = a.figures.clone().unwrap_or_else(|| a.out.clone());
     std::fs::create_dir_all(&figures).with_context(|| format!("creating {}", figures.display()))?;
     let mut md = metrics::markdown_preamble();
@@ -739,7 +798,15 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     for (k, (name, cases)) in datasets.iter().enumerate() {
         eprintln!("{name}: {} cases", cases.len());
         let tag = format!("dataset{k}");
-        let reports = eval::evaluate(&methods, cases, Some((&figures, &tag, 3)))?;
+        let mut reports = eval::evaluate(&methods, cases, Some((&figures, &tag, 3)))?;
+        if let Some(Some(input)) = floors.get(k) {
+            let mut acc = metrics::Accumulator::default();
+            for c in cases {
+                let (fill, truth) = depthfill::eval::kitti::floor_case(input, c);
+                acc.add(&fill, &truth, &c.hole);
+            }
+            reports.push(acc.finish("floor: the matcher's own measurement".into()));
+        }
         md += &metrics::markdown(name, &reports);
         let names: Vec<String> = methods.iter().map(|m| m.name()).collect();
         md += &metrics::figures_caption(&tag, &names);

@@ -207,7 +207,8 @@ struct EvalArgs {
     /// checkpoints without looking at the test scenes.
     #[arg(long, value_enum, default_value = "test")]
     split: SplitArg,
-    /// Synth scenes (test: seeds 2000000.., val: 1000000..) and frames per scene.
+    /// Synth scenes (test: seeds 2000000.., val: 1000000..) and frames per scene; 0 for
+    /// real data only.
     #[arg(long, default_value_t = 8)]
     synth_scenes: usize,
     #[arg(long, default_value_t = 2)]
@@ -226,6 +227,18 @@ struct EvalArgs {
     /// Holes per size on the Middlebury scene.
     #[arg(long, default_value_t = 10)]
     holes: usize,
+    /// KITTI frames (left.png, right.png, gt_disp.png, calib.txt): input from OpenCV
+    /// StereoSGBM and from our matcher, 4 car-sized boxes of static background per seed
+    /// (3 seeds), LiDAR truth; repeatable.
+    #[arg(long)]
+    kitti: Vec<PathBuf>,
+    /// Python with OpenCV for the SGBM input of --kitti (default: $DEPTHFILL_PYTHON, else
+    /// python3).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// The OpenCV reference script.
+    #[arg(long, default_value = "eval/stereo_reference.py")]
+    reference: PathBuf,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
