@@ -57,7 +57,10 @@ fn main() -> anyhow::Result<()> {
     let normal_bin = |v: f32, bins: usize| bin_of(v as f64, -1.0, 1.0, bins);
     let bin = |v: f32| normal_bin(v, NORMAL_BINS);
     const CENTRED: usize = NORMAL_BINS + 1;
-    println!("| method | corr x | corr y | corr (x, y concatenated) | the same, 0 at a bin centre | mean ∂d/∂u where the truth's is 0 | share > 0 |");
+    println!(
+        "| method | corr x | corr y | corr (x, y concatenated) | the same, 0 at a bin centre | \
+         mean ∂d/∂u where the truth's is 0 | share > 0 |"
+    );
     println!("|---|---|---|---|---|---|---|");
     for m in &methods {
         let (mut hg, mut ht) = (vec![0f64; 2 * NORMAL_BINS], vec![0f64; 2 * NORMAL_BINS]);

@@ -368,7 +368,8 @@ impl Assembler {
                         flag: "--disparity-topic",
                         topic: t.clone(),
                         schema: schema.to_string(),
-                        expected: "a disparity image (stereo_msgs/msg/DisparityImage, sensor_msgs/msg/Image or foxglove.RawImage)",
+                        expected: "a disparity image (stereo_msgs/msg/DisparityImage, \
+                                   sensor_msgs/msg/Image or foxglove.RawImage)",
                     });
                 }
             }
@@ -425,7 +426,8 @@ impl Assembler {
                 .filter_map(|c| Some((c, unreadable_image_role(c)?)))
             {
                 tracing::warn!(
-                    "topic {} looks like a {role} but carries {}, which depthfill does not read; it is ignored",
+                    "topic {} looks like a {role} but carries {}, which depthfill does not read; \
+                     it is ignored",
                     c.topic,
                     c.schema_name
                 );
@@ -576,29 +578,46 @@ impl Assembler {
                 Error::message(topic, stamp, m),
             )
         };
-        let (stamp, frame_id, disparity, f_t) = match (encoding, schema) {
-            ("cdr", ros2::DISPARITY_NAME) => {
-                let m: ros2::DisparityImage = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
+        let (stamp, frame_id, disparity, f_t) =
+            if (encoding, schema) == ("cdr", ros2::DISPARITY_NAME) {
+                let m: ros2::DisparityImage =
+                    ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
                 let stamp = m.header.stamp.nanos();
-                let mut d = ros_image(&m.image).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
+                let mut d = ros_image(&m.image)
+                    .to_disparity(self.cfg.png_scale)
+                    .map_err(|e| fail(stamp, e))?;
                 honour_disparity_limits(&mut d, &m);
                 (stamp, m.header.frame_id, d, Some((m.f, m.t)))
-            }
-            ("cdr", ros2::IMAGE_NAME) => {
-                let m: ros2::Image = ros2::decode(&msg.data).map_err(|e| fail(msg.log_time, e))?;
-                let stamp = m.header.stamp.nanos();
-                let d = ros_image(&m).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
-                (stamp, m.header.frame_id, d, None)
-            }
-            ("protobuf", foxglove::RAW_IMAGE_NAME) => {
-                let m = foxglove::RawImage::decode(msg.data.as_ref()).map_err(|e| fail(msg.log_time, format!("protobuf: {e}")))?;
-                let stamp = m.timestamp.map(|t| t.nanos_since_epoch()).unwrap_or(msg.log_time);
-                let d = fox_image(&m).to_disparity(self.cfg.png_scale).map_err(|e| fail(stamp, e))?;
-                (stamp, m.frame_id, d, None)
-            }
-            _ => return Err((SkipReason::WrongSchema, Error::message(topic, msg.log_time, format!(
-                "schema {schema:?} with encoding {encoding:?} is not a disparity image (expected stereo_msgs/msg/DisparityImage or sensor_msgs/msg/Image in cdr, foxglove.RawImage in protobuf)"))))
-        };
+            } else if is_raw_image_schema(schema) {
+                let scale = self.cfg.png_scale;
+                let reason = SkipReason::UndecodableDisparity;
+                let (stamp, frame_id, d) = with_image(
+                    msg,
+                    topic,
+                    encoding,
+                    schema,
+                    "disparity",
+                    reason,
+                    |img| match img {
+                        AnyImage::Raw(r) => r.to_disparity(scale),
+                        AnyImage::Decoded(_) => Err("disparity must be a raw image".into()),
+                    },
+                )?;
+                (stamp, frame_id, d, None)
+            } else {
+                return Err((
+                    SkipReason::WrongSchema,
+                    Error::message(
+                        topic,
+                        msg.log_time,
+                        format!(
+                        "schema {schema:?} with encoding {encoding:?} is not a disparity image \
+                         (expected stereo_msgs/msg/DisparityImage or sensor_msgs/msg/Image in \
+                         cdr, foxglove.RawImage in protobuf)"
+                    ),
+                    ),
+                ));
+            };
         self.add_pending(Pending {
             log_time: msg.log_time,
             stamp,
@@ -848,7 +867,8 @@ impl Assembler {
         };
         let ambiguous = |what: &str, cs: &[&CameraRecord]| {
             Error::Calib(format!(
-                "several {what} cameras could calibrate frame_id {:?}: {}; choose with --camera-info-topic or --calib",
+                "several {what} cameras could calibrate frame_id {:?}: {}; choose with \
+                 --camera-info-topic or --calib",
                 p.frame_id,
                 list(cs)
             ))

@@ -3,7 +3,8 @@
 //!
 //! Along each path r the cost L_r(p, d) = C(p, d) + min(L_r(p−r, d), L_r(p−r, d±1) + P1,
 //! min_k L_r(p−r, k) + P2) − min_k L_r(p−r, k). The paths (left to right, right to left,
-//! top down, bottom up, and optionally the four diagonals) are summed into S, and each pixel takes the d of least S.
+//! top down, bottom up, and optionally the four diagonals) are summed into S, and each pixel
+//! takes the d of least S.
 //!
 //! Costs are `u8` and path costs `u16`, the per-disparity loops run over contiguous slices
 //! with no branches, so the compiler vectorises them (16 disparities an AVX2 instruction;
