@@ -7,7 +7,7 @@ use std::collections::{HashMap, VecDeque};
 use prost::Message as _;
 
 use super::foxglove;
-use super::image::{decode_compressed, AnyImage, RawImageRef};
+use super::image::{decode_compressed, AnyImage, GreyAndColour, RawImageRef};
 use super::reader::ChannelInfo;
 use super::ros2;
 use crate::calib::StereoCamera;
@@ -286,16 +286,11 @@ struct PendingPair {
     right: Option<(u64, Grey)>,
 }
 
-struct WaitingMask {
+/// A mask or right image waiting for its frame.
+struct Waiting<T> {
     stamp: u64,
     log_time: u64,
-    mask: Mask,
-}
-
-struct WaitingRight {
-    stamp: u64,
-    log_time: u64,
-    image: Grey,
+    item: T,
 }
 
 /// Most bytes of frames and masks held for pairing. The window bounds them in time; this
@@ -317,8 +312,8 @@ pub struct Assembler {
     cameras: Vec<CameraRecord>,
     /// Frames waiting for their mask, in stamp order.
     pending: VecDeque<Pending>,
-    masks: VecDeque<WaitingMask>,
-    rights: VecDeque<WaitingRight>,
+    masks: VecDeque<Waiting<Mask>>,
+    rights: VecDeque<Waiting<Grey>>,
     /// Newest log time of a disparity or mask message: the pairing window's clock.
     newest_log_time: u64,
     warned_full: bool,
@@ -639,15 +634,7 @@ impl Assembler {
         encoding: &str,
         schema: &str,
     ) -> Result<(), (SkipReason, Error)> {
-        let (stamp, frame_id, (left, colour)) = with_image(
-            msg,
-            topic,
-            encoding,
-            schema,
-            "camera",
-            SkipReason::UndecodableImage,
-            |img| img.to_grey(),
-        )?;
+        let (stamp, frame_id, (left, colour)) = camera_image(msg, topic, encoding, schema)?;
         let mut pair = PendingPair {
             left,
             colour,
@@ -659,7 +646,7 @@ impl Assembler {
             self.cfg.stamp_tolerance_ns,
         ) {
             let r = self.rights.remove(i).expect("index from the buffer");
-            pair.right = Some((r.stamp, r.image));
+            pair.right = Some((r.stamp, r.item));
         }
         self.add_pending(Pending {
             log_time: msg.log_time,
@@ -683,45 +670,48 @@ impl Assembler {
         encoding: &str,
         schema: &str,
     ) -> Result<(), (SkipReason, Error)> {
-        let (stamp, _, (image, _)) = with_image(
-            msg,
-            topic,
-            encoding,
-            schema,
-            "camera",
-            SkipReason::UndecodableImage,
-            |img| img.to_grey(),
-        )?;
-        let tol = self.cfg.stamp_tolerance_ns;
-        let best = self
-            .pending
-            .iter()
-            .enumerate()
-            .filter_map(|(i, p)| {
-                let pair = p.pair.as_ref()?;
-                let d = p.stamp.abs_diff(stamp);
-                let better = pair
-                    .right
-                    .as_ref()
-                    .is_none_or(|(rs, _)| rs.abs_diff(p.stamp) > d);
-                (d <= tol && better).then_some((i, d))
-            })
-            .min_by_key(|(_, d)| *d);
+        let (stamp, _, (image, _)) = camera_image(msg, topic, encoding, schema)?;
+        let best = self.best_pending(stamp, |p| {
+            p.pair.as_ref().map(|q| q.right.as_ref().map(|r| r.0))
+        });
         let unpaired = match best {
-            Some((i, _)) => {
+            Some(i) => {
                 let pair = self.pending[i].pair.as_mut().expect("filtered on pairs");
                 pair.right.replace((stamp, image))
             }
             None => Some((stamp, image)),
         };
-        if let Some((stamp, image)) = unpaired {
-            self.rights.push_back(WaitingRight {
+        if let Some((stamp, item)) = unpaired {
+            let log_time = msg.log_time;
+            self.rights.push_back(Waiting {
                 stamp,
-                log_time: msg.log_time,
-                image,
+                log_time,
+                item,
             });
         }
         Ok(())
+    }
+
+    /// The waiting frame that a message stamped `stamp` goes to: the closest in stamp within
+    /// the tolerance, unless what it holds already is at least as close. `held` gives, per
+    /// frame, None when the message is not for it, else the stamp of what it holds.
+    fn best_pending(
+        &self,
+        stamp: u64,
+        held: impl Fn(&Pending) -> Option<Option<u64>>,
+    ) -> Option<usize> {
+        let tol = self.cfg.stamp_tolerance_ns;
+        self.pending
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| {
+                let has = held(p)?;
+                let d = p.stamp.abs_diff(stamp);
+                let better = has.is_none_or(|s| s.abs_diff(p.stamp) > d);
+                (d <= tol && better).then_some((i, d))
+            })
+            .min_by_key(|(_, d)| *d)
+            .map(|(i, _)| i)
     }
 
     /// Queues a new frame in stamp order, with the waiting mask closest in stamp.
@@ -733,7 +723,7 @@ impl Assembler {
             self.cfg.stamp_tolerance_ns,
         ) {
             let m = self.masks.remove(i).expect("index from the buffer");
-            p.mask = Some((m.stamp, m.mask));
+            p.mask = Some((m.stamp, m.item));
         }
         // Kept in stamp order, so frames leave in stamp order whatever the file order.
         let at = self.pending.partition_point(|q| q.stamp <= p.stamp);
@@ -759,29 +749,17 @@ impl Assembler {
         )?;
         // The closest waiting disparity takes it, also from a farther mask it was given
         // earlier (which goes back to the buffer).
-        let tol = self.cfg.stamp_tolerance_ns;
-        let best = self
-            .pending
-            .iter()
-            .enumerate()
-            .filter_map(|(i, p)| {
-                let d = p.stamp.abs_diff(stamp);
-                let better = p
-                    .mask
-                    .as_ref()
-                    .is_none_or(|(ms, _)| ms.abs_diff(p.stamp) > d);
-                (d <= tol && better).then_some((i, d))
-            })
-            .min_by_key(|(_, d)| *d);
+        let best = self.best_pending(stamp, |p| Some(p.mask.as_ref().map(|m| m.0)));
         let unpaired = match best {
-            Some((i, _)) => self.pending[i].mask.replace((stamp, mask)),
+            Some(i) => self.pending[i].mask.replace((stamp, mask)),
             None => Some((stamp, mask)),
         };
-        if let Some((stamp, mask)) = unpaired {
-            self.masks.push_back(WaitingMask {
+        if let Some((stamp, item)) = unpaired {
+            let log_time = msg.log_time;
+            self.masks.push_back(Waiting {
                 stamp,
-                log_time: msg.log_time,
-                mask,
+                log_time,
+                item,
             });
         }
         Ok(())
@@ -965,11 +943,11 @@ impl Assembler {
         let no_masks = self.mask_topic.is_none() && !self.discovered;
         // Bytes held for pairing, counted once and kept up to date as items leave.
         let mut held: usize = self.pending.iter().map(Self::pending_bytes).sum::<usize>()
-            + self.masks.iter().map(|m| m.mask.data.len()).sum::<usize>()
+            + self.masks.iter().map(|m| m.item.data.len()).sum::<usize>()
             + self
                 .rights
                 .iter()
-                .map(|r| r.image.data.len() * 2)
+                .map(|r| r.item.data.len() * 2)
                 .sum::<usize>();
         while let Some(front) = self.pending.front() {
             // A mask (right image) with the very same stamp cannot be bettered.
@@ -1004,14 +982,14 @@ impl Assembler {
             if !(all || expired(m.log_time) || held > PAIR_BUFFER_BYTES) {
                 break;
             }
-            held -= m.mask.data.len();
+            held -= m.item.data.len();
             self.masks.pop_front();
         }
         while let Some(r) = self.rights.front() {
             if !(all || expired(r.log_time) || held > PAIR_BUFFER_BYTES) {
                 break;
             }
-            held -= r.image.data.len() * 2;
+            held -= r.item.data.len() * 2;
             self.rights.pop_front();
         }
     }
@@ -1139,6 +1117,19 @@ impl Assembler {
             colour: pair.colour,
         })
     }
+}
+
+/// A camera image message as grey levels (and colour).
+fn camera_image(
+    msg: &mcap::Message,
+    topic: &str,
+    encoding: &str,
+    schema: &str,
+) -> Result<(u64, String, GreyAndColour), (SkipReason, Error)> {
+    let reason = SkipReason::UndecodableImage;
+    with_image(msg, topic, encoding, schema, "camera", reason, |img| {
+        img.to_grey()
+    })
 }
 
 /// Decodes an image message of any kind (raw or compressed, ROS 2 or Foxglove) and hands its
