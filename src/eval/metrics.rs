@@ -96,6 +96,9 @@ pub struct Report {
     /// Pixels the method left without an estimate (counted as errors of the full truth value).
     pub unfilled: u64,
     pub seconds_per_case: f64,
+    /// What the method reported about its calls (the self-check's choices).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
 }
 
 /// Sums over cases, then [`Accumulator::finish`].
@@ -185,6 +188,7 @@ impl Accumulator {
             surface: distances(&self.nhist_gen, &self.nhist_true, 2.0 / NORMAL_BINS as f64),
             unfilled: self.unfilled,
             seconds_per_case: 0.0,
+            note: None,
         }
     }
 }
@@ -240,6 +244,11 @@ pub fn markdown(dataset: &str, reports: &[Report]) -> String {
             r.surface.correlation,
             r.seconds_per_case
         );
+    }
+    for r in reports {
+        if let Some(n) = &r.note {
+            s += &format!("\n{}: {n}.\n", r.method);
+        }
     }
     s
 }

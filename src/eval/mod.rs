@@ -112,6 +112,7 @@ pub fn evaluate(
             }
         }
         let mut r = acc.finish(m.name());
+        r.note = m.take_report();
         r.seconds_per_case = t.elapsed().as_secs_f64() / cases.len().max(1) as f64;
         if let Some((dir, tag, _)) = figures {
             let (g, tr) = acc.depth_histograms();

@@ -3,6 +3,7 @@
 //! Known pixels are valid (d > 0) and outside the hole; invalid pixels outside the hole are
 //! neither data nor unknowns.
 
+pub mod check;
 pub mod classical;
 pub mod gan;
 
@@ -17,6 +18,11 @@ pub trait Inpainter: Send + Sync {
     /// A copy of `disparity` whose hole pixels (non-zero in `hole`) hold estimates; a hole
     /// pixel stays 0 only where nothing around it can support an estimate.
     fn inpaint(&self, disparity: &Disparity, hole: &Mask) -> Result<Disparity>;
+    /// What the inpainter has to say about the calls since the last report (the self-check's
+    /// choices), and a fresh start; None for most.
+    fn take_report(&self) -> Option<String> {
+        None
+    }
 }
 
 /// No reconstruction: the obstacles are cut out of the disparity and their pixels left
@@ -53,6 +59,9 @@ pub enum InpainterSpec {
     Telea,
     /// A weights file written by `depthfill train` (see [`resolve_model`]).
     Gan(std::path::PathBuf),
+    /// `check:SPEC`: SPEC, or harmonic fill where harmonic predicts the region's ring of
+    /// measured pixels better (see [`check::RingCheck`]).
+    Check(Box<InpainterSpec>),
 }
 
 impl std::str::FromStr for InpainterSpec {
@@ -64,9 +73,12 @@ impl std::str::FromStr for InpainterSpec {
             Some(("classical", "row")) => Ok(InpainterSpec::Row),
             Some(("classical", "telea")) => Ok(InpainterSpec::Telea),
             Some(("gan", path)) if !path.is_empty() => Ok(InpainterSpec::Gan(path.into())),
+            Some(("check", inner)) if !inner.starts_with("check:") => {
+                Ok(InpainterSpec::Check(Box::new(inner.parse()?)))
+            }
             _ => Err(format!(
                 "unknown inpainter {spec:?}: expected gan:PATH, classical:harmonic, \
-                 classical:row, classical:telea or none"
+                 classical:row, classical:telea, none, or check: before one of them"
             )),
         }
     }
@@ -82,9 +94,18 @@ impl InpainterSpec {
             InpainterSpec::Gan(path) => Arc::new(gan::GanInpainter::load(&resolve_model(
                 &path.to_string_lossy(),
             ))?),
+            InpainterSpec::Check(inner) => Arc::new(check::RingCheck::new(
+                inner.build()?,
+                Arc::new(classical::Harmonic::default()),
+                CHECK_RING_PX,
+            )),
         })
     }
 }
+
+/// Ring width of `check:` (px): wide enough to hold structure, narrow enough to be the
+/// hole's own surroundings.
+pub const CHECK_RING_PX: usize = 8;
 
 /// A relative model path is looked up in the working directory, then in the source tree the
 /// binary was built from (where `models/` ships). Without either, the shipped model's name
