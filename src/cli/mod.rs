@@ -382,7 +382,8 @@ struct DemoArgs {
 #[derive(Args)]
 struct CommonArgs {
     /// Inpainting method: gan:MODEL.safetensors, classical:harmonic, classical:telea,
-    /// classical:row, or none (obstacles removed, not filled).
+    /// classical:row, none (obstacles removed, not filled), or check:METHOD (per hole region,
+    /// METHOD or harmonic fill, whichever predicts the region's ring of measured pixels better).
     #[arg(long, default_value = DEFAULT_INPAINTER)]
     inpainter: InpainterSpec,
     /// Also fill pixels without a measurement, not only the masked obstacles.
