@@ -60,10 +60,10 @@ fn read_with_truth(py: &Path, out: &Path, truth: &Path) -> serde_json::Value {
 }
 
 #[test]
-fn an_image_only_log_is_matched_into_disparity_close_to_the_truth_raw_png_and_jpeg() {
+fn an_image_only_log_is_matched_into_disparity_close_to_the_truth_raw_png_jpeg_and_foxglove() {
     let Some(py) = python() else { return };
     let dir = tempfile::tempdir().unwrap();
-    for case in ["raw", "png", "jpeg"] {
+    for case in ["raw", "png", "jpeg", "foxglove"] {
         let (log, truth) = stereo_log(&py, dir.path(), case, &[]);
         let out = dir.path().join(format!("{case}_out.mcap"));
         let r = run(&log, &out, &[]);

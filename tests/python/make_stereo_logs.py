@@ -18,6 +18,8 @@ cases:
              1: the right image is 8 px narrower; 2: the right image is 40 ms late;
              3: the left image is encoded "yuv422"; 4: the right image is a truncated PNG;
              5: the right image is a corrupt JPEG; 0 and 6+: good
+  foxglove   Foxglove protobuf (mcap-protobuf-support): foxglove.CompressedImage PNG left
+             images, foxglove.RawImage rgb8 right images, foxglove.CameraCalibration
   no-right-info   raw, and only the left CameraInfo
   unrectified     raw, and CameraInfo with distortion D != 0
 Prints {"stamps": [...], "width": W, "height": H}.
@@ -92,6 +94,37 @@ def compressed(header, img, fmt):
     return {"header": header, "format": "jpeg" if fmt == "jpg" else "png", "data": buf.tobytes()}
 
 
+def foxglove(path, frames, left_bgr, right_bgr, stamps):
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from google.protobuf.timestamp_pb2 import Timestamp
+    from mcap_protobuf.writer import Writer
+
+    h, w = left_bgr.shape[:2]
+    ok, png = cv2.imencode(".png", left_bgr)
+    assert ok
+    right_rgb = cv2.cvtColor(right_bgr, cv2.COLOR_BGR2RGB)
+    with open(path, "wb") as f:
+        wr = Writer(f)
+        for i in range(frames):
+            ns, _ = stamp(i)
+            stamps.append(ns)
+            ts = Timestamp(seconds=ns // 10**9, nanos=ns % 10**9)
+            cx, cy = (w - 1) / 2, (h - 1) / 2
+            for topic, right in (("/cam/left/calibration", False), ("/cam/right/calibration", True)):
+                wr.write_message(topic, CameraCalibration(
+                    timestamp=ts, frame_id="left_optical", width=w, height=h, distortion_model="plumb_bob",
+                    D=[0.0] * 5, K=[FX, 0, cx, 0, FX, cy, 0, 0, 1], R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
+                    P=[FX, 0, cx, -FX * BASELINE if right else 0.0, 0, FX, cy, 0, 0, 0, 1, 0]), log_time=ns, publish_time=ns)
+            wr.write_message("/cam/left/image_rect/compressed", CompressedImage(
+                timestamp=ts, frame_id="left_optical", format="png", data=png.tobytes()), log_time=ns + 100, publish_time=ns + 100)
+            wr.write_message("/cam/right/image_rect", RawImage(
+                timestamp=ts, frame_id="right_optical", width=w, height=h, encoding="rgb8", step=3 * w,
+                data=right_rgb.tobytes()), log_time=ns + 200, publish_time=ns + 200)
+        wr.finish()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("case")
@@ -115,6 +148,10 @@ def main():
     left_c = cv2.merge([left, np.clip(left * 0.9 + 10, 0, 255).astype(np.uint8), left])
     right_c = cv2.merge([right, np.clip(right * 0.9 + 10, 0, 255).astype(np.uint8), right])
     stamps = []
+    if case == "foxglove":
+        foxglove(a.out, a.frames, left_c, right_c, stamps)
+        json.dump({"stamps": stamps, "width": w, "height": h}, sys.stdout)
+        return
     with open(a.out, "wb") as f:
         wr = Writer(f)
         sch = {
