@@ -49,7 +49,9 @@ impl Inpainter for RowBackground {
 /// Harmonic (Laplace) fill: the hole takes the smoothest surface that meets the known
 /// boundary, Δd = 0 inside with Dirichlet data from known neighbours and no flux across
 /// invalid pixels. Solved with Jacobi-preconditioned conjugate gradients, started from the
-/// row-wise fill.
+/// same problem solved at half the resolution (recursively, down to small holes, which start
+/// from the row-wise fill): CG removes the smooth part of the error slowest, and the coarse
+/// solution has it already.
 #[derive(Clone, Copy, Debug)]
 pub struct Harmonic {
     /// Relative residual at which CG stops.
@@ -76,7 +78,7 @@ impl Inpainter for Harmonic {
     fn inpaint(&self, d: &Disparity, hole: &Mask) -> Result<Disparity> {
         check_inputs(d, hole)?;
         let (w, h) = (d.width, d.height);
-        let start = RowBackground.inpaint(d, hole)?;
+        let mut start = RowBackground.inpaint(d, hole)?;
         let mut out = d.clone();
         // Unknowns reachable from some known pixel; the rest has no data to interpolate.
         let supported = supported_unknowns(d, hole);
@@ -96,6 +98,9 @@ impl Inpainter for Harmonic {
         let n = pixels.len();
         if n == 0 {
             return Ok(out);
+        }
+        if n >= COARSE_MIN_UNKNOWNS && w >= 16 && h >= 16 {
+            coarse_start(self, d, hole, &pixels, &mut start)?;
         }
         // Matrix-free system: diag[i]·x_i − Σ x_nb = b_i.
         let mut diag = vec![0f64; n];
@@ -164,6 +169,78 @@ impl Inpainter for Harmonic {
         }
         Ok(out)
     }
+}
+
+/// Holes smaller than this start from the row-wise fill instead of a coarser solution.
+const COARSE_MIN_UNKNOWNS: usize = 1024;
+
+/// Overwrites `start` at the unknown `pixels` with the problem solved at half resolution and
+/// interpolated back: a 2×2 block is unknown when it holds a hole pixel, else it takes the
+/// mean of its measured pixels.
+fn coarse_start(
+    solver: &Harmonic,
+    d: &Disparity,
+    hole: &Mask,
+    pixels: &[usize],
+    start: &mut Disparity,
+) -> Result<()> {
+    let (w, h) = (d.width, d.height);
+    let (cw, ch) = (w.div_ceil(2), h.div_ceil(2));
+    let mut cd = Disparity::new(cw, ch);
+    let mut chole = Mask::new(cw, ch);
+    for cy in 0..ch {
+        for cx in 0..cw {
+            let (mut sum, mut k, mut in_hole) = (0.0f32, 0, false);
+            for y in 2 * cy..(2 * cy + 2).min(h) {
+                for x in 2 * cx..(2 * cx + 2).min(w) {
+                    let i = y * w + x;
+                    if hole.data[i] != 0 {
+                        in_hole = true;
+                    } else if d.data[i] > 0.0 {
+                        sum += d.data[i];
+                        k += 1;
+                    }
+                }
+            }
+            if in_hole {
+                chole.set(cx, cy, 255);
+            } else if k > 0 {
+                cd.set(cx, cy, sum / k as f32);
+            }
+        }
+    }
+    // The coarse solve only seeds the fine one, which reaches the full tolerance anyway.
+    let coarse = Harmonic {
+        tolerance: solver.tolerance.max(1e-4),
+        ..*solver
+    }
+    .inpaint(&cd, &chole)?;
+    for &p in pixels {
+        let (x, y) = (p % w, p / w);
+        // Bilinear over the coarse pixels that have a value.
+        let fx = ((x as f32 + 0.5) / 2.0 - 0.5).clamp(0.0, (cw - 1) as f32);
+        let fy = ((y as f32 + 0.5) / 2.0 - 0.5).clamp(0.0, (ch - 1) as f32);
+        let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(cw - 1), (y0 + 1).min(ch - 1));
+        let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
+        let (mut acc, mut wsum) = (0.0f32, 0.0f32);
+        for (cx, cy, wt) in [
+            (x0, y0, (1.0 - tx) * (1.0 - ty)),
+            (x1, y0, tx * (1.0 - ty)),
+            (x0, y1, (1.0 - tx) * ty),
+            (x1, y1, tx * ty),
+        ] {
+            let v = coarse.get(cx, cy);
+            if v > 0.0 && wt > 0.0 {
+                acc += wt * v;
+                wsum += wt;
+            }
+        }
+        if wsum > 0.0 {
+            start.data[p] = acc / wsum;
+        }
+    }
+    Ok(())
 }
 
 /// Hole pixels 4-connected (through hole pixels) to at least one known pixel.
@@ -376,6 +453,7 @@ impl Inpainter for Telea {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::disparity::Grid;
 
     fn plane(w: usize, h: usize) -> Disparity {
         let mut d = Disparity::new(w, h);
@@ -408,6 +486,30 @@ mod tests {
             .zip(&b.data)
             .map(|(x, y)| (x - y).abs())
             .fold(0f32, f32::max)
+    }
+
+    #[test]
+    fn harmonic_reproduces_a_plane_exactly_through_a_hole_large_enough_for_the_coarse_start() {
+        // 60×40 = 2400 unknowns: above COARSE_MIN_UNKNOWNS, so the solve starts from the
+        // half-resolution solution; the result is the plane all the same.
+        let (w, h) = (120, 80);
+        let plane = |x: usize, y: usize| 20.0 + 0.11 * x as f32 - 0.07 * y as f32;
+        let d = Grid::from_vec(w, h, (0..w * h).map(|i| plane(i % w, i / w)).collect()).unwrap();
+        let mut hole = Mask::new(w, h);
+        for y in 20..60 {
+            for x in 30..90 {
+                hole.set(x, y, 255);
+            }
+        }
+        assert!(hole.count() >= COARSE_MIN_UNKNOWNS);
+        let out = Harmonic::default()
+            .inpaint(&d.without(&hole), &hole)
+            .unwrap();
+        for y in 20..60 {
+            for x in 30..90 {
+                assert!((out.get(x, y) - plane(x, y)).abs() < 1e-3, "({x},{y})");
+            }
+        }
     }
 
     #[test]
