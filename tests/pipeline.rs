@@ -106,13 +106,11 @@ fn round_trip(kind: &str) {
         text.contains("EyeControls3D:position") && text.contains("EyeControls3D:look_target"),
         "the 3-D view opens at a set eye"
     );
-    for entity in ["/world/points/measured", "/world/points/generated"] {
-        assert!(
-            text.lines()
-                .any(|l| l.contains(entity) && l.contains("Points3D:positions")),
-            "{entity} holds points"
-        );
-    }
+    assert!(
+        text.lines()
+            .any(|l| l.contains("/world/points/generated") && l.contains("Points3D:positions")),
+        "the generated points are an entity of their own"
+    );
 }
 
 #[test]

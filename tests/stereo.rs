@@ -94,6 +94,41 @@ fn an_image_only_log_is_matched_into_disparity_close_to_the_truth_raw_png_jpeg_a
 }
 
 #[test]
+fn the_recording_of_a_matched_log_shows_the_camera_image_and_points_in_its_colours() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (log, _) = stereo_log(&py, dir.path(), "png", &[]);
+    let rrd = dir.path().join("out.rrd");
+    let o = bin()
+        .arg("run")
+        .arg(&log)
+        .arg("--rrd")
+        .arg(&rrd)
+        .args(["--no-progress", "--inpainter", "classical:harmonic"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let print = Command::new(rerun_cli(&py))
+        .args(["rrd", "print"])
+        .arg(&rrd)
+        .output()
+        .expect("rerun CLI runs");
+    let text = String::from_utf8_lossy(&print.stdout);
+    let has = |entity: &str, column: &str| {
+        text.lines()
+            .any(|l| l.contains(&format!(" - {entity} ")) && l.contains(column))
+    };
+    assert!(has("/world/camera/image", "Image:buffer"), "{text}");
+    assert!(has("/world/points/measured", "Points3D:colors"));
+    // The layout sent with the first matched frame has a fifth view, the image's (the
+    // recording's layout numbers its views 1 to 4 and the image's view 7).
+    assert!(
+        text.contains("/view/d3f70000-0000-4000-8000-000000000007 "),
+        "the layout has the image's view"
+    );
+}
+
+#[test]
 fn broken_pairs_are_skipped_naming_topic_stamp_and_reason_and_the_rest_is_matched() {
     let Some(py) = python() else { return };
     let dir = tempfile::tempdir().unwrap();

@@ -369,7 +369,7 @@ struct DemoArgs {
     dir: PathBuf,
     #[arg(long, default_value_t = 30)]
     frames: usize,
-    /// Frame size (the rig is scaled from Cityscapes' 2048×1024); 640×320 keeps demo.rrd near 100 MB.
+    /// Frame size (the rig is scaled from Cityscapes' 2048×1024); 640×320 keeps demo.rrd near 60 MB.
     #[arg(long, default_value_t = 640)]
     width: usize,
     #[arg(long, default_value_t = 320)]

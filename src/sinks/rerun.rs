@@ -5,12 +5,14 @@
 //! world                      view coordinates RDF (x right, y down, z forward)
 //! world/camera               pinhole of the left rectified camera (logged when it changes)
 //! world/camera/image         left camera image (logs matched from camera images)
-//! world/camera/depth/input   measured depth (m), obstacles removed = holes
+//! world/camera/depth/input   measured depth (m), obstacles removed = holes; in the 3-D view
+//!                            the viewer back-projects it through the pinhole: the measured
+//!                            points, coloured by depth
 //! world/camera/depth/filled  depth after inpainting
 //! world/camera/mask          obstacle mask (segmentation)
 //! world/camera/normals       surface normals of the filled disparity (RGB)
-//! world/points/measured      measured points, coloured by depth (class ids of a depth ramp),
-//!                            or by the camera image for matched frames
+//! world/points/measured      measured points in the camera's colours (frames matched from
+//!                            camera images; they replace the back-projected depth in 3-D)
 //! world/points/generated     inpainted points (magenta)
 //! world/mesh                 triangulated surface, generated vertices magenta
 //! ```
@@ -131,16 +133,26 @@ fn send_layout(rec: &RecordingStream, camera_image: bool) -> Result<()> {
         view(n, "2D", name, "/world/camera", contents.collect())
     };
     (|| {
-        // The depth pictures stay out of the 3-D view: the measured points are an entity of
-        // their own there.
+        // In 3-D, the measured points are the input depth seen through the pinhole (4 bytes a
+        // pixel, against 12 and more for points); matched frames log coloured points instead.
+        let measured = if camera_image {
+            "+ /world/points/measured"
+        } else {
+            "+ /world/camera/depth/input"
+        };
         let scene = view(
             1,
             "3D",
             "scene: measured and generated points, mesh",
             "/world",
-            ["+ $origin/**", "- /world/camera/**", "+ /world/camera"]
-                .map(String::from)
-                .to_vec(),
+            [
+                "+ $origin/**",
+                "- /world/camera/**",
+                "+ /world/camera",
+                measured,
+            ]
+            .map(String::from)
+            .to_vec(),
         )?;
         // In the camera's optical frame (x right, y down, z forward): behind and above the
         // camera, looking down the road.
@@ -188,24 +200,8 @@ fn send_layout(rec: &RecordingStream, camera_image: bool) -> Result<()> {
 /// Ids of the layout's containers and views (any fixed UUIDs would do).
 const LAYOUT_ID_BASE: u128 = 0xd3f7_0000_0000_4000_8000_0000_0000_0000;
 
-/// Measured points are coloured by depth through this many bins of a turbo ramp, as class ids
-/// of an annotation context: 2 bytes a point instead of 4 for a colour.
-const DEPTH_BINS: u16 = 256;
-
-/// The depth bins' colours and labels, over [0, max_depth].
-fn depth_classes(max_depth: f32) -> rerun::AnnotationContext {
-    rerun::AnnotationContext::new((0..DEPTH_BINS).map(
-        |b| -> rerun::datatypes::ClassDescriptionMapElem {
-            let t = (b as f64 + 0.5) / DEPTH_BINS as f64;
-            let c = colorous::TURBO.eval_continuous(t);
-            let label = format!("measured, {:.1} m", t * max_depth as f64);
-            (b, label.as_str(), rerun::Rgba32::from_rgb(c.r, c.g, c.b)).into()
-        },
-    ))
-}
-
 const NORMALS_VIEW_GAIN: f32 = 8.0;
-/// Generated (inpainted) points: one fixed colour, apart from the measured points' ramp.
+/// Generated (inpainted) points: one fixed colour, apart from the depth colour map.
 const GENERATED_COLOR: [u8; 3] = [255, 0, 200];
 
 fn rerr(e: impl std::fmt::Display) -> Error {
@@ -220,9 +216,14 @@ fn logged_bytes(p: &Processed) -> usize {
         .mesh
         .as_ref()
         .map_or(0, |m| m.vertices.len() * 16 + m.triangles.len() * 12);
-    let points = p.cloud.len() * 14 - p.cloud.filled_count() * 2;
-    let image = p.filled.frame.images.as_ref().map_or(0, |_| px * 3);
-    px * (4 + 4 + 1 + 3) + points + mesh + image
+    // Measured points are logged (with colours) for matched frames only, with the image.
+    let matched = p
+        .filled
+        .frame
+        .images
+        .as_ref()
+        .map_or(0, |_| px * 3 + p.cloud.len() * 16);
+    px * (4 + 4 + 1 + 3) + p.cloud.filled_count() * 12 + mesh + matched
 }
 
 impl RerunSink {
@@ -252,8 +253,6 @@ impl RerunSink {
             RerunTarget::Connect(url) => b.connect_grpc_opts(url.clone()).map_err(rerr)?,
         };
         send_layout(&rec, false)?;
-        rec.log_static("world/points/measured", &depth_classes(max_depth))
-            .map_err(rerr)?;
         rec.log_static("world", &rerun::ViewCoordinates::RDF())
             .map_err(rerr)?;
         rec.log_static(
@@ -513,28 +512,28 @@ impl Sink for RerunSink {
         )
         .map_err(rerr)?;
 
-        // Measured points take the depth ramp, generated ones a colour of their own.
         let c = &p.cloud;
-        let bin = |z: f32| ((z / self.max_depth * DEPTH_BINS as f32) as u16).min(DEPTH_BINS - 1);
-        let (mut measured, mut bins, mut generated) = (Vec::new(), Vec::new(), Vec::new());
-        for (pt, &fl) in c.points.iter().zip(&c.filled) {
-            if fl != 0 {
-                generated.push(*pt);
-            } else {
-                measured.push(*pt);
-                bins.push(bin(pt[2]));
-            }
+        let generated = c.points.iter().zip(&c.filled).filter(|(_, f)| **f != 0);
+        let generated = generated.map(|(pt, _)| *pt);
+        // Matched frames: the measured points in the camera's colours.
+        if let Some(cs) = super::point_colours(p) {
+            let measured = c
+                .points
+                .iter()
+                .zip(&cs)
+                .zip(&c.filled)
+                .filter(|(_, f)| **f == 0);
+            let (pts, cols): (Vec<[f32; 3]>, Vec<rerun::Color>) = measured
+                .map(|((pt, c), _)| (*pt, rerun::Color::from_rgb(c[0], c[1], c[2])))
+                .unzip();
+            rec.log(
+                "world/points/measured",
+                &rerun::Points3D::new(pts)
+                    .with_colors(cols)
+                    .with_radii([-2.0f32]),
+            )
+            .map_err(rerr)?;
         }
-        // Points of matched frames take the camera's colours instead of the depth ramp.
-        let measured = rerun::Points3D::new(measured).with_radii([-2.0f32]);
-        let measured = match super::point_colours(p) {
-            Some(cs) => {
-                let cs = cs.iter().zip(&c.filled).filter(|(_, f)| **f == 0);
-                measured.with_colors(cs.map(|(c, _)| rerun::Color::from_rgb(c[0], c[1], c[2])))
-            }
-            None => measured.with_class_ids(bins),
-        };
-        rec.log("world/points/measured", &measured).map_err(rerr)?;
         rec.log(
             "world/points/generated",
             &rerun::Points3D::new(generated)
