@@ -254,11 +254,25 @@ fn the_kitti_protocol_fills_boxes_of_static_background_from_both_matchers_inputs
     let sets = r.as_object().unwrap();
     assert_eq!(
         sets.len(),
-        2,
-        "SGBM input and our matcher's: {:?}",
-        sets.keys()
+        4,
+        "boxes and object removal, each from SGBM's and our input"
     );
-    for (name, reports) in sets {
+    for (name, removal) in sets
+        .iter()
+        .filter(|(n, _)| n.ends_with("its cars removed)"))
+    {
+        let f = &removal["classical:harmonic"];
+        assert!(f["filled_pixels"].as_u64().unwrap() > 1000, "{name}: {f}");
+        assert!(f["in_front"].as_f64().unwrap() < 0.5, "{name}: {f}");
+        assert!(
+            f["road_deviation_px"].as_f64().is_some(),
+            "{name}: the road is fitted"
+        );
+    }
+    for (name, reports) in sets
+        .iter()
+        .filter(|(n, _)| !n.ends_with("its cars removed)"))
+    {
         assert!(name.starts_with("kitti2015-000005 ("), "{name}");
         let (fill, floor) = (&reports[0], &reports[1]);
         assert_eq!(fill["method"], "classical:harmonic");

@@ -739,6 +739,8 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     // Real driving: each KITTI frame with a matcher's input, the floor being that matcher's
     // own error on the hole pixels it measured.
     let mut floors: Vec<Option<depthfill::Disparity>> = vec![None; datasets.len()];
+    // Object removal on each KITTI frame: (name, the cars masked out of a matcher's input).
+    let mut removals = Vec::new();
     let scratch = tempfile::tempdir().context("scratch folder")?;
     let py = a
         .python
@@ -788,6 +790,9 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
                 ),
                 cases,
             ));
+            if let Some(o) = kitti::object_removal(&input, &p.truth) {
+                removals.push((format!("{} ({matcher} input, its cars removed)", p.name), o));
+            }
             floors.push(Some(input));
         }
     }
@@ -811,6 +816,37 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         let names: Vec<String> = methods.iter().map(|m| m.name()).collect();
         md += &metrics::figures_caption(&tag, &names);
         json.insert(name.clone(), serde_json::to_value(&reports)?);
+    }
+    for (name, o) in &removals {
+        md += &format!(
+            "\n### {name}\n\nThe CAD-model cars (dense truth patches) dilated by {} px are \
+             the hole. In front: filled pixels more than 1 px above the car's own disparity (an \
+             impossible background). Road deviation: mean |fill − the v-disparity line fitted to \
+             the road truth around the cars| over the hole's lower quarter{}.\n\n\
+             | method | filled px | in front of the car | road deviation px |\n|---|---|---|---|\n",
+            depthfill::eval::kitti::CAR_MARGIN,
+            if o.road.is_none() {
+                " (no road fit: too little truth around)"
+            } else {
+                ""
+            }
+        );
+        let mut rows = serde_json::Map::new();
+        for m in &methods {
+            let filled = m.inpaint(&o.case.input, &o.case.hole)?;
+            m.take_report();
+            let f = o.figures(&filled);
+            md += &format!(
+                "| {} | {} | {:.4} | {} |\n",
+                m.name(),
+                f.filled_pixels,
+                f.in_front,
+                f.road_deviation_px
+                    .map_or("–".into(), |v| format!("{v:.2}"))
+            );
+            rows.insert(m.name(), serde_json::to_value(f)?);
+        }
+        json.insert(name.clone(), serde_json::Value::Object(rows));
     }
     std::fs::write(
         a.out.join("results.json"),

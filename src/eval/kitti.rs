@@ -24,35 +24,23 @@ pub const CAR_MARGIN: usize = 12;
 /// Pixels whose 5×5 window is at least 95 % valid truth, in 4-connected regions of 400 px or
 /// more (the CAD-model cars), dilated by `margin` px (a square).
 pub fn car_blobs(truth: &Disparity, margin: usize) -> Mask {
+    dilate(&dense_blobs(truth), margin)
+}
+
+/// The cars themselves: [`car_blobs`] without the margin.
+pub fn dense_blobs(truth: &Disparity) -> Mask {
     let (w, h) = (truth.width, truth.height);
-    // Integral image of validity.
-    let mut sum = vec![0u32; (w + 1) * (h + 1)];
-    for y in 0..h {
-        let mut row = 0;
-        for x in 0..w {
-            row += (truth.data[y * w + x] > 0.0) as u32;
-            sum[(y + 1) * (w + 1) + x + 1] = sum[y * (w + 1) + x + 1] + row;
-        }
-    }
-    let window = |x: usize, y: usize, r: usize| {
-        let (x0, y0, x1, y1) = (
-            x.saturating_sub(r),
-            y.saturating_sub(r),
-            (x + r + 1).min(w),
-            (y + r + 1).min(h),
-        );
-        let s = sum[y1 * (w + 1) + x1] + sum[y0 * (w + 1) + x0]
-            - sum[y0 * (w + 1) + x1]
-            - sum[y1 * (w + 1) + x0];
-        (s, ((x1 - x0) * (y1 - y0)) as u32)
+    let valid: Vec<bool> = truth.data.iter().map(|&v| v > 0.0).collect();
+    let dense: Vec<bool> = {
+        let sum = integral(&valid, w, h);
+        (0..w * h)
+            .map(|i| {
+                let (s, n) = window_sum(&sum, w, h, i % w, i / w, 2);
+                s * 100 >= n * 95
+            })
+            .collect()
     };
-    let dense: Vec<bool> = (0..w * h)
-        .map(|i| {
-            let (s, n) = window(i % w, i / w, 2);
-            s * 100 >= n * 95
-        })
-        .collect();
-    let mut blob = vec![false; w * h];
+    let mut out = Mask::new(w, h);
     let mut seen = vec![false; w * h];
     let mut stack = Vec::new();
     let mut region = Vec::new();
@@ -74,33 +62,175 @@ pub fn car_blobs(truth: &Disparity, margin: usize) -> Mask {
         }
         if region.len() >= 400 {
             for &p in &region {
-                blob[p] = true;
-            }
-        }
-    }
-    // Dilate: a pixel is in the margin when a blob pixel lies in its (2·margin + 1)² window.
-    let mut bsum = vec![0u32; (w + 1) * (h + 1)];
-    for y in 0..h {
-        let mut row = 0;
-        for x in 0..w {
-            row += blob[y * w + x] as u32;
-            bsum[(y + 1) * (w + 1) + x + 1] = bsum[y * (w + 1) + x + 1] + row;
-        }
-    }
-    let mut out = Mask::new(w, h);
-    for y in 0..h {
-        for x in 0..w {
-            let (x0, y0) = (x.saturating_sub(margin), y.saturating_sub(margin));
-            let (x1, y1) = ((x + margin + 1).min(w), (y + margin + 1).min(h));
-            let s = bsum[y1 * (w + 1) + x1] + bsum[y0 * (w + 1) + x0]
-                - bsum[y0 * (w + 1) + x1]
-                - bsum[y1 * (w + 1) + x0];
-            if s > 0 {
-                out.set(x, y, 255);
+                out.data[p] = 255;
             }
         }
     }
     out
+}
+
+/// Every pixel with a set pixel within `margin` px (Chebyshev).
+pub fn dilate(m: &Mask, margin: usize) -> Mask {
+    let (w, h) = (m.width, m.height);
+    let set: Vec<bool> = m.data.iter().map(|&v| v != 0).collect();
+    let sum = integral(&set, w, h);
+    let mut out = Mask::new(w, h);
+    for i in 0..w * h {
+        if window_sum(&sum, w, h, i % w, i / w, margin).0 > 0 {
+            out.data[i] = 255;
+        }
+    }
+    out
+}
+
+fn integral(v: &[bool], w: usize, h: usize) -> Vec<u32> {
+    let mut sum = vec![0u32; (w + 1) * (h + 1)];
+    for y in 0..h {
+        let mut row = 0;
+        for x in 0..w {
+            row += v[y * w + x] as u32;
+            sum[(y + 1) * (w + 1) + x + 1] = sum[y * (w + 1) + x + 1] + row;
+        }
+    }
+    sum
+}
+
+/// (count of set pixels, pixels) in the window of radius `r` around (x, y), clipped.
+fn window_sum(sum: &[u32], w: usize, h: usize, x: usize, y: usize, r: usize) -> (u32, u32) {
+    let (x0, y0) = (x.saturating_sub(r), y.saturating_sub(r));
+    let (x1, y1) = ((x + r + 1).min(w), (y + r + 1).min(h));
+    let s = sum[y1 * (w + 1) + x1] + sum[y0 * (w + 1) + x0]
+        - sum[y0 * (w + 1) + x1]
+        - sum[y1 * (w + 1) + x0];
+    (s, ((x1 - x0) * (y1 - y0)) as u32)
+}
+
+/// Object removal on a real frame: the cars (with their margin) are the hole.
+pub struct ObjectRemoval {
+    pub case: Case,
+    /// The cars without margin, with their CAD-model disparity.
+    pub cars: Mask,
+    /// The road's v-disparity line d = a·v + b, fitted to the truth below and beside the cars.
+    pub road: Option<(f64, f64)>,
+}
+
+/// How a fill of [`ObjectRemoval`] behaves.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct RemovalFigures {
+    /// Share of filled hole pixels more than 1 px in front of the car (above its disparity):
+    /// impossible backgrounds.
+    pub in_front: f64,
+    /// Mean |fill − road line| over the hole's lower quarter (where the road continues).
+    pub road_deviation_px: Option<f64>,
+    pub filled_pixels: usize,
+}
+
+pub fn object_removal(input: &Disparity, truth: &Disparity) -> Option<ObjectRemoval> {
+    let cars = dense_blobs(truth);
+    if cars.count() == 0 {
+        return None;
+    }
+    let hole = dilate(&cars, CAR_MARGIN);
+    let (w, h) = (truth.width, truth.height);
+    // Road around the cars: truth pixels in the cars' columns (± 60 px), from the cars' middle
+    // row down, outside the hole.
+    let (mut xs, mut ys) = ((usize::MAX, 0), (usize::MAX, 0));
+    for i in 0..w * h {
+        if cars.data[i] != 0 {
+            let (x, y) = (i % w, i / w);
+            xs = (xs.0.min(x), xs.1.max(x));
+            ys = (ys.0.min(y), ys.1.max(y));
+        }
+    }
+    let (x0, x1) = (xs.0.saturating_sub(60), (xs.1 + 60).min(w - 1));
+    let y_mid = (ys.0 + ys.1) / 2;
+    let (mut n, mut sv, mut sd, mut svv, mut svd) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for y in y_mid..h {
+        for x in x0..=x1 {
+            let i = y * w + x;
+            let d = truth.data[i] as f64;
+            if hole.data[i] == 0 && d > 0.0 {
+                let v = y as f64;
+                n += 1.0;
+                sv += v;
+                sd += d;
+                svv += v * v;
+                svd += v * d;
+            }
+        }
+    }
+    let den = n * svv - sv * sv;
+    let road = (n >= 50.0 && den.abs() > 1e-9).then(|| {
+        let a = (n * svd - sv * sd) / den;
+        (a, (sd - a * sv) / n)
+    });
+    Some(ObjectRemoval {
+        case: Case {
+            input: input.without(&hole),
+            hole,
+            truth: truth.clone(),
+        },
+        cars,
+        road,
+    })
+}
+
+impl ObjectRemoval {
+    pub fn figures(&self, filled: &Disparity) -> RemovalFigures {
+        let (w, h) = (filled.width, filled.height);
+        let t = &self.case.truth;
+        // The car's disparity near each hole pixel: its own CAD value inside the car, the
+        // largest car value of the column (or the nearest car column) in the margin.
+        let mut col_max = vec![0f32; w];
+        for i in 0..w * h {
+            if self.cars.data[i] != 0 {
+                col_max[i % w] = col_max[i % w].max(t.data[i]);
+            }
+        }
+        // Margin columns beside a car take its nearest column's value.
+        let own = col_max.clone();
+        for (x, c) in col_max.iter_mut().enumerate() {
+            if *c == 0.0 {
+                let near = (1..=CAR_MARGIN).find_map(|k| {
+                    let l = x.checked_sub(k).map(|j| own[j]).filter(|v| *v > 0.0);
+                    l.or_else(|| own.get(x + k).copied().filter(|v| *v > 0.0))
+                });
+                *c = near.unwrap_or(0.0);
+            }
+        }
+        let (mut filled_px, mut front) = (0usize, 0usize);
+        let (mut dev, mut dn) = (0.0, 0usize);
+        let rows: Vec<usize> = (0..h)
+            .filter(|&y| (0..w).any(|x| self.case.hole.get(x, y) != 0))
+            .collect();
+        let lower = rows.first().zip(rows.last()).map(|(a, b)| b - (b - a) / 4);
+        for i in 0..w * h {
+            if self.case.hole.data[i] == 0 || filled.data[i] <= 0.0 {
+                continue;
+            }
+            filled_px += 1;
+            let car = if self.cars.data[i] != 0 {
+                t.data[i]
+            } else {
+                col_max[i % w]
+            };
+            if car > 0.0 && filled.data[i] > car + 1.0 {
+                front += 1;
+            }
+            if let (Some((a, b)), Some(l)) = (self.road, lower) {
+                let y = i / w;
+                if y >= l {
+                    dev += (filled.data[i] as f64 - (a * y as f64 + b)).abs();
+                    dn += 1;
+                }
+            }
+        }
+        RemovalFigures {
+            in_front: front as f64 / filled_px.max(1) as f64,
+            road_deviation_px: (dn > 0).then(|| dev / dn as f64),
+            filled_pixels: filled_px,
+        }
+    }
 }
 
 /// For each seed, [`BOXES`] boxes of static background at seeded positions: each
@@ -175,6 +305,47 @@ mod tests {
             }
         }
         t
+    }
+
+    #[test]
+    fn removing_the_car_measures_fills_in_front_of_it_and_the_road_under_it() {
+        // The dense patch (the car, disparity 30) on sparse scan lines of a road whose
+        // disparity grows by 0.1 px a row.
+        let (w, h) = (600, 200);
+        let mut t = Grid::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let car = (300..340).contains(&x) && (100..130).contains(&y);
+                if car {
+                    t.set(x, y, 30.0);
+                } else if y % 3 == 0 && y > 60 {
+                    t.set(x, y, 0.1 * y as f32);
+                }
+            }
+        }
+        let o = object_removal(&t, &t).expect("a car");
+        let (a, b) = o.road.expect("road around the car");
+        assert!((a - 0.1).abs() < 1e-6 && b.abs() < 1e-4, "{a} {b}");
+        // A fill that continues the road is behind the car everywhere and on the road line.
+        let mut road = t.clone();
+        for i in 0..w * h {
+            if o.case.hole.data[i] != 0 {
+                road.data[i] = 0.1 * (i / w) as f32;
+            }
+        }
+        let f = o.figures(&road);
+        assert_eq!(f.in_front, 0.0);
+        assert!(f.road_deviation_px.unwrap() < 1e-4);
+        // A fill that paints the car back in (+5 px) is in front of it.
+        let mut blob = t.clone();
+        for i in 0..w * h {
+            if o.case.hole.data[i] != 0 {
+                blob.data[i] = 35.0;
+            }
+        }
+        let f = o.figures(&blob);
+        assert_eq!(f.in_front, 1.0);
+        assert!(f.road_deviation_px.unwrap() > 20.0);
     }
 
     #[test]
