@@ -219,17 +219,6 @@ fn the_stereo_command_matches_one_pair_of_png_files() {
     assert!(dir.path().join("conf.png").is_file());
 }
 
-/// The KITTI frame of `../shared/data`, or None (with a message) where it is absent.
-fn kitti() -> Option<PathBuf> {
-    let p = root().join("../shared/data/kitti2015-000005");
-    if p.join("gt_disp.png").exists() {
-        Some(p)
-    } else {
-        eprintln!("SKIPPED: {} is absent", p.display());
-        None
-    }
-}
-
 #[test]
 fn the_kitti_protocol_fills_boxes_of_static_background_from_both_matchers_inputs() {
     let (Some(py), Some(k)) = (python(), kitti()) else {

@@ -85,13 +85,23 @@ pub fn json(out: &Output) -> serde_json::Value {
         .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
 }
 
-/// The real Middlebury scene, or None (with a message) where ../shared is absent.
-pub fn middlebury() -> Option<PathBuf> {
-    let p = root().join("../shared/data/middlebury2014-motorcycle-quarter");
-    if p.join("disp0.pfm").exists() {
+/// A folder of `../shared/data` holding `file`, or None (with a message) where it is absent.
+fn shared(folder: &str, file: &str) -> Option<PathBuf> {
+    let p = root().join("../shared/data").join(folder);
+    if p.join(file).exists() {
         Some(p)
     } else {
         eprintln!("SKIPPED: {} is absent", p.display());
         None
     }
+}
+
+/// The real Middlebury scene, or None (with a message) where ../shared is absent.
+pub fn middlebury() -> Option<PathBuf> {
+    shared("middlebury2014-motorcycle-quarter", "disp0.pfm")
+}
+
+/// The real KITTI frame, or None (with a message) where ../shared is absent.
+pub fn kitti() -> Option<PathBuf> {
+    shared("kitti2015-000005", "gt_disp.png")
 }
