@@ -116,15 +116,10 @@ pub fn stereo(cfg: &BenchConfig) -> Result<Value> {
             serde_json::from_str(&text).map_err(|e| Error::format(&summary, e.to_string()))?;
         out.insert("peak_rss_mib".into(), v["peak_rss_mib"].clone());
     }
+    let time = ["--time", "10"].map(std::ffi::OsStr::new);
     let sgbm = cfg.python.as_ref().and_then(|py| {
-        let o = Command::new(py)
-            .arg(&cfg.stereo_reference)
-            .arg(&dir)
-            .args(["--time", "10"])
-            .output()
-            .ok()?;
-        let v: Value = serde_json::from_slice(&o.stdout).ok()?;
-        Some(v["sgbm"].clone())
+        let v = crate::eval::stereo::opencv_reference(py, &cfg.stereo_reference, &dir, &time);
+        Some(v.ok()?["sgbm"].clone())
     });
     match sgbm {
         Some(s) => {

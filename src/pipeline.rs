@@ -769,12 +769,14 @@ fn geometry_stage(
                         (Some(m), Some(s))
                     }
                 };
+                let colours = crate::sinks::point_colours(&filled, &cloud);
                 seconds += t.elapsed().as_secs_f64();
                 Item::Ok(Processed {
                     filled,
                     cloud,
                     mesh,
                     mesh_stats,
+                    colours,
                 })
             }
         };

@@ -1,7 +1,6 @@
 //! The commands: each turns its arguments into library calls and reports the result.
 
 use super::*;
-use std::path::Path;
 
 fn load_calib(p: &Option<PathBuf>) -> Result<Option<StereoCamera>> {
     p.as_ref()
@@ -225,39 +224,17 @@ impl MatcherArgs {
     }
 }
 
-/// The OpenCV reference's figures for a KITTI- or Middlebury-layout folder, or why not.
-fn sgbm_reference(
-    py: &Path,
-    script: &Path,
-    dir: &Path,
-) -> std::result::Result<serde_json::Value, String> {
-    if !script.is_file() {
-        return Err(format!("{} not found", script.display()));
-    }
-    let out = std::process::Command::new(py)
-        .arg(script)
-        .arg(dir)
-        .args(["--time", "5"])
-        .output()
-        .map_err(|e| format!("{}: {e}", py.display()))?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        return Err(err.lines().last().unwrap_or("failed").to_string());
-    }
-    let v: serde_json::Value =
-        serde_json::from_slice(&out.stdout).map_err(|e| format!("reference output: {e}"))?;
-    Ok(v["sgbm"].clone())
+/// The Python for the OpenCV reference: `--python`, else `$DEPTHFILL_PYTHON`.
+fn python_or_default(flag: &Option<PathBuf>) -> Option<PathBuf> {
+    flag.clone()
+        .or_else(|| std::env::var_os("DEPTHFILL_PYTHON").map(PathBuf::from))
 }
 
 pub(super) fn cmd_eval_stereo(a: EvalStereoArgs) -> Result<ExitCode> {
     use depthfill::eval::stereo as es;
     use depthfill::stereo::Matcher;
     use depthfill::synth::{Sequence, SynthConfig, SynthInput};
-    let py = a
-        .python
-        .clone()
-        .or_else(|| std::env::var_os("DEPTHFILL_PYTHON").map(PathBuf::from))
-        .unwrap_or_else(|| PathBuf::from("python3"));
+    let py = python_or_default(&a.python).unwrap_or_else(|| PathBuf::from("python3"));
     let scratch = tempfile::tempdir().context("scratch folder")?;
     // (name, kind, folder the reference reads, our figures, our seconds)
     let mut rows = Vec::new();
@@ -275,7 +252,9 @@ pub(super) fn cmd_eval_stereo(a: EvalStereoArgs) -> Result<ExitCode> {
         let m = matcher.run(l, r, &cfg)?;
         let secs = t.elapsed().as_secs_f64();
         let ours = es::figures(&m.disparity, truth);
-        let reference = sgbm_reference(&py, &a.reference, &dir);
+        let time = ["--time", "5"].map(std::ffi::OsStr::new);
+        let reference =
+            es::opencv_reference(&py, &a.reference, &dir, &time).map(|v| v["sgbm"].clone());
         eprintln!(
             "{name}: D1 {:.3}, density {:.3}, MAE {:.2} px, {:.0} ms{}",
             ours.d1,
@@ -742,30 +721,16 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     // Object removal on each KITTI frame: (name, the cars masked out of a matcher's input).
     let mut removals = Vec::new();
     let scratch = tempfile::tempdir().context("scratch folder")?;
-    let py = a
-        .python
-        .clone()
-        .or_else(|| std::env::var_os("DEPTHFILL_PYTHON").map(PathBuf::from))
-        .unwrap_or_else(|| PathBuf::from("python3"));
+    let py = python_or_default(&a.python).unwrap_or_else(|| PathBuf::from("python3"));
     for dir in &a.kitti {
         use depthfill::eval::{kitti, stereo as es};
         let p = es::load_real(dir).with_context(|| format!("reading {}", dir.display()))?;
         let sgbm_path = scratch.path().join(format!("{}_sgbm.pfm", p.name));
-        let status = std::process::Command::new(&py)
-            .arg(&a.reference)
-            .arg(dir)
-            .arg("--sgbm-out")
-            .arg(&sgbm_path)
-            .output()
-            .with_context(|| format!("running {} {}", py.display(), a.reference.display()))?;
-        if !status.status.success() {
+        let args = [std::ffi::OsStr::new("--sgbm-out"), sgbm_path.as_os_str()];
+        if let Err(e) = es::opencv_reference(&py, &a.reference, dir, &args) {
             bail!(
-                "the SGBM input for {} failed (--python needs OpenCV): {}",
-                dir.display(),
-                String::from_utf8_lossy(&status.stderr)
-                    .lines()
-                    .last()
-                    .unwrap_or("")
+                "the SGBM input for {} failed (--python needs OpenCV): {e}",
+                dir.display()
             );
         }
         let sgbm = disparity::read_pfm(&sgbm_path)?;
@@ -875,10 +840,7 @@ pub(super) fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
         rss_frames: (a.rss_frames[0], a.rss_frames[1]),
         rss_small_frames: (a.rss_small_frames[0], a.rss_small_frames[1]),
         budget: std::time::Duration::from_secs_f64(a.budget),
-        python: a
-            .python
-            .clone()
-            .or_else(|| std::env::var_os("DEPTHFILL_PYTHON").map(PathBuf::from)),
+        python: python_or_default(&a.python),
         stereo_reference: a.stereo_reference.clone(),
         only_stereo: a.only_stereo,
     };

@@ -100,6 +100,31 @@ pub fn load_real(dir: &Path) -> Result<RealPair> {
     })
 }
 
+/// Runs the OpenCV reference script (`eval/stereo_reference.py`) on a KITTI- or
+/// Middlebury-layout folder with `python`; returns its JSON (`{"sgbm": figures, ...}`), or the
+/// reason it could not (no such script, no Python, no OpenCV: the last line of its error).
+pub fn opencv_reference(
+    python: &Path,
+    script: &Path,
+    dir: &Path,
+    args: &[&std::ffi::OsStr],
+) -> std::result::Result<serde_json::Value, String> {
+    if !script.is_file() {
+        return Err(format!("{} not found", script.display()));
+    }
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg(dir)
+        .args(args)
+        .output()
+        .map_err(|e| format!("{}: {e}", python.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(err.lines().last().unwrap_or("failed").to_string());
+    }
+    serde_json::from_slice(&out.stdout).map_err(|e| format!("reference output: {e}"))
+}
+
 /// Writes a pair and its truth in the KITTI layout (so any tool that reads KITTI frames,
 /// the OpenCV reference script included, reads it).
 pub fn write_kitti_layout(dir: &Path, left: &Grey, right: &Grey, truth: &Disparity) -> Result<()> {

@@ -831,7 +831,11 @@ impl Assembler {
     /// it is that rig; with several, the left camera is the one with the frame's `frame_id`
     /// (else the one whose namespace holds the disparity topic) and the right camera is the
     /// one in the left camera's namespace. A choice that stays open is an error.
-    fn rig_for(&self, p: &Pending) -> Result<(Option<&CameraRecord>, Option<&CameraRecord>)> {
+    fn rig_for(
+        &self,
+        frame_id: &str,
+        topic: &str,
+    ) -> Result<(Option<&CameraRecord>, Option<&CameraRecord>)> {
         let (rights, lefts): (Vec<&CameraRecord>, Vec<&CameraRecord>) =
             self.cameras.iter().partition(|c| c.is_right());
         if lefts.len() <= 1 && rights.len() <= 1 {
@@ -847,7 +851,7 @@ impl Assembler {
             Error::Calib(format!(
                 "several {what} cameras could calibrate frame_id {:?}: {}; choose with \
                  --camera-info-topic or --calib",
-                p.frame_id,
+                frame_id,
                 list(cs)
             ))
         };
@@ -857,12 +861,12 @@ impl Assembler {
             let by_id: Vec<&CameraRecord> = lefts
                 .iter()
                 .copied()
-                .filter(|c| !p.frame_id.is_empty() && c.frame_id == p.frame_id)
+                .filter(|c| !frame_id.is_empty() && c.frame_id == frame_id)
                 .collect();
             let cands = match by_id.len() {
                 1 => by_id,
-                0 => deepest_namespace(&lefts, &p.topic),
-                _ => deepest_namespace(&by_id, &p.topic),
+                0 => deepest_namespace(&lefts, topic),
+                _ => deepest_namespace(&by_id, topic),
             };
             match cands.as_slice() {
                 [one] => Some(*one),
@@ -876,7 +880,7 @@ impl Assembler {
                 .copied()
                 .filter(|r| rig_namespace(&r.topic) == rig_namespace(&l.topic))
                 .collect(),
-            None => deepest_namespace(&rights, &p.topic),
+            None => deepest_namespace(&rights, topic),
         };
         let right = match right_cands.as_slice() {
             [one] => Some(*one),
@@ -899,7 +903,7 @@ impl Assembler {
                 cam
             }
         };
-        let (left, right) = self.rig_for(p)?;
+        let (left, right) = self.rig_for(&p.frame_id, &p.topic)?;
         if let Some(r) = right {
             let mut lp = left.map(|l| l.p).unwrap_or(r.p);
             lp[3] = 0.0;
@@ -1082,17 +1086,7 @@ impl Assembler {
             ));
         }
         if self.cfg.calib.is_none() && !self.cfg.assume_rectified {
-            let probe = Pending {
-                log_time: 0,
-                stamp,
-                topic: topic.to_string(),
-                frame_id: frame_id.to_string(),
-                disparity: Disparity::new(0, 0),
-                f_t: None,
-                mask: None,
-                pair: None,
-            };
-            let (l, r) = self.rig_for(&probe).unwrap_or((None, None));
+            let (l, r) = self.rig_for(frame_id, topic).unwrap_or((None, None));
             for c in [l, r].into_iter().flatten() {
                 if let Some(why) = &c.unrectified {
                     return Err((

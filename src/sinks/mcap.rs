@@ -49,7 +49,8 @@ impl McapSink {
     }
 }
 
-pub fn point_cloud_bytes(p: &Processed, colours: Option<&[[u8; 3]]>) -> Vec<u8> {
+pub fn point_cloud_bytes(p: &Processed) -> Vec<u8> {
+    let colours = p.colours.as_deref();
     let step = if colours.is_some() {
         POINT_STEP_RGB
     } else {
@@ -84,8 +85,8 @@ impl Sink for McapSink {
             datatype,
             count: 1,
         };
-        let colours = super::point_colours(p);
-        let data = point_cloud_bytes(p, colours.as_deref());
+        let colours = p.colours.as_deref();
+        let data = point_cloud_bytes(p);
         let mut fields = vec![
             field("x", 0, ros2::POINT_FIELD_FLOAT32),
             field("y", 4, ros2::POINT_FIELD_FLOAT32),

@@ -15,6 +15,9 @@ pub struct Processed {
     pub cloud: Cloud,
     pub mesh: Option<Mesh>,
     pub mesh_stats: Option<MeshStats>,
+    /// The colour of each point, for frames matched from camera images (see
+    /// [`point_colours`]); computed once for every sink.
+    pub colours: Option<Vec<[u8; 3]>>,
 }
 
 pub trait Sink {
@@ -24,11 +27,11 @@ pub trait Sink {
 }
 
 /// The colour of each point: from the left camera image, for frames matched from images.
-pub fn point_colours(p: &Processed) -> Option<Vec<[u8; 3]>> {
-    let im = p.filled.frame.images.as_ref()?;
+pub fn point_colours(filled: &FilledFrame, cloud: &Cloud) -> Option<Vec<[u8; 3]>> {
+    let im = filled.frame.images.as_ref()?;
     let at = |i: usize| match &im.colour {
         Some(c) => c[i],
         None => [(im.left.data[i] >> 8) as u8; 3],
     };
-    Some(p.cloud.pixels.iter().map(|&i| at(i as usize)).collect())
+    Some(cloud.pixels.iter().map(|&i| at(i as usize)).collect())
 }

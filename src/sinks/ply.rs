@@ -96,11 +96,11 @@ pub fn mesh_name(index: u64, stamp: u64) -> String {
 impl Sink for PlySink {
     fn write(&mut self, p: &Processed) -> Result<()> {
         let f = &p.filled.frame;
-        let colours = super::point_colours(p);
+        let colours = p.colours.as_deref();
         write_cloud(
             &self.dir.join(cloud_name(f.index, f.stamp)),
             &p.cloud,
-            colours.as_deref(),
+            colours,
         )?;
         if let Some(m) = &p.mesh {
             write_mesh(&self.dir.join(mesh_name(f.index, f.stamp)), m)?;

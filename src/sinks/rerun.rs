@@ -516,11 +516,11 @@ impl Sink for RerunSink {
         let generated = c.points.iter().zip(&c.filled).filter(|(_, f)| **f != 0);
         let generated = generated.map(|(pt, _)| *pt);
         // Matched frames: the measured points in the camera's colours.
-        if let Some(cs) = super::point_colours(p) {
+        if let Some(cs) = &p.colours {
             let measured = c
                 .points
                 .iter()
-                .zip(&cs)
+                .zip(cs)
                 .zip(&c.filled)
                 .filter(|(_, f)| **f == 0);
             let (pts, cols): (Vec<[f32; 3]>, Vec<rerun::Color>) = measured
