@@ -671,47 +671,16 @@ impl Assembler {
         schema: &str,
     ) -> Result<(), (SkipReason, Error)> {
         let (stamp, _, (image, _)) = camera_image(msg, topic, encoding, schema)?;
-        let best = self.best_pending(stamp, |p| {
-            p.pair.as_ref().map(|q| q.right.as_ref().map(|r| r.0))
-        });
-        let unpaired = match best {
-            Some(i) => {
-                let pair = self.pending[i].pair.as_mut().expect("filtered on pairs");
-                pair.right.replace((stamp, image))
-            }
-            None => Some((stamp, image)),
-        };
-        if let Some((stamp, item)) = unpaired {
-            let log_time = msg.log_time;
-            self.rights.push_back(Waiting {
-                stamp,
-                log_time,
-                item,
-            });
-        }
-        Ok(())
-    }
-
-    /// The waiting frame that a message stamped `stamp` goes to: the closest in stamp within
-    /// the tolerance, unless what it holds already is at least as close. `held` gives, per
-    /// frame, None when the message is not for it, else the stamp of what it holds.
-    fn best_pending(
-        &self,
-        stamp: u64,
-        held: impl Fn(&Pending) -> Option<Option<u64>>,
-    ) -> Option<usize> {
         let tol = self.cfg.stamp_tolerance_ns;
-        self.pending
-            .iter()
-            .enumerate()
-            .filter_map(|(i, p)| {
-                let has = held(p)?;
-                let d = p.stamp.abs_diff(stamp);
-                let better = has.is_none_or(|s| s.abs_diff(p.stamp) > d);
-                (d <= tol && better).then_some((i, d))
-            })
-            .min_by_key(|(_, d)| *d)
-            .map(|(i, _)| i)
+        let item = Waiting {
+            stamp,
+            log_time: msg.log_time,
+            item: image,
+        };
+        offer(&mut self.pending, tol, &mut self.rights, item, |p| {
+            p.pair.as_mut().map(|q| &mut q.right)
+        });
+        Ok(())
     }
 
     /// Queues a new frame in stamp order, with the waiting mask closest in stamp.
@@ -749,19 +718,15 @@ impl Assembler {
         )?;
         // The closest waiting disparity takes it, also from a farther mask it was given
         // earlier (which goes back to the buffer).
-        let best = self.best_pending(stamp, |p| Some(p.mask.as_ref().map(|m| m.0)));
-        let unpaired = match best {
-            Some(i) => self.pending[i].mask.replace((stamp, mask)),
-            None => Some((stamp, mask)),
+        let tol = self.cfg.stamp_tolerance_ns;
+        let item = Waiting {
+            stamp,
+            log_time: msg.log_time,
+            item: mask,
         };
-        if let Some((stamp, item)) = unpaired {
-            let log_time = msg.log_time;
-            self.masks.push_back(Waiting {
-                stamp,
-                log_time,
-                item,
-            });
-        }
+        offer(&mut self.pending, tol, &mut self.masks, item, |p| {
+            Some(&mut p.mask)
+        });
         Ok(())
     }
 
@@ -1110,6 +1075,46 @@ impl Assembler {
             right,
             colour: pair.colour,
         })
+    }
+}
+
+/// Gives a mask or right image to the waiting frame it belongs to: the closest in stamp within
+/// `tol`, unless what that frame holds already is at least as close; what it held, or the
+/// item when no frame takes it, waits in `waiting`. `slot` is the frame's place for such an
+/// item, None for frames it is not for.
+fn offer<T>(
+    pending: &mut VecDeque<Pending>,
+    tol: u64,
+    waiting: &mut VecDeque<Waiting<T>>,
+    item: Waiting<T>,
+    slot: impl Fn(&mut Pending) -> Option<&mut Option<(u64, T)>>,
+) {
+    let best = pending
+        .iter_mut()
+        .enumerate()
+        .filter_map(|(i, p)| {
+            let frame = p.stamp;
+            let held = slot(p)?.as_ref().map(|h| h.0);
+            let d = frame.abs_diff(item.stamp);
+            let better = held.is_none_or(|s| s.abs_diff(frame) > d);
+            (d <= tol && better).then_some((i, d))
+        })
+        .min_by_key(|(_, d)| *d)
+        .map(|(i, _)| i);
+    let log_time = item.log_time;
+    let unpaired = match best {
+        Some(i) => {
+            let s = slot(&mut pending[i]).expect("filtered on the slot");
+            s.replace((item.stamp, item.item))
+        }
+        None => Some((item.stamp, item.item)),
+    };
+    if let Some((stamp, item)) = unpaired {
+        waiting.push_back(Waiting {
+            stamp,
+            log_time,
+            item,
+        });
     }
 }
 
