@@ -538,8 +538,12 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     let x = vec![0f32; size * size];
     let mut mk = vec![0f32; size * size];
     mk[size * size / 3..size * size / 2].fill(1.0);
+    let prior = gan.config().prior.then(|| vec![0f32; size * size]);
     let region = median_seconds(cfg.budget, || {
-        std::hint::black_box(gan.run_batch(&x, &mk, 1).expect("network runs"));
+        std::hint::black_box(
+            gan.run_batch(&x, &mk, prior.as_deref(), 1)
+                .expect("network runs"),
+        );
     });
     let mut g = Map::new();
     g.insert("model".into(), cfg.model.display().to_string().into());

@@ -611,12 +611,14 @@ pub(super) fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
 pub(super) fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
     use depthfill::inpaint::gan::train::{self, Source, TrainConfig};
     use depthfill::inpaint::gan::Config;
-    let model = Config::variant(&a.variant, a.width, a.size).with_context(|| {
-        format!(
-            "unknown variant {:?}: expected ca, ca-vl, sa-vl or full",
-            a.variant
-        )
-    })?;
+    let model = Config::variant(&a.variant, a.width, a.size)
+        .with_context(|| {
+            format!(
+                "unknown variant {:?}: expected ca, ca-vl, sa-vl or full",
+                a.variant
+            )
+        })?
+        .with_prior(a.prior);
     if !a.size.is_multiple_of(16) || a.width < 2 {
         bail!("--size must be a multiple of 16 and --width at least 2");
     }
@@ -627,7 +629,7 @@ pub(super) fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
             width: a.synth_width,
             height: a.synth_width / 2,
             split: depthfill::synth::Split::Train,
-            input: a.synth_input.into(),
+            inputs: a.synth_input.iter().map(|&i| i.into()).collect(),
         },
     };
     let mut cfg = TrainConfig::new(model, source, a.out.clone());

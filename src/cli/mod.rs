@@ -284,9 +284,14 @@ struct TrainArgs {
     #[arg(long, default_value_t = 512)]
     synth_width: usize,
     /// Input disparity of the synth training pool: `noise` (drawn artefacts) or `matcher`
-    /// (our matcher on rendered, textured image pairs).
-    #[arg(long, value_enum, default_value = "noise")]
-    synth_input: SynthInputArg,
+    /// (our matcher on rendered, textured image pairs); a list such as `noise,matcher`
+    /// takes them in turn, scene by scene.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "noise")]
+    synth_input: Vec<SynthInputArg>,
+    /// Residual model: the network corrects the harmonic fill of each crop (an extra input
+    /// channel) instead of painting the hole from nothing.
+    #[arg(long)]
+    prior: bool,
     /// Rerun recording of validation samples at each checkpoint.
     #[arg(long)]
     rrd: Option<PathBuf>,

@@ -2,6 +2,8 @@
 //! Shared by training and inference so both see the same kind of input.
 
 use crate::disparity::{Disparity, Mask};
+use crate::inpaint::classical::Harmonic;
+use crate::inpaint::Inpainter;
 
 /// Bilinear source taps for output index `i` of `n` over a source of length `len`:
 /// (lower index, upper index, weight of the upper one), pixel centres aligned.
@@ -108,6 +110,37 @@ impl Normaliser {
     pub fn inverse(&self, x: f32) -> f32 {
         x * self.half + self.mid
     }
+}
+
+/// The prior of a residual model: harmonic fill of a `w`×`h` crop's unknowns (`mask` > 0)
+/// from its known pixels (`x` in px, 0 = invalid), normalised by `norm`. Unknowns that no
+/// known pixel reaches get the middle of the range.
+pub fn crop_prior(x: &[f32], mask: &[f32], w: usize, h: usize, norm: &Normaliser) -> Vec<f32> {
+    let d = Disparity {
+        width: w,
+        height: h,
+        data: x
+            .iter()
+            .zip(mask)
+            .map(|(v, m)| if *m > 0.0 { 0.0 } else { *v })
+            .collect(),
+    };
+    let hole = Mask {
+        width: w,
+        height: h,
+        data: mask
+            .iter()
+            .map(|m| if *m > 0.0 { 255 } else { 0 })
+            .collect(),
+    };
+    let filled = Harmonic::default()
+        .inpaint(&d, &hole)
+        .expect("crop and mask have one size");
+    filled
+        .data
+        .iter()
+        .map(|v| if *v > 0.0 { norm.forward(*v) } else { 0.0 })
+        .collect()
 }
 
 /// Pixel (`x`, `y`) of the dense `n`×`m` grid `src` bilinearly resized to `w`×`h` (the

@@ -152,11 +152,21 @@ impl GanInpainter {
     }
 
     /// Runs the network on prepared crops: `x`, `mask` are B×N×N, returns the refined output.
-    pub fn run_batch(&self, x: &[f32], mask: &[f32], b: usize) -> Result<Vec<f32>> {
+    /// `prior` (B×N×N, normalised harmonic fill) is for, and only for, a residual model.
+    pub fn run_batch(
+        &self,
+        x: &[f32],
+        mask: &[f32],
+        prior: Option<&[f32]>,
+        b: usize,
+    ) -> Result<Vec<f32>> {
         let n = self.config().size;
         let xt = Tensor::from_slice(x, (b, 1, n, n), &self.device)?;
         let mt = Tensor::from_slice(mask, (b, 1, n, n), &self.device)?;
-        let (_, fine) = self.generator.forward(&xt, &mt)?;
+        let pt = prior
+            .map(|p| Tensor::from_slice(p, (b, 1, n, n), &self.device))
+            .transpose()?;
+        let (_, fine) = self.generator.forward(&xt, &mt, pt.as_ref())?;
         Ok(fine.flatten_all()?.to_vec1()?)
     }
 }
@@ -259,8 +269,9 @@ impl Inpainter for GanInpainter {
         let grown = dilate(hole, self.dilate);
         let known = d.without(&grown);
         let mut out = d.without(hole);
+        let residual = self.config().prior;
         let mut regions = Vec::new();
-        let (mut xs, mut ms) = (Vec::new(), Vec::new());
+        let (mut xs, mut ms, mut ps) = (Vec::new(), Vec::new(), Vec::new());
         let mut fallback = Mask::new(w, h);
         for (pixels, bb) in components(&grown) {
             let side =
@@ -287,6 +298,9 @@ impl Inpainter for GanInpainter {
                 }
                 continue;
             };
+            if residual {
+                ps.extend(data::crop_prior(&x, &m, n, n, &norm));
+            }
             xs.extend(
                 x.iter()
                     .zip(&m)
@@ -316,11 +330,20 @@ impl Inpainter for GanInpainter {
             .par_iter()
             .map(|&(i, b)| {
                 let span = i * n * n..(i + b) * n * n;
-                self.run_batch(&xs[span.clone()], &ms[span], b)
+                let prior = residual.then(|| &ps[span.clone()]);
+                self.run_batch(&xs[span.clone()], &ms[span], prior, b)
             })
             .collect::<Result<_>>()?;
+        // A residual model's correction is computed at the network's size and added to the
+        // prior at full resolution, so a large hole keeps the prior's full-resolution detail.
+        let full_prior = if residual && !regions.is_empty() {
+            Some(super::classical::Harmonic::default().inpaint(&known, &grown)?)
+        } else {
+            None
+        };
         for (&(i, b), y) in batches.iter().zip(&outputs) {
             for (k, r) in regions[i..i + b].iter().enumerate() {
+                let span = (i + k) * n * n..(i + k + 1) * n * n;
                 let net = &y[k * n * n..(k + 1) * n * n];
                 // Only the hole's pixels of the crop are needed at full resolution.
                 for &p in &r.pixels {
@@ -329,7 +352,15 @@ impl Inpainter for GanInpainter {
                     }
                     let (px, py) = (p % w - r.x0, p / w - r.y0);
                     let v = data::sample_dense(net, n, n, r.cw, r.ch, px, py);
-                    out.data[p] = r.norm.inverse(v).max(0.0);
+                    out.data[p] = match &full_prior {
+                        Some(fp) if fp.data[p] > 0.0 => {
+                            let low =
+                                data::sample_dense(&ps[span.clone()], n, n, r.cw, r.ch, px, py);
+                            fp.data[p] + (v - low) * r.norm.half
+                        }
+                        _ => r.norm.inverse(v),
+                    }
+                    .max(0.0);
                 }
             }
         }
@@ -352,9 +383,21 @@ mod tests {
 
     /// A randomly initialised model written like a trained one.
     fn untrained(dir: &Path) -> PathBuf {
+        untrained_with(dir, Config::variant("full", 4, 32).unwrap(), false)
+    }
+
+    /// As [`untrained`], optionally with the output convolutions at zero (where training
+    /// starts a residual model).
+    fn untrained_with(dir: &Path, cfg: Config, zero_outputs: bool) -> PathBuf {
         let vm = VarMap::new();
-        let cfg = Config::variant("full", 4, 32).unwrap();
         Generator::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        if zero_outputs {
+            let vars = vm.data().lock().unwrap();
+            for name in Generator::output_weight_names() {
+                let v = &vars[name];
+                v.set(&v.as_tensor().zeros_like().unwrap()).unwrap();
+            }
+        }
         let tensors: HashMap<String, Tensor> = vm
             .data()
             .lock()
@@ -398,6 +441,103 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A slanted plane with a step (a kerb), for residual-model tests.
+    fn plane_with_step(w: usize, h: usize) -> Disparity {
+        let mut d = Disparity::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let step = if x > w / 2 { 6.0 } else { 0.0 };
+                d.set(x, y, 20.0 + 0.2 * y as f32 + 0.05 * x as f32 + step);
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn a_residual_model_with_no_correction_yet_fills_exactly_as_harmonic_fill() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = Config::variant("full", 4, 32).unwrap().with_prior(true);
+        let g = GanInpainter::load(&untrained_with(dir.path(), cfg, true)).unwrap();
+        let d = plane_with_step(150, 90);
+        let mut hole = Mask::new(150, 90);
+        for (x0, y0, bw, bh) in [(20, 20, 40, 25), (90, 50, 35, 30)] {
+            for y in y0..y0 + bh {
+                for x in x0..x0 + bw {
+                    hole.set(x, y, 255);
+                }
+            }
+        }
+        let out = g.inpaint(&d, &hole).unwrap();
+        // The prior is harmonic fill of the hole grown by the inpainter's dilation.
+        let grown = dilate(&hole, g.dilate);
+        let harmonic = super::super::classical::Harmonic::default()
+            .inpaint(&d.without(&grown), &grown)
+            .unwrap();
+        for i in 0..d.data.len() {
+            let want = if hole.data[i] != 0 {
+                harmonic.data[i]
+            } else {
+                d.data[i]
+            };
+            assert!(
+                (out.data[i] - want).abs() < 1e-3,
+                "pixel {i}: {} vs {want}",
+                out.data[i]
+            );
+        }
+    }
+
+    #[test]
+    fn a_residual_model_with_a_correction_changes_the_fill_inside_the_hole_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = Config::variant("full", 4, 32).unwrap().with_prior(true);
+        // Random output weights: some correction, whatever it is.
+        let g = GanInpainter::load(&untrained_with(dir.path(), cfg, false)).unwrap();
+        let d = plane_with_step(120, 80);
+        let mut hole = Mask::new(120, 80);
+        for y in 30..55 {
+            for x in 40..80 {
+                hole.set(x, y, 255);
+            }
+        }
+        let out = g.inpaint(&d, &hole).unwrap();
+        let grown = dilate(&hole, g.dilate);
+        let harmonic = super::super::classical::Harmonic::default()
+            .inpaint(&d.without(&grown), &grown)
+            .unwrap();
+        let mut changed = 0;
+        for i in 0..d.data.len() {
+            if hole.data[i] == 0 {
+                assert_eq!(out.data[i], d.data[i], "pixel {i} outside the hole");
+            } else {
+                assert!(out.data[i].is_finite() && out.data[i] >= 0.0);
+                changed += ((out.data[i] - harmonic.data[i]).abs() > 1e-3) as usize;
+            }
+        }
+        assert!(
+            changed > 0,
+            "the correction reaches the full-resolution fill"
+        );
+    }
+
+    #[test]
+    fn a_residual_model_refuses_to_run_without_its_prior() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = Config::variant("full", 4, 32).unwrap().with_prior(true);
+        let g = GanInpainter::load(&untrained_with(dir.path(), cfg, true)).unwrap();
+        let x = vec![0f32; 32 * 32];
+        let e = g.run_batch(&x, &x, None, 1).unwrap_err().to_string();
+        assert!(e.contains("needs a prior"), "{e}");
+    }
+
+    #[test]
+    fn weights_written_before_the_prior_option_load_as_plain_models() {
+        let cfg: Config =
+            serde_json::from_str(r#"{"width":8,"sa":true,"sd":true,"vl":true,"size":128}"#)
+                .unwrap();
+        assert!(!cfg.prior);
     }
 
     #[test]

@@ -22,6 +22,12 @@ pub struct Config {
     pub vl: bool,
     /// Network input size (square, a multiple of 8).
     pub size: usize,
+    /// Residual over a classical prior: both stages see the harmonic fill of the crop as an
+    /// extra input channel and output prior + correction, so an untrained correction is
+    /// harmonic fill and the network only learns where that is wrong. Absent (false) in
+    /// weights written before the option existed.
+    #[serde(default)]
+    pub prior: bool,
 }
 
 impl Config {
@@ -40,7 +46,11 @@ impl Config {
             sd,
             vl,
             size,
+            prior: false,
         })
+    }
+    pub fn with_prior(self, prior: bool) -> Self {
+        Config { prior, ..self }
     }
     pub fn variant_name(&self) -> &'static str {
         match (self.sa, self.sd, self.vl) {
@@ -52,11 +62,7 @@ impl Config {
         }
     }
     fn input_channels(&self) -> usize {
-        if self.sa {
-            6
-        } else {
-            3
-        }
+        (if self.sa { 6 } else { 3 }) + self.prior as usize
     }
 }
 
@@ -171,35 +177,65 @@ impl Generator {
         &self.cfg
     }
 
-    fn inputs(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    fn inputs(&self, x: &Tensor, mask: &Tensor, prior: Option<&Tensor>) -> Result<Tensor> {
         let ones = mask.ones_like()?;
+        let mut planes = vec![x.clone(), ones, mask.clone()];
         if self.cfg.sa {
-            Tensor::cat(&[x, &ones, mask, &normals(x, NORMAL_GAIN)?], 1)
-        } else {
-            Tensor::cat(&[x, &ones, mask], 1)
+            planes.push(normals(x, NORMAL_GAIN)?);
         }
+        planes.extend(prior.cloned());
+        Tensor::cat(&planes, 1)
+    }
+
+    /// The two output convolutions, which a residual model starts at zero so that its first
+    /// output is the prior.
+    pub fn output_weight_names() -> [&'static str; 4] {
+        [
+            "coarse.conv16.weight",
+            "coarse.conv16.bias",
+            "refine.merge.conv6.weight",
+            "refine.merge.conv6.bias",
+        ]
     }
 
     /// `x`: normalised disparity [B, 1, H, W] in [−1, 1] (hole values ignored); `mask`:
-    /// [B, 1, H, W], 1 = unknown. Returns (coarse, refined), both [B, 1, H, W] in [−1, 1].
+    /// [B, 1, H, W], 1 = unknown; `prior`: the crop's harmonic fill, normalised like `x`
+    /// (required by, and only by, a [`Config::prior`] model). Returns (coarse, refined),
+    /// both [B, 1, H, W] in [−1, 1].
     ///
     /// The feature maps run channels last at inference and in channel planes when training
     /// (see [`Order`]); inputs, outputs and the attention's matching are planes either way.
-    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        prior: Option<&Tensor>,
+    ) -> Result<(Tensor, Tensor)> {
+        if self.cfg.prior != prior.is_some() {
+            candle_core::bail!(
+                "the model {} a prior and was {} one",
+                if self.cfg.prior { "needs" } else { "takes no" },
+                if prior.is_some() {
+                    "given"
+                } else {
+                    "not given"
+                }
+            );
+        }
         let cv = &self.coarse.convs;
         let o = Order::for_inference(x, &cv[0]);
         let known = (1.0 - mask)?;
         let xm = x.mul(&known)?;
         // Coarse network.
-        let mut y = o.from_planes(&self.inputs(&xm, mask)?)?;
+        let mut y = o.from_planes(&self.inputs(&xm, mask, prior)?)?;
         for conv in &cv[..12] {
             y = conv.apply(&y, true, o)?;
         }
-        let coarse = upsampling_head(&cv[12..17], y, o)?;
+        let coarse = upsampling_head(&cv[12..17], y, o, prior)?;
 
         // Refinement on the coarse result pasted into the hole.
         let xr = (coarse.mul(mask)? + &xm)?;
-        let inp = o.from_planes(&self.inputs(&xr, mask)?)?;
+        let inp = o.from_planes(&self.inputs(&xr, mask, prior)?)?;
         // Both branches open with a 5×5 convolution of the same input.
         let enc = &self.refine.attn_enc;
         let (mut hb, mut a) = Conv::elu_pair(&self.refine.hallu[0], &enc[0], &inp, o)?;
@@ -233,14 +269,20 @@ impl Generator {
         let mut y = o.cat(&[&hb, &a])?;
         y = m[0].apply(&y, true, o)?;
         y = m[1].apply(&y, true, o)?;
-        let fine = upsampling_head(&m[2..7], y, o)?;
+        let fine = upsampling_head(&m[2..7], y, o, prior)?;
         Ok((coarse, fine))
     }
 }
 
 /// The tail both networks end with, from ¼ resolution: (×2, conv, conv) twice, then the
-/// linear output convolution, clamped to [−1, 1] and returned as planes [B, 1, H, W].
-fn upsampling_head(convs: &[Conv], mut y: Tensor, o: Order) -> Result<Tensor> {
+/// linear output convolution (added to the prior, if any), clamped to [−1, 1] and returned as
+/// planes [B, 1, H, W].
+fn upsampling_head(
+    convs: &[Conv],
+    mut y: Tensor,
+    o: Order,
+    prior: Option<&Tensor>,
+) -> Result<Tensor> {
     let [up1, c1, up2, c2, out] = convs else {
         candle_core::bail!("upsampling head: {} convolutions, not 5", convs.len());
     };
@@ -248,7 +290,11 @@ fn upsampling_head(convs: &[Conv], mut y: Tensor, o: Order) -> Result<Tensor> {
     y = c1.apply(&y, true, o)?;
     y = up2.apply(&o.up2(&y)?, true, o)?;
     y = c2.apply(&y, true, o)?;
-    o.to_planes(&out.apply(&y, false, o)?)?.clamp(-1f32, 1f32)
+    let y = o.to_planes(&out.apply(&y, false, o)?)?;
+    match prior {
+        Some(p) => (y + p)?.clamp(-1f32, 1f32),
+        None => y.clamp(-1f32, 1f32),
+    }
 }
 
 #[cfg(test)]
@@ -280,8 +326,8 @@ mod tests {
             Order::for_inference(&x, &frozen.coarse.convs[0]),
             Order::Last
         );
-        let (c0, f0) = trained.forward(&x, &mask).unwrap();
-        let (c1, f1) = frozen.forward(&x, &mask).unwrap();
+        let (c0, f0) = trained.forward(&x, &mask, None).unwrap();
+        let (c1, f1) = frozen.forward(&x, &mask, None).unwrap();
         for (a, b, what) in [(&c0, &c1, "coarse"), (&f0, &f1, "refined")] {
             assert_eq!(a.dims(), b.dims());
             let diff = super::super::layers::max_abs_diff(a, b);

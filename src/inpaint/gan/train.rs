@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::adam::Adam;
 use super::critic::Critic;
-use super::data::{resize_mask, resize_valid, Normaliser};
+use super::data::{crop_prior, resize_mask, resize_valid, Normaliser};
 use super::model::{Config, Generator};
 use super::normals::{normals, NORMAL_GAIN};
 use super::save_weights;
@@ -31,8 +31,9 @@ pub enum Source {
         width: usize,
         height: usize,
         split: Split,
-        /// Where the input disparity comes from (drawn artefacts or our matcher).
-        input: SynthInput,
+        /// Where the input disparity comes from (drawn artefacts or our matcher), taken in
+        /// turn scene by scene.
+        inputs: Vec<SynthInput>,
     },
     /// A folder: a synth dataset split (`disparity/`, `ground_truth/`, `mask/`), a folder of
     /// Cityscapes 16-bit disparity PNGs, or Middlebury PFMs (random holes on real data).
@@ -102,16 +103,20 @@ pub fn load_samples(source: &Source, limit: usize) -> Result<Vec<Sample>> {
             width,
             height,
             split,
-            input,
+            inputs,
         } => {
             let mut out = Vec::new();
             for k in 0..*scenes {
+                let input = inputs
+                    .get(k % inputs.len().max(1))
+                    .copied()
+                    .unwrap_or_default();
                 let seq = Sequence::new(SynthConfig {
                     width: *width,
                     height: *height,
                     frames: 40,
                     seed: split.seed_offset() + k as u64,
-                    input: *input,
+                    input,
                     ..SynthConfig::default()
                 })?;
                 for i in [0, 13, 26, 39] {
@@ -186,6 +191,8 @@ pub struct Example {
     pub hole_w: Vec<f32>,
     pub hole: Vec<f32>,
     pub known: Vec<f32>,
+    /// Harmonic fill of the crop's unknowns, normalised (empty unless the model uses it).
+    pub prior: Vec<f32>,
     pub local: (usize, usize),
     pub norm: Normaliser,
 }
@@ -200,6 +207,7 @@ impl Example {
             &mut self.hole_w,
             &mut self.hole,
             &mut self.known,
+            &mut self.prior,
         ] {
             for row in plane.chunks_exact_mut(n) {
                 row.reverse();
@@ -274,7 +282,14 @@ fn discount(hole: &[f32], n: usize, gamma: f32) -> Vec<f32> {
 
 /// Draws an example: a crop (random scale) with an obstacle hole (true hidden ground truth),
 /// a rectangle or free-form strokes (original values as ground truth).
-pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f32) -> Example {
+/// With `prior`, the example carries the harmonic fill of its crop (see [`crop_prior`]).
+pub fn make_example(
+    samples: &[Sample],
+    rng: &mut ChaCha8Rng,
+    n: usize,
+    gamma: f32,
+    prior: bool,
+) -> Example {
     loop {
         let s = &samples[rng.random_range(0..samples.len())];
         let (w, h) = (s.input.width, s.input.height);
@@ -379,6 +394,11 @@ pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f
         let l = n / 2;
         let lx = (sx / cnt).saturating_sub(l / 2).min(n - l);
         let ly = (sy / cnt).saturating_sub(l / 2).min(n - l);
+        let prior = if prior {
+            crop_prior(&x, &mask, n, n, &norm)
+        } else {
+            Vec::new()
+        };
         return Example {
             x: xn,
             mask,
@@ -386,6 +406,7 @@ pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f
             hole_w,
             hole,
             known,
+            prior,
             local: (lx, ly),
             norm,
         };
@@ -393,6 +414,7 @@ pub fn make_example(samples: &[Sample], rng: &mut ChaCha8Rng, n: usize, gamma: f
 }
 
 pub struct BatchTensors {
+    pub prior: Option<Tensor>,
     pub x: Tensor,
     pub mask: Tensor,
     pub target: Tensor,
@@ -408,7 +430,9 @@ pub fn batch_tensors(ex: &[Example], n: usize, dev: &Device) -> Result<BatchTens
         let v: Vec<f32> = ex.iter().flat_map(|e| f(e).iter().copied()).collect();
         Ok(Tensor::from_vec(v, (b, 1, n, n), dev)?)
     };
+    let with_prior = ex.iter().all(|e| !e.prior.is_empty());
     Ok(BatchTensors {
+        prior: with_prior.then(|| stack(&|e| &e.prior)).transpose()?,
         x: stack(&|e| &e.x)?,
         mask: stack(&|e| &e.mask)?,
         target: stack(&|e| &e.target)?,
@@ -517,6 +541,18 @@ pub fn seeded_init(vm: &VarMap, seed: u64) -> Result<()> {
     Ok(())
 }
 
+/// Sets a residual generator's output convolutions to zero: its first output is the prior.
+fn zero_outputs(vm: &VarMap) -> Result<()> {
+    let vars = vm.data().lock().expect("var map lock");
+    for name in Generator::output_weight_names() {
+        let v = vars
+            .get(name)
+            .ok_or_else(|| Error::Model(format!("generator has no {name}")))?;
+        v.set(&v.as_tensor().zeros_like()?)?;
+    }
+    Ok(())
+}
+
 fn named(vm: &VarMap) -> Vec<(String, Var)> {
     vm.data()
         .lock()
@@ -553,6 +589,9 @@ impl Trainer {
         let critic_l = Critic::new(dvb.pp("local"), cfg.model.width, n / 2, cfg.model.sd)?;
         seeded_init(&gvars, cfg.seed)?;
         seeded_init(&dvars, cfg.seed.wrapping_add(1))?;
+        if cfg.model.prior {
+            zero_outputs(&gvars)?;
+        }
         let opt_g = Adam::new(named(&gvars), cfg.lr, 0.5, 0.9)?;
         let opt_d = Adam::new(named(&dvars), cfg.lr, 0.5, 0.9)?;
         Ok(Trainer {
@@ -574,7 +613,7 @@ impl Trainer {
         let n = self.cfg.model.size;
         let l = n / 2;
         let mut losses = Losses::default();
-        let (coarse, fine) = self.gen.forward(&b.x, &b.mask)?;
+        let (coarse, fine) = self.gen.forward(&b.x, &b.mask, b.prior.as_ref())?;
         let keep = (1.0 - &b.hole)?;
         let real = b.target.clone();
         let fake = (fine.mul(&b.hole)? + real.mul(&keep)?)?;
@@ -725,7 +764,7 @@ pub fn validate(
     let (mut g_err, mut h_err, mut cnt) = (0f64, 0f64, 0f64);
     for chunk in examples.chunks(8) {
         let bt = batch_tensors(chunk, n, dev)?;
-        let (_, fine) = gen.forward(&bt.x, &bt.mask)?;
+        let (_, fine) = gen.forward(&bt.x, &bt.mask, bt.prior.as_ref())?;
         let fine: Vec<f32> = fine.flatten_all()?.to_vec1()?;
         for (k, e) in chunk.iter().enumerate() {
             let d = Disparity {
@@ -771,21 +810,29 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
             scenes,
             width,
             height,
-            input,
+            inputs,
             ..
         } => Source::Synth {
             scenes: (*scenes / 10).clamp(2, 8),
             width: *width,
             height: *height,
             split: Split::Val,
-            input: *input,
+            inputs: inputs.clone(),
         },
         other => other.clone(),
     };
     let val_samples = load_samples(&val_source, 64)?;
     let mut vrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7A11);
     let val: Vec<Example> = (0..32)
-        .map(|_| make_example(&val_samples, &mut vrng, n, cfg.discount_gamma))
+        .map(|_| {
+            make_example(
+                &val_samples,
+                &mut vrng,
+                n,
+                cfg.discount_gamma,
+                cfg.model.prior,
+            )
+        })
         .collect();
     let mut trainer = Trainer::new(cfg.clone())?;
     let latest = cfg.out_dir.join("latest");
@@ -826,7 +873,7 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
         );
         let ex: Vec<Example> = (0..cfg.batch)
             .map(|_| {
-                let e = make_example(&samples, &mut rng, n, cfg.discount_gamma);
+                let e = make_example(&samples, &mut rng, n, cfg.discount_gamma, cfg.model.prior);
                 if cfg.hflip && rng.random_bool(0.5) {
                     e.mirrored(n)
                 } else {
@@ -889,7 +936,7 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
 fn log_samples(rec: &rerun::RecordingStream, t: &Trainer, ex: &[Example], n: usize) -> Result<()> {
     let rr = |e: rerun::RecordingStreamError| Error::Rerun(e.to_string());
     let bt = batch_tensors(ex, n, &t.device)?;
-    let (coarse, fine) = t.gen.forward(&bt.x, &bt.mask)?;
+    let (coarse, fine) = t.gen.forward(&bt.x, &bt.mask, bt.prior.as_ref())?;
     rec.set_time_sequence("step", t.step as i64);
     let to_img = |v: &[f32]| -> Vec<u8> {
         v.iter()
@@ -929,6 +976,7 @@ mod tests {
             sd,
             vl: true,
             size: 32,
+            prior: false,
         };
         TrainConfig::new(
             model,
@@ -937,7 +985,7 @@ mod tests {
                 width: 128,
                 height: 64,
                 split: Split::Train,
-                input: SynthInput::Noise,
+                inputs: vec![SynthInput::Noise],
             },
             PathBuf::from("/tmp/unused"),
         )
@@ -1030,7 +1078,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let n = 32;
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let e = make_example(&samples, &mut rng, n, 0.9);
+        let e = make_example(&samples, &mut rng, n, 0.9, false);
         let (x, hole, local) = (e.x.clone(), e.hole.clone(), e.local);
         let m = e.mirrored(n);
         for y in 0..n {
@@ -1059,7 +1107,7 @@ mod tests {
         let run = || {
             let mut rng = ChaCha8Rng::seed_from_u64(9);
             let ex: Vec<Example> = (0..2)
-                .map(|_| make_example(&samples, &mut rng, 32, 0.9))
+                .map(|_| make_example(&samples, &mut rng, 32, 0.9, false))
                 .collect();
             let mut t = Trainer::new(cfg.clone()).unwrap();
             let bt = batch_tensors(&ex, 32, &t.device).unwrap();
@@ -1079,7 +1127,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let ex: Vec<Example> = (0..2)
-            .map(|_| make_example(&samples, &mut rng, 32, 0.9))
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false))
             .collect();
         let mut t = Trainer::new(cfg).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
@@ -1098,7 +1146,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let ex: Vec<Example> = (0..2)
-            .map(|_| make_example(&samples, &mut rng, 32, 0.9))
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false))
             .collect();
         let mut t = Trainer::new(cfg.clone()).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
@@ -1115,7 +1163,7 @@ mod tests {
         )
         .unwrap();
         let a = live
-            .forward(&bt.x, &bt.mask)
+            .forward(&bt.x, &bt.mask, bt.prior.as_ref())
             .unwrap()
             .1
             .flatten_all()
@@ -1123,7 +1171,7 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         let b = g
-            .forward(&bt.x, &bt.mask)
+            .forward(&bt.x, &bt.mask, bt.prior.as_ref())
             .unwrap()
             .1
             .flatten_all()
