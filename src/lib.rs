@@ -16,6 +16,7 @@ pub mod inpaint;
 pub mod log;
 pub mod output;
 pub mod pipeline;
+pub mod selfsup;
 pub mod sinks;
 pub mod stats;
 pub mod stereo;

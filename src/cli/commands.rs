@@ -532,6 +532,7 @@ pub(super) fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
         speed: a.speed,
         input: a.input.into(),
         images: a.images,
+        look: a.look.into(),
         ..SynthConfig::default()
     };
     let seq = Sequence::new(cfg)?;
@@ -622,8 +623,20 @@ pub(super) fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
     if !a.size.is_multiple_of(16) || a.width < 2 {
         bail!("--size must be a multiple of 16 and --width at least 2");
     }
+    let init = a
+        .init
+        .as_ref()
+        .map(|p| depthfill::inpaint::resolve_model(&p.to_string_lossy()));
+    let model = match &init {
+        Some(p) => depthfill::inpaint::gan::model_config(p)?.0,
+        None => model,
+    };
     let source = match &a.data {
         Some(d) => Source::Folder(d.clone()),
+        None if !a.from_log.is_empty() => Source::Logs {
+            paths: a.from_log.clone(),
+            holdout: a.holdout,
+        },
         None => Source::Synth {
             scenes: a.synth_scenes,
             width: a.synth_width,
@@ -641,6 +654,7 @@ pub(super) fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
     cfg.resume = a.resume;
     cfg.hflip = a.hflip;
     cfg.rrd = a.rrd.clone();
+    cfg.init = init;
     let bar = frame_bar(a.steps, "train");
     let t = std::time::Instant::now();
     train::train(cfg, |step, l| {
@@ -716,6 +730,28 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
                 eval::random_hole_cases(&gt, side, a.holes, a.seed + side as u64),
             ));
         }
+    }
+    for log in &a.log {
+        use depthfill::selfsup::{self, Frames};
+        if a.holdout == 0 {
+            bail!("--holdout must be at least 1 with --log");
+        }
+        let frames =
+            selfsup::measured_frames(log, Frames::HeldOut { every: a.holdout }, 40, a.seed)?;
+        let w = frames[0].disparity.width;
+        // KITTI-car-sized boxes (160×70 at 1242 px wide), scaled with the frame.
+        let (bw, bh) = ((160 * w / 1242).max(8), (70 * w / 1242).max(4));
+        datasets.push((
+            format!(
+                "{} (every {}th frame, {} frames; 3 boxes of {bw}×{bh} px over measured pixels \
+                 per frame, seed {}; truth: the measurement)",
+                log.file_name().unwrap_or(log.as_os_str()).to_string_lossy(),
+                a.holdout,
+                frames.len(),
+                a.seed
+            ),
+            selfsup::box_cases(&frames, (bw, bh), 3, a.seed),
+        ));
     }
     // Real driving: each KITTI frame with a matcher's input, the floor being that matcher's
     // own error on the hole pixels it measured.

@@ -42,6 +42,7 @@ macro_rules! cli_enum {
 
 use depthfill::geometry::MeshMode as LibMeshMode;
 use depthfill::log::ChunkCompression;
+use depthfill::synth::texture::Look;
 use depthfill::synth::{Split, SynthInput};
 
 cli_enum!(MeshArg => LibMeshMode {
@@ -59,6 +60,12 @@ cli_enum!(SynthInputArg => SynthInput {
     Noise,
     /// Semi-global matching of the rendered image pair.
     Matcher,
+});
+cli_enum!(LookArg => Look {
+    /// The training looks.
+    Day,
+    /// Dark, low contrast, heavy sensor noise.
+    Dusk,
 });
 cli_enum!(PngScaleArg => PngScale {
     /// d = (p − 1) / 256 for p > 0, p = 0 invalid.
@@ -162,18 +169,25 @@ Splits never share scenes: the scene seed is --seed plus 0 (train), 1000000 (val
     #[command(after_help = "Examples:\n  \
 depthfill train --out runs/full --variant full --width 16 --steps 20000\n  \
 depthfill train --out runs/full --resume --steps 40000\n  \
-depthfill train --out runs/mb --data path/to/pfm_folder --variant ca\n\n\
-Data: synth scenes of the train split rendered on the fly (default), or --data DIR: a synth \
+depthfill train --out runs/mb --data path/to/pfm_folder --variant ca\n  \
+depthfill train --out runs/mine --init models/depthfill-urban-v1.safetensors \\\n      \
+--from-log drive1.mcap drive2.mcap --holdout 5 --steps 400 --lr 5e-5\n\n\
+Data: synth scenes of the train split rendered on the fly (default); --data DIR: a synth \
 dataset split folder (disparity/, ground_truth/, mask/), Cityscapes 16-bit disparity PNGs or \
-Middlebury PFMs (random rectangle and stroke holes, original values as ground truth).")]
+Middlebury PFMs (random rectangle and stroke holes, original values as ground truth); or \
+--from-log: your own logs, self-supervised (holes over measured pixels outside obstacles).")]
     Train(TrainArgs),
     /// Compare inpainters on the same holes with the paper's metrics (JSON + Markdown).
     #[command(after_help = "Examples:\n  \
 depthfill eval --out eval/\n  \
 depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic \\\n      \
---middlebury path/to/middlebury/Motorcycle\n\n\
-Datasets: the synth test split (obstacle masks, exact hidden background) and, with --middlebury, \
-seeded random 64×64 and 128×128 holes over valid ground truth.")]
+--middlebury path/to/middlebury/Motorcycle\n  \
+depthfill eval --synth-scenes 0 --log drive1.mcap --holdout 5 \\\n      \
+--methods gan:runs/mine/latest/generator.safetensors,gan:models/depthfill-urban-v1.safetensors\n\n\
+Datasets: the synth test split (obstacle masks, exact hidden background); with --middlebury, \
+seeded random 64×64 and 128×128 holes over valid ground truth; with --kitti, car-sized boxes \
+of static background with LiDAR truth; with --log, boxes over the measured pixels of a log's \
+held-out frames, the measurement as truth.")]
     Eval(EvalArgs),
     /// Benchmark every stage and the whole pipeline (frames/s, ms per stage, peak memory).
     #[command(after_help = "Examples:\n  \
@@ -239,6 +253,13 @@ struct EvalArgs {
     /// The OpenCV reference script.
     #[arg(long, default_value = "eval/stereo_reference.py")]
     reference: PathBuf,
+    /// Logs to evaluate on, self-supervised: boxes over the measured pixels (outside
+    /// obstacles) of every --holdout-th frame, the measurement as truth (repeatable).
+    #[arg(long)]
+    log: Vec<PathBuf>,
+    /// With --log: which frames (every K-th), as held out by `train --holdout K`.
+    #[arg(long, default_value_t = 5)]
+    holdout: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -275,8 +296,20 @@ struct TrainArgs {
     #[arg(long)]
     hflip: bool,
     /// Training data folder (default: synth scenes rendered on the fly).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "from_log")]
     data: Option<PathBuf>,
+    /// Fine-tune on your own logs, self-supervised: holes over measured pixels outside the
+    /// obstacles, the measurement as target (repeatable; image-only logs are matched).
+    #[arg(long, num_args = 1..)]
+    from_log: Vec<PathBuf>,
+    /// With --from-log: keep every K-th frame out of training, as the validation set (and
+    /// for `depthfill eval --log LOG --holdout K`).
+    #[arg(long, default_value_t = 0)]
+    holdout: u64,
+    /// Start from this model (its configuration replaces --variant, --width, --size and
+    /// --prior); the shipped model's path works in an installed binary too.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Synth scenes in the pool (4 frames each).
     #[arg(long, default_value_t = 150)]
     synth_scenes: usize,
@@ -329,6 +362,10 @@ struct SynthArgs {
     /// topics in the log, left/ and right/ in the dataset.
     #[arg(long)]
     images: bool,
+    /// Look of the rendered images: `day` (the training looks) or `dusk` (dark, low
+    /// contrast, heavy sensor noise: a domain no shipped model was trained on).
+    #[arg(long, value_enum, default_value = "day")]
+    look: LookArg,
 }
 
 #[derive(Args)]

@@ -72,6 +72,8 @@ pub struct SynthConfig {
     /// Render the camera images even when the input does not need them (for logs and
     /// datasets that carry them).
     pub images: bool,
+    /// The rendered images' look.
+    pub look: texture::Look,
 }
 
 impl Default for SynthConfig {
@@ -88,6 +90,7 @@ impl Default for SynthConfig {
             max_range: 150.0,
             input: SynthInput::Noise,
             images: false,
+            look: texture::Look::Day,
         }
     }
 }
@@ -137,7 +140,7 @@ impl Sequence {
         let length = cfg.frames as f32 * cfg.speed / cfg.fps + 60.0;
         let scene = scene::generate(cfg.seed, length);
         let camera = StereoCamera::cityscapes_like(cfg.width, cfg.height);
-        let style = texture::Style::random(&mut render::frame_rng(cfg.seed, u64::MAX));
+        let style = texture::Style::of(cfg.look, &mut render::frame_rng(cfg.seed, u64::MAX));
         Ok(Sequence {
             cfg,
             scene,

@@ -43,7 +43,34 @@ pub struct Style {
     pub right_gain: f32,
 }
 
+/// Which looks a sequence's style is drawn from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Look {
+    /// The training looks: daylight of random sun, contrast, exposure and noise.
+    #[default]
+    Day,
+    /// Outside every training look: low sun, dark exposure, low contrast and heavy sensor
+    /// noise, so the matcher's output has more holes and streaks than in training (for
+    /// testing fine-tuning on a domain the model has not seen).
+    Dusk,
+}
+
 impl Style {
+    pub fn of(look: Look, rng: &mut ChaCha8Rng) -> Self {
+        let day = Self::random(rng);
+        match look {
+            Look::Day => day,
+            Look::Dusk => Style {
+                sun: [0.55, 0.12, 0.83],
+                ambient: 0.15,
+                contrast: 0.4,
+                exposure: 0.5,
+                noise: rng.random_range(5.0..7.0),
+                ..day
+            },
+        }
+    }
+
     pub fn random(rng: &mut ChaCha8Rng) -> Self {
         let elev: f32 = rng.random_range(0.3..1.2);
         let az: f32 = rng.random_range(-2.5..2.5);

@@ -98,6 +98,42 @@ fn read_weights(path: &Path) -> Result<Vec<u8>> {
     }
 }
 
+/// The configuration and training step of a weights file (the shipped model's name reads
+/// the compiled-in copy).
+pub fn model_config(path: &Path) -> Result<(Config, usize)> {
+    read_config(path, &read_weights(path)?)
+}
+
+/// Sets every variable of a generator's `vm` (built with `cfg`) from the weights at `path`:
+/// the start of fine-tuning. A file of another configuration, or with a tensor missing or of
+/// another shape, is an error naming the file.
+pub fn init_from(vm: &candle_nn::VarMap, path: &Path, cfg: &Config) -> Result<()> {
+    let bytes = read_weights(path)?;
+    let (file_cfg, _) = read_config(path, &bytes)?;
+    let bad = |m: String| Error::Model(format!("{}: {m}", path.display()));
+    if file_cfg != *cfg {
+        return Err(bad(format!(
+            "its configuration {file_cfg:?} is not the model's {cfg:?}"
+        )));
+    }
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| bad(e.to_string()))?;
+    for (name, var) in vm.data().lock().expect("var map lock").iter() {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| bad(format!("no tensor {name}")))?;
+        if t.dims() != var.dims() {
+            return Err(bad(format!(
+                "{name} is {:?}, the model needs {:?}",
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(&t.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
+}
+
 /// Loads a generator; corrupt files and tensors of the wrong shape are clear errors.
 pub fn load_generator(path: &Path, device: &Device) -> Result<(Generator, usize)> {
     let bytes = read_weights(path)?;

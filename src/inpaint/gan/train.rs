@@ -38,7 +38,14 @@ pub enum Source {
     /// A folder: a synth dataset split (`disparity/`, `ground_truth/`, `mask/`), a folder of
     /// Cityscapes 16-bit disparity PNGs, or Middlebury PFMs (random holes on real data).
     Folder(PathBuf),
+    /// A user's own logs, self-supervised (see [`crate::selfsup`]): random holes over the
+    /// measured pixels outside obstacles, the measurement as the target. With `holdout` k > 0,
+    /// every k-th frame is kept out of training and is the validation set.
+    Logs { paths: Vec<PathBuf>, holdout: u64 },
 }
+
+/// Most frames taken from one log: memory is bounded whatever the log's length.
+pub const FRAMES_PER_LOG: usize = 120;
 
 #[derive(Clone, Debug)]
 pub struct TrainConfig {
@@ -63,6 +70,9 @@ pub struct TrainConfig {
     pub hflip: bool,
     /// Rerun recording of validation reconstructions at each checkpoint.
     pub rrd: Option<PathBuf>,
+    /// Start the generator from these weights (fine-tuning); `model` must be their
+    /// configuration. The critics start afresh.
+    pub init: Option<PathBuf>,
 }
 
 impl TrainConfig {
@@ -84,6 +94,7 @@ impl TrainConfig {
             resume: false,
             hflip: false,
             rrd: None,
+            init: None,
         }
     }
 }
@@ -97,7 +108,28 @@ pub struct Sample {
 }
 
 pub fn load_samples(source: &Source, limit: usize) -> Result<Vec<Sample>> {
+    load_samples_of(source, limit, crate::selfsup::Frames::All)
+}
+
+/// As [`load_samples`]; `frames` chooses the frames of a [`Source::Logs`].
+fn load_samples_of(
+    source: &Source,
+    limit: usize,
+    frames: crate::selfsup::Frames,
+) -> Result<Vec<Sample>> {
     match source {
+        Source::Logs { paths, .. } => {
+            Ok(
+                crate::selfsup::measured_frames_of(paths, frames, FRAMES_PER_LOG.min(limit), 0)?
+                    .into_iter()
+                    .map(|m| Sample {
+                        input: m.disparity.clone(),
+                        target: m.disparity,
+                        obstacle: None,
+                    })
+                    .collect(),
+            )
+        }
         Source::Synth {
             scenes,
             width,
@@ -289,8 +321,8 @@ pub fn make_example(
     n: usize,
     gamma: f32,
     prior: bool,
-) -> Example {
-    loop {
+) -> Result<Example> {
+    for _ in 0..MAX_DRAWS {
         let s = &samples[rng.random_range(0..samples.len())];
         let (w, h) = (s.input.width, s.input.height);
         if w < 16 || h < 16 {
@@ -399,7 +431,7 @@ pub fn make_example(
         } else {
             Vec::new()
         };
-        return Example {
+        return Ok(Example {
             x: xn,
             mask,
             target,
@@ -409,9 +441,17 @@ pub fn make_example(
             prior,
             local: (lx, ly),
             norm,
-        };
+        });
     }
+    Err(Error::Invalid(format!(
+        "no training crop in {MAX_DRAWS} draws from {} images: a crop needs a quarter of its \
+         pixels measured and a hole with measured values behind it",
+        samples.len()
+    )))
 }
+
+/// Draws of a crop before the data is declared unusable (instead of looping for ever).
+const MAX_DRAWS: usize = 20_000;
 
 pub struct BatchTensors {
     pub prior: Option<Tensor>,
@@ -591,6 +631,9 @@ impl Trainer {
         seeded_init(&dvars, cfg.seed.wrapping_add(1))?;
         if cfg.model.prior {
             zero_outputs(&gvars)?;
+        }
+        if let Some(init) = &cfg.init {
+            super::init_from(&gvars, init, &cfg.model)?;
         }
         let opt_g = Adam::new(named(&gvars), cfg.lr, 0.5, 0.9)?;
         let opt_d = Adam::new(named(&dvars), cfg.lr, 0.5, 0.9)?;
@@ -804,7 +847,11 @@ pub fn validate(
 pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Result<()> {
     let n = cfg.model.size;
     std::fs::create_dir_all(&cfg.out_dir).map_err(|e| Error::io(&cfg.out_dir, e))?;
-    let samples = load_samples(&cfg.source, 100_000)?;
+    let train_frames = match &cfg.source {
+        Source::Logs { holdout, .. } => crate::selfsup::Frames::Training { every: *holdout },
+        _ => crate::selfsup::Frames::All,
+    };
+    let samples = load_samples_of(&cfg.source, 100_000, train_frames)?;
     let val_source = match &cfg.source {
         Source::Synth {
             scenes,
@@ -821,7 +868,13 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
         },
         other => other.clone(),
     };
-    let val_samples = load_samples(&val_source, 64)?;
+    let val_frames = match &cfg.source {
+        Source::Logs { holdout, .. } if *holdout > 0 => {
+            crate::selfsup::Frames::HeldOut { every: *holdout }
+        }
+        _ => crate::selfsup::Frames::All,
+    };
+    let val_samples = load_samples_of(&val_source, 64, val_frames)?;
     let mut vrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7A11);
     let val: Vec<Example> = (0..32)
         .map(|_| {
@@ -833,7 +886,7 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
                 cfg.model.prior,
             )
         })
-        .collect();
+        .collect::<Result<_>>()?;
     let mut trainer = Trainer::new(cfg.clone())?;
     let latest = cfg.out_dir.join("latest");
     if cfg.resume && latest.join("state.json").exists() {
@@ -873,14 +926,14 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
         );
         let ex: Vec<Example> = (0..cfg.batch)
             .map(|_| {
-                let e = make_example(&samples, &mut rng, n, cfg.discount_gamma, cfg.model.prior);
-                if cfg.hflip && rng.random_bool(0.5) {
+                let e = make_example(&samples, &mut rng, n, cfg.discount_gamma, cfg.model.prior)?;
+                Ok(if cfg.hflip && rng.random_bool(0.5) {
                     e.mirrored(n)
                 } else {
                     e
-                }
+                })
             })
-            .collect();
+            .collect::<Result<_>>()?;
         let bt = batch_tensors(&ex, n, &trainer.device)?;
         let losses = trainer.train_step(&bt)?;
         progress(trainer.step, &losses);
@@ -1078,7 +1131,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let n = 32;
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let e = make_example(&samples, &mut rng, n, 0.9, false);
+        let e = make_example(&samples, &mut rng, n, 0.9, false).unwrap();
         let (x, hole, local) = (e.x.clone(), e.hole.clone(), e.local);
         let m = e.mirrored(n);
         for y in 0..n {
@@ -1107,7 +1160,7 @@ mod tests {
         let run = || {
             let mut rng = ChaCha8Rng::seed_from_u64(9);
             let ex: Vec<Example> = (0..2)
-                .map(|_| make_example(&samples, &mut rng, 32, 0.9, false))
+                .map(|_| make_example(&samples, &mut rng, 32, 0.9, false).unwrap())
                 .collect();
             let mut t = Trainer::new(cfg.clone()).unwrap();
             let bt = batch_tensors(&ex, 32, &t.device).unwrap();
@@ -1127,7 +1180,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let ex: Vec<Example> = (0..2)
-            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false))
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false).unwrap())
             .collect();
         let mut t = Trainer::new(cfg).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
@@ -1146,7 +1199,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let ex: Vec<Example> = (0..2)
-            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false))
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false).unwrap())
             .collect();
         let mut t = Trainer::new(cfg.clone()).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
