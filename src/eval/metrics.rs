@@ -2,15 +2,22 @@
 //! surface normals, and distances between the histograms of generated and true values.
 //!
 //! Fixed conventions (written into every report): disparity histogram 128 bins over
-//! [0, 128) px; normal histogram 64 bins over [−1, 1] for each of the x and y components
-//! (concatenated, 128 bins); probabilities with ε = 1e−10; logarithms base 2 (JS in [0, 1]).
+//! [0, 128) px; normal histogram 65 bins over [−1, 1] for each of the x and y components
+//! (concatenated, 130 bins), so that 0 is a bin centre and exactly flat truth does not sit on
+//! an edge (the former 64-bin correlation is kept as a secondary figure); probabilities with
+//! ε = 1e−10; logarithms base 2 (JS in [0, 1]).
+//!
+//! The seam is the mean |jump| across the hole's edge: between each filled hole pixel and its
+//! measured 4-neighbours outside the hole, against the same jump in the truth.
 
 use crate::disparity::{Disparity, Mask};
 use crate::surface::normals;
 
 pub const DEPTH_BINS: usize = 128;
 pub const DEPTH_RANGE: (f64, f64) = (0.0, 128.0);
-pub const NORMAL_BINS: usize = 64;
+pub const NORMAL_BINS: usize = 65;
+/// The former convention, for the secondary correlation.
+pub const NORMAL_BINS_64: usize = 64;
 pub const EPS: f64 = 1e-10;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
@@ -95,6 +102,11 @@ pub struct Report {
     pub surface: Distances,
     /// Pixels the method left without an estimate (counted as errors of the full truth value).
     pub unfilled: u64,
+    /// Surface correlation with 64 normal bins (an edge at 0): the former convention.
+    pub surface_corr_64: f64,
+    /// Mean |fill − measured neighbour| across the hole's edge, px, and the truth's.
+    pub seam_px: f64,
+    pub seam_truth_px: f64,
     pub seconds_per_case: f64,
     /// What the method reported about its calls (the self-check's choices).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -116,6 +128,11 @@ pub struct Accumulator {
     hist_true: Vec<f64>,
     nhist_gen: Vec<f64>,
     nhist_true: Vec<f64>,
+    nhist64_gen: Vec<f64>,
+    nhist64_true: Vec<f64>,
+    seam: f64,
+    seam_truth: f64,
+    seam_pairs: u64,
 }
 
 impl Accumulator {
@@ -126,6 +143,8 @@ impl Accumulator {
             self.hist_true = vec![0.0; DEPTH_BINS];
             self.nhist_gen = vec![0.0; 2 * NORMAL_BINS];
             self.nhist_true = vec![0.0; 2 * NORMAL_BINS];
+            self.nhist64_gen = vec![0.0; 2 * NORMAL_BINS_64];
+            self.nhist64_true = vec![0.0; 2 * NORMAL_BINS_64];
         }
         let (w, h) = (truth.width, truth.height);
         let max_true = truth
@@ -158,10 +177,21 @@ impl Accumulator {
             self.hist_gen[bin_of(g, DEPTH_RANGE.0, DEPTH_RANGE.1, DEPTH_BINS)] += 1.0;
             self.hist_true[bin_of(t, DEPTH_RANGE.0, DEPTH_RANGE.1, DEPTH_BINS)] += 1.0;
             for k in 0..2 {
-                self.nhist_gen
-                    [k * NORMAL_BINS + bin_of(ng[i][k] as f64, -1.0, 1.0, NORMAL_BINS)] += 1.0;
-                self.nhist_true
-                    [k * NORMAL_BINS + bin_of(nt[i][k] as f64, -1.0, 1.0, NORMAL_BINS)] += 1.0;
+                let (a, b) = (ng[i][k] as f64, nt[i][k] as f64);
+                self.nhist_gen[k * NORMAL_BINS + bin_of(a, -1.0, 1.0, NORMAL_BINS)] += 1.0;
+                self.nhist_true[k * NORMAL_BINS + bin_of(b, -1.0, 1.0, NORMAL_BINS)] += 1.0;
+                self.nhist64_gen[k * NORMAL_BINS_64 + bin_of(a, -1.0, 1.0, NORMAL_BINS_64)] += 1.0;
+                self.nhist64_true[k * NORMAL_BINS_64 + bin_of(b, -1.0, 1.0, NORMAL_BINS_64)] += 1.0;
+            }
+            if g > 0.0 {
+                for q in crate::disparity::neighbours4(i, w, h) {
+                    let (fq, tq) = (filled.data[q] as f64, truth.data[q] as f64);
+                    if hole.data[q] == 0 && fq > 0.0 && tq > 0.0 {
+                        self.seam += (g - fq).abs();
+                        self.seam_truth += (t - tq).abs();
+                        self.seam_pairs += 1;
+                    }
+                }
             }
         }
     }
@@ -187,6 +217,14 @@ impl Accumulator {
             depth: distances(&self.hist_gen, &self.hist_true, depth_bin),
             surface: distances(&self.nhist_gen, &self.nhist_true, 2.0 / NORMAL_BINS as f64),
             unfilled: self.unfilled,
+            surface_corr_64: distances(
+                &self.nhist64_gen,
+                &self.nhist64_true,
+                2.0 / NORMAL_BINS_64 as f64,
+            )
+            .correlation,
+            seam_px: self.seam / self.seam_pairs.max(1) as f64,
+            seam_truth_px: self.seam_truth / self.seam_pairs.max(1) as f64,
             seconds_per_case: 0.0,
             note: None,
         }
@@ -221,12 +259,13 @@ pub fn markdown(dataset: &str, reports: &[Report]) -> String {
     let mut s = format!(
         "### {dataset}\n\n| method | pixels | MSE px² | MSE (0–255) | MAE px | bad-2 | VE | \
          depth JS | depth W1 | depth HI | surface JS | surface KL | surface W1 | surface HI | \
-         surface corr | s/case |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+         surface corr | corr (64 bins) | seam px (truth) | s/case |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for r in reports {
         s += &format!(
             "| {} | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.4} | {:.4} | {:.3} | {:.3} | {:.4} | \
-             {:.4} | {:.4} | {:.3} | {:.3} | {:.3} |\n",
+             {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.3} ({:.3}) | {:.3} |\n",
             r.method,
             r.pixels,
             r.mse_px2,
@@ -242,6 +281,9 @@ pub fn markdown(dataset: &str, reports: &[Report]) -> String {
             r.surface.wasserstein,
             r.surface.intersection,
             r.surface.correlation,
+            r.surface_corr_64,
+            r.seam_px,
+            r.seam_truth_px,
             r.seconds_per_case
         );
     }
@@ -302,5 +344,23 @@ mod tests {
         assert!((r.mae_px - 1.5).abs() < 1e-12);
         assert_eq!(r.bad2, 0.5);
         assert!((r.mse_255 - 4.5 * (255.0f64 / 40.0).powi(2)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_seam_is_the_jump_from_filled_pixels_to_their_measured_neighbours() {
+        // Truth steps by 1 px per pixel; the fill jumps by 4 from the measured pixel at 0 and
+        // by 3 at the far end, where the measured neighbour (index 3) is 40.
+        let truth = Disparity::from_vec(4, 1, vec![10.0, 11.0, 12.0, 13.0]).unwrap();
+        let filled = Disparity::from_vec(4, 1, vec![10.0, 14.0, 16.0, 13.0]).unwrap();
+        let hole = Mask::from_vec(4, 1, vec![0, 255, 255, 0]).unwrap();
+        let mut acc = Accumulator::default();
+        acc.add(&filled, &truth, &hole);
+        let r = acc.finish("x".into());
+        assert!(
+            (r.seam_px - (4.0 + 3.0) / 2.0).abs() < 1e-12,
+            "{}",
+            r.seam_px
+        );
+        assert!((r.seam_truth_px - 1.0).abs() < 1e-12);
     }
 }
