@@ -228,7 +228,13 @@ impl CustomOp1 for Fold {
     }
 }
 
+/// im2col: [B, C, H, W] → [B, C·k·k, Ho·Wo], per channel tap-major. On the CPU a custom op;
+/// on other devices (the `cuda` feature) a convolution with one-hot kernels, which the backend
+/// and its autograd provide.
 pub fn unfold(x: &Tensor, k: usize, stride: usize, dilation: usize, pad: usize) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return unfold_by_convolution(x, k, stride, dilation, pad);
+    }
     let (_, c, h, w) = x.dims4()?;
     x.contiguous()?.apply_op1(Unfold(Geometry {
         c,
@@ -256,6 +262,9 @@ pub fn fold(
     dilation: usize,
     pad: usize,
 ) -> Result<Tensor> {
+    if !cols.device().is_cpu() {
+        return fold_by_convolution(cols, c, h, w, k, stride, dilation, pad);
+    }
     cols.contiguous()?.apply_op1(Fold(Geometry {
         c,
         h,
@@ -267,10 +276,111 @@ pub fn fold(
     }))
 }
 
+/// k·k one-hot kernels [k·k, 1, k, k]: kernel t picks tap t.
+fn one_hot_kernels(k: usize, like: &Tensor) -> Result<Tensor> {
+    let mut v = vec![0f32; k * k * k * k];
+    for t in 0..k * k {
+        v[t * k * k + t] = 1.0;
+    }
+    Tensor::from_vec(v, (k * k, 1, k, k), like.device())?.to_dtype(like.dtype())
+}
+
+/// [`unfold`] from backend convolutions.
+fn unfold_by_convolution(
+    x: &Tensor,
+    k: usize,
+    stride: usize,
+    dilation: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let y = x.contiguous()?.reshape((b * c, 1, h, w))?.conv2d(
+        &one_hot_kernels(k, x)?,
+        pad,
+        stride,
+        dilation,
+        1,
+    )?;
+    let (_, _, ho, wo) = y.dims4()?;
+    y.reshape((b, c * k * k, ho * wo))
+}
+
+/// [`fold`] from backend transposed convolutions (the adjoint of [`unfold_by_convolution`]).
+#[allow(
+    clippy::too_many_arguments,
+    reason = "the convolution's geometry, as in unfold"
+)]
+fn fold_by_convolution(
+    cols: &Tensor,
+    c: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    dilation: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    let g = Geometry {
+        c,
+        h,
+        w,
+        k,
+        stride,
+        dilation,
+        pad,
+    };
+    let (ho, wo) = g.out_hw();
+    let b = cols.dims3()?.0;
+    let y = cols
+        .contiguous()?
+        .reshape((b * c, k * k, ho, wo))?
+        .conv_transpose2d(&one_hot_kernels(k, cols)?, pad, 0, stride, dilation)?;
+    // Rows and columns past the last tap's reach receive nothing.
+    let (_, _, yh, yw) = y.dims4()?;
+    let y = y
+        .narrow(2, 0, yh.min(h))?
+        .narrow(3, 0, yw.min(w))?
+        .pad_with_zeros(2, 0, h.saturating_sub(yh))?
+        .pad_with_zeros(3, 0, w.saturating_sub(yw))?;
+    y.reshape((b, c, h, w))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    #[test]
+    fn the_backend_convolution_forms_equal_the_cpu_ops() {
+        // What a GPU build runs instead of the custom ops, checked here on the CPU.
+        let dev = Device::Cpu;
+        for (c, h, w, k, s, d, p) in [
+            (3, 9, 7, 3, 1, 1, 1),
+            (2, 12, 10, 4, 2, 1, 1),
+            (2, 11, 13, 3, 2, 1, 1),
+            (1, 16, 16, 3, 1, 4, 4),
+            (2, 10, 8, 5, 1, 1, 2),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (2, c, h, w), &dev).unwrap();
+            let a = unfold(&x, k, s, d, p).unwrap();
+            let b = unfold_by_convolution(&x, k, s, d, p).unwrap();
+            assert_eq!(a.dims(), b.dims());
+            let diff = (a - &b).unwrap().abs().unwrap().max_all().unwrap();
+            assert!(
+                diff.to_scalar::<f32>().unwrap() < 1e-5,
+                "unfold {c} {h} {w} {k} {s} {d} {p}"
+            );
+            let cols = Tensor::randn(0f32, 1.0, b.dims(), &dev).unwrap();
+            let f1 = fold(&cols, c, h, w, k, s, d, p).unwrap();
+            let f2 = fold_by_convolution(&cols, c, h, w, k, s, d, p).unwrap();
+            assert_eq!(f1.dims(), f2.dims());
+            let diff = (f1 - f2).unwrap().abs().unwrap().max_all().unwrap();
+            assert!(
+                diff.to_scalar::<f32>().unwrap() < 1e-4,
+                "fold {c} {h} {w} {k} {s} {d} {p}"
+            );
+        }
+    }
 
     #[test]
     fn fold_is_the_adjoint_of_unfold() {

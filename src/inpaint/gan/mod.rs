@@ -28,6 +28,19 @@ use crate::error::{Error, Result};
 pub const META_CONFIG: &str = "depthfill.config";
 pub const META_STEP: &str = "depthfill.step";
 
+/// Where the network runs: the first CUDA GPU when built with the `cuda` feature and one is
+/// present, else the CPU (the default build, whose inference kernels are CPU-specific).
+pub fn device() -> Device {
+    #[cfg(feature = "cuda")]
+    {
+        match Device::cuda_if_available(0) {
+            Ok(d) => return d,
+            Err(e) => tracing::warn!("no CUDA device ({e}); running on the CPU"),
+        }
+    }
+    Device::Cpu
+}
+
 /// Writes tensors as safetensors with the model configuration in the metadata.
 pub fn save_weights(
     path: &Path,
@@ -129,7 +142,7 @@ pub fn init_from(vm: &candle_nn::VarMap, path: &Path, cfg: &Config) -> Result<()
                 var.dims()
             )));
         }
-        var.set(&t.to_dtype(var.dtype())?)?;
+        var.set(&t.to_dtype(var.dtype())?.to_device(var.device())?)?;
     }
     Ok(())
 }
@@ -168,7 +181,7 @@ pub struct GanInpainter {
 
 impl GanInpainter {
     pub fn load(path: &Path) -> Result<Self> {
-        let device = Device::Cpu;
+        let device = device();
         let (generator, _) = load_generator(path, &device)?;
         Ok(GanInpainter {
             path: path.to_path_buf(),

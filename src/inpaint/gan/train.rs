@@ -616,7 +616,7 @@ impl Trainer {
         if !second_order_gradients() {
             return Err(Error::GradientMode);
         }
-        let device = Device::Cpu;
+        let device = super::device();
         let gvars = VarMap::new();
         let dvars = VarMap::new();
         let gen = Generator::new(
