@@ -28,7 +28,7 @@ fn main() -> anyhow::Result<()> {
     let mask = Tensor::from_vec(m, (batch, 1, 128, 128), &dev)?;
     for _ in 0..if forward_only { 10 } else { 2 } {
         let t = std::time::Instant::now();
-        let (_, f) = g.forward(&x, &mask)?;
+        let (_, f) = g.forward(&x, &mask, None)?;
         let fwd = t.elapsed().as_secs_f64();
         if forward_only {
             println!("width {width} batch {batch}: forward {fwd:.3} s");

@@ -58,6 +58,8 @@ pub struct BenchConfig {
     pub stereo_reference: PathBuf,
     /// Run only the stereo section.
     pub only_stereo: bool,
+    /// Run only the inpainting-stage section.
+    pub only_inpaint: bool,
 }
 
 /// Stereo matching of a 1242×375 rendered synth pair (128 disparities): our matcher (four and
@@ -158,6 +160,37 @@ pub fn three_car_holes(width: usize, height: usize) -> Mask {
         }
     }
     m
+}
+
+/// The whole inpainting stage on one 1242×375 frame with three car-sized holes, as the
+/// pipeline calls it: harmonic fill, the model alone (its prior included) and the model behind
+/// the ring self-check, each timed in this process so their ratios come from one run.
+pub fn inpaint_stage(cfg: &BenchConfig) -> Result<Value> {
+    let (w, h) = (1242, 375);
+    let (d, _) = synth_frame(w, h)?;
+    let holes = three_car_holes(w, h);
+    let model = cfg.model.display().to_string();
+    let mut fig = Map::new();
+    fig.insert("model".into(), model.clone().into());
+    fig.insert("hole_pixels".into(), holes.count().into());
+    let mut harmonic_ms = f64::NAN;
+    for spec in [
+        "classical:harmonic".to_string(),
+        format!("gan:{model}"),
+        format!("check:gan:{model}"),
+    ] {
+        let m = crate::inpaint::from_spec(&spec)?;
+        let s = median_seconds(cfg.budget, || {
+            std::hint::black_box(crate::pipeline::fill(&*m, &d, &holes).expect("valid inputs"));
+        });
+        let ms = s * 1e3;
+        if harmonic_ms.is_nan() {
+            harmonic_ms = ms;
+        }
+        let key = spec.replace(&model, "model");
+        fig.insert(key, json!({ "ms": ms, "over_harmonic": ms / harmonic_ms }));
+    }
+    Ok(Value::Object(fig))
 }
 
 /// Frame 0 of a synth test street.
@@ -401,9 +434,16 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     let mut out = Map::new();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     out.insert("cores".into(), cores.into());
-    progress("stereo matching");
-    out.insert("stereo_1242x375_128".into(), stereo(cfg)?);
-    if cfg.only_stereo {
+    if !cfg.only_inpaint {
+        progress("stereo matching");
+        out.insert("stereo_1242x375_128".into(), stereo(cfg)?);
+        if cfg.only_stereo {
+            return Ok(Value::Object(out));
+        }
+    }
+    progress("inpainting stage");
+    out.insert("inpaint_stage_1242x375_3holes".into(), inpaint_stage(cfg)?);
+    if cfg.only_inpaint {
         return Ok(Value::Object(out));
     }
 

@@ -881,6 +881,7 @@ pub(super) fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
         python: python_or_default(&a.python),
         stereo_reference: a.stereo_reference.clone(),
         only_stereo: a.only_stereo,
+        only_inpaint: a.only_inpaint,
     };
     let bar = indicatif::ProgressBar::new_spinner();
     bar.enable_steady_tick(std::time::Duration::from_millis(200));

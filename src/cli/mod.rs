@@ -400,8 +400,12 @@ struct BenchArgs {
     #[arg(long, default_value = "eval/stereo_reference.py")]
     stereo_reference: PathBuf,
     /// Only the stereo matching figures.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "only_inpaint")]
     only_stereo: bool,
+    /// Only the inpainting-stage figures (harmonic fill, the model, the model behind the
+    /// ring self-check, on one 1242×375 frame with three holes).
+    #[arg(long)]
+    only_inpaint: bool,
 }
 
 #[derive(Args)]

@@ -1,5 +1,7 @@
 //! Classical hole filling, the baselines every learned method must beat.
 
+use rayon::prelude::*;
+
 use super::{check_inputs, Inpainter};
 use crate::disparity::{neighbours4, Disparity, Mask};
 use crate::error::Result;
@@ -102,6 +104,32 @@ impl Inpainter for Harmonic {
         if n >= COARSE_MIN_UNKNOWNS && w >= 16 && h >= 16 {
             coarse_start(self, d, hole, &pixels, &mut start)?;
         }
+        // Separate hole regions are separate systems: solved side by side.
+        let parts = components(&pixels, &index, hole, w, h);
+        let solved: Vec<Vec<f64>> = parts
+            .par_iter()
+            .map(|part| self.solve(d, hole, part, &start))
+            .collect();
+        for (part, x) in parts.iter().zip(&solved) {
+            for (&px, v) in part.iter().zip(x) {
+                out.data[px] = v.max(0.0) as f32;
+            }
+        }
+        Ok(out)
+    }
+}
+
+impl Harmonic {
+    /// Preconditioned CG on one connected set of unknown `pixels` (the Laplace equation with
+    /// the measured neighbours as boundary values), from `start`.
+    fn solve(&self, d: &Disparity, hole: &Mask, pixels: &[usize], start: &Disparity) -> Vec<f64> {
+        let (w, h) = (d.width, d.height);
+        let n = pixels.len();
+        let local: rustc_hash::FxHashMap<usize, u32> = pixels
+            .iter()
+            .enumerate()
+            .map(|(k, &p)| (p, k as u32))
+            .collect();
         // Matrix-free system: diag[i]·x_i − Σ x_nb = b_i.
         let mut diag = vec![0f64; n];
         let mut nbrs = vec![[NONE; 4]; n];
@@ -109,9 +137,9 @@ impl Inpainter for Harmonic {
         for (k, &p) in pixels.iter().enumerate() {
             for (j, q) in neighbours4(p, w, h).enumerate() {
                 if hole.data[q] != 0 {
-                    if index[q] != NONE {
+                    if let Some(&iq) = local.get(&q) {
                         diag[k] += 1.0;
-                        nbrs[k][j] = index[q];
+                        nbrs[k][j] = iq;
                     }
                 } else if d.data[q] > 0.0 {
                     diag[k] += 1.0;
@@ -164,11 +192,35 @@ impl Inpainter for Harmonic {
                 p[k] = z[k] + beta * p[k];
             }
         }
-        for (k, &px) in pixels.iter().enumerate() {
-            out.data[px] = x[k].max(0.0) as f32;
-        }
-        Ok(out)
+        x
     }
+}
+
+/// The unknown `pixels` (indexed by `index`) in 4-connected sets.
+fn components(pixels: &[usize], index: &[u32], hole: &Mask, w: usize, h: usize) -> Vec<Vec<usize>> {
+    let mut seen = vec![false; pixels.len()];
+    let mut out = Vec::new();
+    let mut stack = Vec::new();
+    for (k0, &p0) in pixels.iter().enumerate() {
+        if seen[k0] {
+            continue;
+        }
+        seen[k0] = true;
+        stack.push(p0);
+        let mut part = Vec::new();
+        while let Some(p) = stack.pop() {
+            part.push(p);
+            for q in neighbours4(p, w, h) {
+                if hole.data[q] != 0 && index[q] != NONE && !seen[index[q] as usize] {
+                    seen[index[q] as usize] = true;
+                    stack.push(q);
+                }
+            }
+        }
+        part.sort_unstable();
+        out.push(part);
+    }
+    out
 }
 
 /// Holes smaller than this start from the row-wise fill instead of a coarser solution.

@@ -220,6 +220,16 @@ impl GanInpainter {
     }
 }
 
+/// The full-resolution prior of a residual model: harmonic fill solved to a relative
+/// residual of 1e-4 instead of 1e-6, which halves its time and moves the fill by about 0.02 px
+/// on average (against corrections of pixels).
+pub fn prior_solver() -> super::classical::Harmonic {
+    super::classical::Harmonic {
+        tolerance: 1e-4,
+        ..Default::default()
+    }
+}
+
 /// 8-connected components of `m`: (pixel indices, bbox x0, y0, x1, y1 exclusive).
 pub fn components(m: &Mask) -> Vec<(Vec<usize>, [usize; 4])> {
     let (w, h) = (m.width, m.height);
@@ -297,13 +307,84 @@ pub fn dilate(m: &Mask, r: usize) -> Mask {
     out
 }
 
+/// One hole region's crop, ready for the network.
 struct Region {
+    /// The region's pixels (the grown hole's component) in the frame.
     pixels: Vec<usize>,
     x0: usize,
     y0: usize,
     cw: usize,
     ch: usize,
     norm: data::Normaliser,
+    /// Network input, mask and (residual models) prior, each N×N.
+    x: Vec<f32>,
+    mask: Vec<f32>,
+    prior: Vec<f32>,
+}
+
+impl GanInpainter {
+    /// Cuts out the crop of one grown-hole component; None when it has too little valid
+    /// context for the network.
+    fn region(
+        &self,
+        known: &Disparity,
+        grown: &Mask,
+        pixels: Vec<usize>,
+        bb: [usize; 4],
+    ) -> Option<Region> {
+        let (w, h) = (known.width, known.height);
+        let n = self.config().size;
+        let side = (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
+        let (cw, ch) = (side.min(w), side.min(h));
+        tracing::debug!(side, cw, ch, pixels = pixels.len(), "GAN region");
+        let cx = (bb[0] + bb[2]) / 2;
+        let cy = (bb[1] + bb[3]) / 2;
+        let x0 = cx.saturating_sub(cw / 2).min(w - cw);
+        let y0 = cy.saturating_sub(ch / 2).min(h - ch);
+        let x = data::resize_valid(known, x0, y0, cw, ch, n, n);
+        let mut m = data::resize_mask(grown, x0, y0, cw, ch, n, n);
+        for (mv, xv) in m.iter_mut().zip(&x) {
+            if *xv <= 0.0 {
+                *mv = 1.0;
+            }
+        }
+        let norm = data::Normaliser::fit(&x, &m, n * n / 20)?;
+        let prior = if self.config().prior {
+            data::crop_prior(&x, &m, n, n, &norm)
+        } else {
+            Vec::new()
+        };
+        let x = x
+            .iter()
+            .zip(&m)
+            .map(|(v, mv)| if *mv > 0.0 { 0.0 } else { norm.forward(*v) })
+            .collect();
+        Some(Region {
+            pixels,
+            x0,
+            y0,
+            cw,
+            ch,
+            norm,
+            x,
+            mask: m,
+            prior,
+        })
+    }
+
+    /// The network on `regions[i..i + b]` as one batch.
+    fn run_regions(&self, regions: &[Region]) -> Result<Vec<f32>> {
+        let cat = |f: &dyn Fn(&Region) -> &Vec<f32>| -> Vec<f32> {
+            regions.iter().flat_map(|r| f(r).iter().copied()).collect()
+        };
+        let prior = self.config().prior.then(|| cat(&|r| &r.prior));
+        self.run_batch(
+            &cat(&|r| &r.x),
+            &cat(&|r| &r.mask),
+            prior.as_deref(),
+            regions.len(),
+        )
+    }
 }
 
 impl Inpainter for GanInpainter {
@@ -313,57 +394,35 @@ impl Inpainter for GanInpainter {
 
     fn inpaint(&self, d: &Disparity, hole: &Mask) -> Result<Disparity> {
         check_inputs(d, hole)?;
-        let (w, h) = (d.width, d.height);
+        let w = d.width;
         let n = self.config().size;
+        let residual = self.config().prior;
         let grown = dilate(hole, self.dilate);
         let known = d.without(&grown);
         let mut out = d.without(hole);
-        let residual = self.config().prior;
+        let prepared: Vec<(Option<Region>, Vec<usize>)> = components(&grown)
+            .into_par_iter()
+            .map(
+                |(pixels, bb)| match self.region(&known, &grown, pixels.clone(), bb) {
+                    Some(r) => (Some(r), Vec::new()),
+                    None => (None, pixels),
+                },
+            )
+            .collect();
         let mut regions = Vec::new();
-        let (mut xs, mut ms, mut ps) = (Vec::new(), Vec::new(), Vec::new());
-        let mut fallback = Mask::new(w, h);
-        for (pixels, bb) in components(&grown) {
-            let side =
-                (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
-            let (cw, ch) = (side.min(w), side.min(h));
-            tracing::debug!(side, cw, ch, pixels = pixels.len(), "GAN region");
-            let cx = (bb[0] + bb[2]) / 2;
-            let cy = (bb[1] + bb[3]) / 2;
-            let x0 = cx.saturating_sub(cw / 2).min(w - cw);
-            let y0 = cy.saturating_sub(ch / 2).min(h - ch);
-            let x = data::resize_valid(&known, x0, y0, cw, ch, n, n);
-            let mut m = data::resize_mask(&grown, x0, y0, cw, ch, n, n);
-            for (mv, xv) in m.iter_mut().zip(&x) {
-                if *xv <= 0.0 {
-                    *mv = 1.0;
-                }
-            }
-            let Some(norm) = data::Normaliser::fit(&x, &m, n * n / 20) else {
-                // Too little valid context for the network: leave it to the harmonic fill.
-                for &p in &pixels {
-                    if hole.data[p] != 0 {
-                        fallback.data[p] = 255;
+        // Regions with too little valid context for the network: left to harmonic fill.
+        let mut fallback = Mask::new(w, d.height);
+        for (r, pixels) in prepared {
+            match r {
+                Some(r) => regions.push(r),
+                None => {
+                    for p in pixels {
+                        if hole.data[p] != 0 {
+                            fallback.data[p] = 255;
+                        }
                     }
                 }
-                continue;
-            };
-            if residual {
-                ps.extend(data::crop_prior(&x, &m, n, n, &norm));
             }
-            xs.extend(
-                x.iter()
-                    .zip(&m)
-                    .map(|(v, mv)| if *mv > 0.0 { 0.0 } else { norm.forward(*v) }),
-            );
-            ms.extend(m);
-            regions.push(Region {
-                pixels,
-                x0,
-                y0,
-                cw,
-                ch,
-                norm,
-            });
         }
         // Batches of regions run side by side: one forward barely gains from a second core
         // (its layers are small), separate batches do.
@@ -371,28 +430,25 @@ impl Inpainter for GanInpainter {
             .len()
             .div_ceil(rayon::current_num_threads())
             .clamp(1, self.batch.max(1));
-        let batches: Vec<(usize, usize)> = (0..regions.len())
-            .step_by(per)
-            .map(|i| (i, per.min(regions.len() - i)))
-            .collect();
-        let outputs: Vec<Vec<f32>> = batches
-            .par_iter()
-            .map(|&(i, b)| {
-                let span = i * n * n..(i + b) * n * n;
-                let prior = residual.then(|| &ps[span.clone()]);
-                self.run_batch(&xs[span.clone()], &ms[span], prior, b)
-            })
-            .collect::<Result<_>>()?;
         // A residual model's correction is computed at the network's size and added to the
-        // prior at full resolution, so a large hole keeps the prior's full-resolution detail.
-        let full_prior = if residual && !regions.is_empty() {
-            Some(super::classical::Harmonic::default().inpaint(&known, &grown)?)
-        } else {
-            None
-        };
-        for (&(i, b), y) in batches.iter().zip(&outputs) {
-            for (k, r) in regions[i..i + b].iter().enumerate() {
-                let span = (i + k) * n * n..(i + k + 1) * n * n;
+        // prior at full resolution, so a large hole keeps the prior's full-resolution detail;
+        // the prior is solved while the network runs.
+        let (outputs, full_prior) = rayon::join(
+            || {
+                regions
+                    .par_chunks(per)
+                    .map(|batch| self.run_regions(batch))
+                    .collect::<Result<Vec<Vec<f32>>>>()
+            },
+            || {
+                (residual && !regions.is_empty())
+                    .then(|| prior_solver().inpaint(&known, &grown))
+                    .transpose()
+            },
+        );
+        let (outputs, full_prior) = (outputs?, full_prior?);
+        for (batch, y) in regions.chunks(per).zip(&outputs) {
+            for (k, r) in batch.iter().enumerate() {
                 let net = &y[k * n * n..(k + 1) * n * n];
                 // Only the hole's pixels of the crop are needed at full resolution.
                 for &p in &r.pixels {
@@ -403,8 +459,7 @@ impl Inpainter for GanInpainter {
                     let v = data::sample_dense(net, n, n, r.cw, r.ch, px, py);
                     out.data[p] = match &full_prior {
                         Some(fp) if fp.data[p] > 0.0 => {
-                            let low =
-                                data::sample_dense(&ps[span.clone()], n, n, r.cw, r.ch, px, py);
+                            let low = data::sample_dense(&r.prior, n, n, r.cw, r.ch, px, py);
                             fp.data[p] + (v - low) * r.norm.half
                         }
                         _ => r.norm.inverse(v),
@@ -521,9 +576,7 @@ mod tests {
         let out = g.inpaint(&d, &hole).unwrap();
         // The prior is harmonic fill of the hole grown by the inpainter's dilation.
         let grown = dilate(&hole, g.dilate);
-        let harmonic = super::super::classical::Harmonic::default()
-            .inpaint(&d.without(&grown), &grown)
-            .unwrap();
+        let harmonic = prior_solver().inpaint(&d.without(&grown), &grown).unwrap();
         for i in 0..d.data.len() {
             let want = if hole.data[i] != 0 {
                 harmonic.data[i]
@@ -553,9 +606,7 @@ mod tests {
         }
         let out = g.inpaint(&d, &hole).unwrap();
         let grown = dilate(&hole, g.dilate);
-        let harmonic = super::super::classical::Harmonic::default()
-            .inpaint(&d.without(&grown), &grown)
-            .unwrap();
+        let harmonic = prior_solver().inpaint(&d.without(&grown), &grown).unwrap();
         let mut changed = 0;
         for i in 0..d.data.len() {
             if hole.data[i] == 0 {
