@@ -61,11 +61,11 @@ impl Style {
         match look {
             Look::Day => day,
             Look::Dusk => Style {
-                sun: [0.55, 0.12, 0.83],
-                ambient: 0.15,
-                contrast: 0.4,
-                exposure: 0.5,
-                noise: rng.random_range(5.0..7.0),
+                sun: [0.55, 0.15, 0.82],
+                ambient: 0.2,
+                contrast: 0.5,
+                exposure: 0.7,
+                noise: rng.random_range(3.5..4.5),
                 ..day
             },
         }

@@ -76,6 +76,13 @@ pub fn resize_mask(
     out
 }
 
+/// A crop needs this share of valid known pixels, in training and at inference alike: the
+/// network has never seen sparser context, and its corrections there are unreliable (regions
+/// below it are left to harmonic fill).
+pub fn min_context(n: usize) -> usize {
+    n * n / 4
+}
+
 /// Affine map of a crop's disparity to [−1, 1], from its valid known pixels.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Normaliser {

@@ -230,6 +230,40 @@ pub fn prior_solver() -> super::classical::Harmonic {
     }
 }
 
+/// Width (px) over which a residual model's correction fades to zero at the hole's edge.
+pub const EDGE_FADE_PX: u8 = 6;
+
+/// Per pixel: the 4-connected distance from outside the hole, capped at `cap` (0 outside).
+pub fn edge_distance(hole: &Mask, cap: u8) -> Vec<u8> {
+    let (w, h) = (hole.width, hole.height);
+    let mut dist: Vec<u8> = hole
+        .data
+        .iter()
+        .map(|&m| if m == 0 { 0 } else { cap })
+        .collect();
+    let mut front: Vec<usize> = (0..w * h)
+        .filter(|&i| {
+            hole.data[i] != 0 && crate::disparity::neighbours4(i, w, h).any(|q| hole.data[q] == 0)
+        })
+        .collect();
+    for &i in &front {
+        dist[i] = 1;
+    }
+    for k in 2..cap {
+        let mut next = Vec::new();
+        for &p in &front {
+            for q in crate::disparity::neighbours4(p, w, h) {
+                if dist[q] > k {
+                    dist[q] = k;
+                    next.push(q);
+                }
+            }
+        }
+        front = next;
+    }
+    dist
+}
+
 /// 8-connected components of `m`: (pixel indices, bbox x0, y0, x1, y1 exclusive).
 pub fn components(m: &Mask) -> Vec<(Vec<usize>, [usize; 4])> {
     let (w, h) = (m.width, m.height);
@@ -336,7 +370,6 @@ impl GanInpainter {
         let n = self.config().size;
         let side = (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
         let (cw, ch) = (side.min(w), side.min(h));
-        tracing::debug!(side, cw, ch, pixels = pixels.len(), "GAN region");
         let cx = (bb[0] + bb[2]) / 2;
         let cy = (bb[1] + bb[3]) / 2;
         let x0 = cx.saturating_sub(cw / 2).min(w - cw);
@@ -348,7 +381,16 @@ impl GanInpainter {
                 *mv = 1.0;
             }
         }
-        let norm = data::Normaliser::fit(&x, &m, n * n / 20)?;
+        let known_px = m.iter().filter(|v| **v == 0.0).count();
+        tracing::debug!(
+            x0,
+            y0,
+            cw,
+            ch,
+            known_share = known_px as f32 / (n * n) as f32,
+            "GAN region"
+        );
+        let norm = data::Normaliser::fit(&x, &m, data::min_context(n))?;
         let prior = if self.config().prior {
             data::crop_prior(&x, &m, n, n, &norm)
         } else {
@@ -442,10 +484,13 @@ impl Inpainter for GanInpainter {
             },
             || {
                 (residual && !regions.is_empty())
-                    .then(|| prior_solver().inpaint(&known, &grown))
+                    .then(|| prior_solver().inpaint(&out, hole))
                     .transpose()
             },
         );
+        // The correction fades out over the last few pixels before the measured edge, so the
+        // fill meets the measurement there as the prior does.
+        let fade = residual.then(|| edge_distance(hole, EDGE_FADE_PX));
         let (outputs, full_prior) = (outputs?, full_prior?);
         for (batch, y) in regions.chunks(per).zip(&outputs) {
             for (k, r) in batch.iter().enumerate() {
@@ -460,7 +505,10 @@ impl Inpainter for GanInpainter {
                     out.data[p] = match &full_prior {
                         Some(fp) if fp.data[p] > 0.0 => {
                             let low = data::sample_dense(&r.prior, n, n, r.cw, r.ch, px, py);
-                            fp.data[p] + (v - low) * r.norm.half
+                            let f = fade
+                                .as_ref()
+                                .map_or(1.0, |f| f[p] as f32 / EDGE_FADE_PX as f32);
+                            fp.data[p] + (v - low) * r.norm.half * f
                         }
                         _ => r.norm.inverse(v),
                     }
@@ -574,9 +622,8 @@ mod tests {
             }
         }
         let out = g.inpaint(&d, &hole).unwrap();
-        // The prior is harmonic fill of the hole grown by the inpainter's dilation.
-        let grown = dilate(&hole, g.dilate);
-        let harmonic = prior_solver().inpaint(&d.without(&grown), &grown).unwrap();
+        // The prior is harmonic fill of the hole from the measured pixels around it.
+        let harmonic = prior_solver().inpaint(&d.without(&hole), &hole).unwrap();
         for i in 0..d.data.len() {
             let want = if hole.data[i] != 0 {
                 harmonic.data[i]
@@ -605,8 +652,7 @@ mod tests {
             }
         }
         let out = g.inpaint(&d, &hole).unwrap();
-        let grown = dilate(&hole, g.dilate);
-        let harmonic = prior_solver().inpaint(&d.without(&grown), &grown).unwrap();
+        let harmonic = prior_solver().inpaint(&d.without(&hole), &hole).unwrap();
         let mut changed = 0;
         for i in 0..d.data.len() {
             if hole.data[i] == 0 {
@@ -620,6 +666,23 @@ mod tests {
             changed > 0,
             "the correction reaches the full-resolution fill"
         );
+    }
+
+    #[test]
+    fn edge_distance_counts_steps_from_the_measured_pixels() {
+        let mut hole = Mask::new(12, 9);
+        for y in 1..8 {
+            for x in 1..11 {
+                hole.set(x, y, 255);
+            }
+        }
+        let d = edge_distance(&hole, 6);
+        assert_eq!(d[0], 0, "outside");
+        assert_eq!(d[9 + 12], 1, "on the edge");
+        assert_eq!(d[4 * 12 + 4], 4, "three steps in from the edge");
+        assert_eq!(d[4 * 12 + 6], 4);
+        let big = edge_distance(&Mask::from_vec(1, 1, vec![255]).unwrap(), 6);
+        assert_eq!(big, vec![6], "nothing measured: the cap");
     }
 
     #[test]

@@ -382,7 +382,7 @@ pub fn make_example(
             .zip(&x)
             .map(|(hm, v)| if *hm > 0.0 || *v <= 0.0 { 1.0 } else { 0.0 })
             .collect();
-        let Some(norm) = Normaliser::fit(&x, &mask, n * n / 4) else {
+        let Some(norm) = Normaliser::fit(&x, &mask, super::data::min_context(n)) else {
             continue;
         };
         let target_raw: Vec<f32> = hole_px
