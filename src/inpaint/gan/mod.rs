@@ -21,7 +21,7 @@ use rayon::prelude::*;
 pub use model::{Config, Generator};
 
 use super::{check_inputs, Inpainter};
-use crate::disparity::{Disparity, Mask};
+use crate::disparity::{neighbours4, Disparity, Mask};
 use crate::error::{Error, Result};
 
 /// Metadata key of the model configuration in a weights file.
@@ -177,6 +177,9 @@ pub struct GanInpainter {
     pub context: f32,
     /// Most regions per forward pass.
     pub batch: usize,
+    /// Non-residual models: blend each region's fill into the measurement (Poisson blending,
+    /// see [`seam_correction`]), so the fill keeps its shape and meets the measured pixels.
+    pub seam_blend: bool,
 }
 
 impl GanInpainter {
@@ -193,6 +196,7 @@ impl GanInpainter {
             // only grow the im2col matrices past the caches (a 40-frame 1242×375 run used 7 %
             // more CPU with batches of up to 8).
             batch: 1,
+            seam_blend: true,
         })
     }
 
@@ -220,9 +224,9 @@ impl GanInpainter {
     }
 }
 
-/// The full-resolution prior of a residual model: harmonic fill solved to a relative
-/// residual of 1e-4 instead of 1e-6, which halves its time and moves the fill by about 0.02 px
-/// on average (against corrections of pixels).
+/// The full-resolution prior of a residual model and the solver of the seam correction:
+/// harmonic fill solved to a relative residual of 1e-4 instead of 1e-6, which halves its time
+/// and moves the fill by about 0.02 px on average.
 pub fn prior_solver() -> super::classical::Harmonic {
     super::classical::Harmonic {
         tolerance: 1e-4,
@@ -262,6 +266,38 @@ pub fn edge_distance(hole: &Mask, cap: u8) -> Vec<u8> {
         front = next;
     }
     dist
+}
+
+/// Poisson blending of a fill into the measurement around it (Pérez et al., "Poisson image
+/// editing", 2003): the fill's mismatch with the measured edge pixels, `mismatch` (non-zero
+/// only at measured pixels next to `hole`), spread harmonically over the hole. Adding it keeps
+/// the fill's own gradients inside and makes it meet the measurement at the edge; a smooth
+/// offset of the whole fill (a normalisation that missed) goes with it. Returns the correction
+/// per pixel (0 where no edge value reaches).
+pub fn seam_correction(mismatch: &Disparity, hole: &Mask) -> Result<Vec<f32>> {
+    let edge: Vec<f32> = (0..mismatch.data.len())
+        .filter(|&i| hole.data[i] == 0 && mismatch.data[i] != 0.0)
+        .map(|i| mismatch.data[i])
+        .collect();
+    let Some(lo) = edge.iter().copied().reduce(f32::min) else {
+        return Ok(vec![0.0; mismatch.data.len()]);
+    };
+    // The solver takes values > 0 as data: shift the mismatch up by `offset`.
+    let offset = 1.0 - lo.min(0.0);
+    let mut shifted = Disparity::new(mismatch.width, mismatch.height);
+    for (i, v) in mismatch.data.iter().enumerate() {
+        if hole.data[i] == 0 && *v != 0.0 {
+            shifted.data[i] = v + offset;
+        }
+    }
+    // A smooth field of small values: the prior's looser tolerance is plenty.
+    let solved = prior_solver().inpaint(&shifted, hole)?;
+    Ok(solved
+        .data
+        .iter()
+        .zip(&hole.data)
+        .map(|(v, m)| if *m != 0 && *v > 0.0 { v - offset } else { 0.0 })
+        .collect())
 }
 
 /// 8-connected components of `m`: (pixel indices, bbox x0, y0, x1, y1 exclusive).
@@ -492,9 +528,26 @@ impl Inpainter for GanInpainter {
         // fill meets the measurement there as the prior does.
         let fade = residual.then(|| edge_distance(hole, EDGE_FADE_PX));
         let (outputs, full_prior) = (outputs?, full_prior?);
+        let blend = self.seam_blend && !residual;
+        // The network's mismatch with the measurement at the hole's edge (offset by 1 px so
+        // that every value is a valid disparity for the solver), and the pixels it filled.
+        let mut mismatch = Disparity::new(w, d.height);
+        let mut network_filled = Mask::new(w, d.height);
         for (batch, y) in regions.chunks(per).zip(&outputs) {
             for (k, r) in batch.iter().enumerate() {
                 let net = &y[k * n * n..(k + 1) * n * n];
+                if blend {
+                    for &q in &r.pixels {
+                        let measured = hole.data[q] == 0 && d.data[q] > 0.0;
+                        if measured && neighbours4(q, w, d.height).any(|p| hole.data[p] != 0) {
+                            let (qx, qy) = (q % w - r.x0, q / w - r.y0);
+                            let f = r
+                                .norm
+                                .inverse(data::sample_dense(net, n, n, r.cw, r.ch, qx, qy));
+                            mismatch.data[q] = d.data[q] - f;
+                        }
+                    }
+                }
                 // Only the hole's pixels of the crop are needed at full resolution.
                 for &p in &r.pixels {
                     if hole.data[p] == 0 {
@@ -513,6 +566,15 @@ impl Inpainter for GanInpainter {
                         _ => r.norm.inverse(v),
                     }
                     .max(0.0);
+                    network_filled.data[p] = 255;
+                }
+            }
+        }
+        if blend && network_filled.count() > 0 {
+            let c = seam_correction(&mismatch, &network_filled)?;
+            for (i, m) in network_filled.data.iter().enumerate() {
+                if *m != 0 {
+                    out.data[i] = (out.data[i] + c[i]).max(0.0);
                 }
             }
         }
@@ -683,6 +745,73 @@ mod tests {
         assert_eq!(d[4 * 12 + 6], 4);
         let big = edge_distance(&Mask::from_vec(1, 1, vec![255]).unwrap(), 6);
         assert_eq!(big, vec![6], "nothing measured: the cap");
+    }
+
+    #[test]
+    fn the_seam_correction_spreads_the_edge_mismatch_over_the_hole() {
+        let (w, h) = (30usize, 20usize);
+        let mut hole = Mask::new(w, h);
+        for y in 5..15 {
+            for x in 8..22 {
+                hole.set(x, y, 255);
+            }
+        }
+        for offset in [2.5f32, -3.0] {
+            let mut mismatch = Disparity::new(w, h);
+            for i in 0..w * h {
+                if hole.data[i] == 0
+                    && crate::disparity::neighbours4(i, w, h).any(|q| hole.data[q] != 0)
+                {
+                    mismatch.data[i] = offset;
+                }
+            }
+            let c = seam_correction(&mismatch, &hole).unwrap();
+            for (i, (v, m)) in c.iter().zip(&hole.data).enumerate() {
+                let want = if *m != 0 { offset } else { 0.0 };
+                assert!((v - want).abs() < 1e-3, "{offset}: pixel {i}: {v}");
+            }
+        }
+        // No measured edge: no correction.
+        let c = seam_correction(&Disparity::new(w, h), &hole).unwrap();
+        assert!(c.iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn poisson_blending_makes_a_fill_meet_the_measured_edge() {
+        let dir = tempfile::tempdir().unwrap();
+        // A random network: its raw fill is off the plane by whatever it is.
+        let mut g = GanInpainter::load(&untrained(dir.path())).unwrap();
+        let d = plane_with_step(120, 80);
+        let mut hole = Mask::new(120, 80);
+        for y in 30..55 {
+            for x in 10..40 {
+                hole.set(x, y, 255);
+            }
+        }
+        let edge_jump = |out: &Disparity| {
+            let (mut sum, mut n) = (0f64, 0usize);
+            for p in 0..out.data.len() {
+                if hole.data[p] == 0 {
+                    continue;
+                }
+                for q in crate::disparity::neighbours4(p, 120, 80) {
+                    if hole.data[q] == 0 {
+                        sum += (out.data[p] - d.data[q]).abs() as f64;
+                        n += 1;
+                    }
+                }
+            }
+            sum / n as f64
+        };
+        g.seam_blend = false;
+        let raw = edge_jump(&g.inpaint(&d, &hole).unwrap());
+        g.seam_blend = true;
+        let blended = edge_jump(&g.inpaint(&d, &hole).unwrap());
+        // What is left is the random network's own step from one pixel to the next.
+        assert!(
+            raw > 4.0 && blended < raw / 4.0,
+            "edge jump: blended {blended} px against raw {raw} px"
+        );
     }
 
     #[test]
