@@ -268,6 +268,10 @@ pub fn edge_distance(hole: &Mask, cap: u8) -> Vec<u8> {
     dist
 }
 
+/// How far (px) in front of a region's typical edge mismatch an edge pixel of a hole over a
+/// measured obstacle may lie and still be blended to: about the matcher's noise.
+const OCCLUDER_MARGIN_PX: f32 = 1.0;
+
 /// Poisson blending of a fill into the measurement around it (Pérez et al., "Poisson image
 /// editing", 2003): the fill's mismatch with the measured edge pixels, `mismatch` (non-zero
 /// only at measured pixels next to `hole`), spread harmonically over the hole. Adding it keeps
@@ -537,6 +541,7 @@ impl Inpainter for GanInpainter {
             for (k, r) in batch.iter().enumerate() {
                 let net = &y[k * n * n..(k + 1) * n * n];
                 if blend {
+                    let mut edge = Vec::new();
                     for &q in &r.pixels {
                         let measured = hole.data[q] == 0 && d.data[q] > 0.0;
                         if measured && neighbours4(q, w, d.height).any(|p| hole.data[p] != 0) {
@@ -544,7 +549,30 @@ impl Inpainter for GanInpainter {
                             let f = r
                                 .norm
                                 .inverse(data::sample_dense(net, n, n, r.cw, r.ch, qx, qy));
-                            mismatch.data[q] = d.data[q] - f;
+                            edge.push((q, d.data[q] - f));
+                        }
+                    }
+                    // A hole over a measured obstacle (the pipeline's case) has the obstacle's
+                    // outline, fattened by the matcher, on its edge: those pixels are in front
+                    // of the background the fill estimates, so edge pixels more than
+                    // OCCLUDER_MARGIN_PX in front of the region's typical mismatch are left
+                    // out. A hole with nothing measured inside has no occluder to guard
+                    // against.
+                    let occluded = r
+                        .pixels
+                        .iter()
+                        .any(|&p| hole.data[p] != 0 && d.data[p] > 0.0);
+                    let limit = if occluded {
+                        let mut m: Vec<f32> = edge.iter().map(|e| e.1).collect();
+                        m.sort_by(f32::total_cmp);
+                        m.get(m.len() / 2)
+                            .map_or(f32::MAX, |t| t + OCCLUDER_MARGIN_PX)
+                    } else {
+                        f32::MAX
+                    };
+                    for (q, m) in edge {
+                        if m <= limit {
+                            mismatch.data[q] = m;
                         }
                     }
                 }
@@ -803,14 +831,54 @@ mod tests {
             }
             sum / n as f64
         };
+        // Nothing measured inside the hole: every edge pixel is blended to.
+        let input = d.without(&hole);
         g.seam_blend = false;
-        let raw = edge_jump(&g.inpaint(&d, &hole).unwrap());
+        let raw = edge_jump(&g.inpaint(&input, &hole).unwrap());
         g.seam_blend = true;
-        let blended = edge_jump(&g.inpaint(&d, &hole).unwrap());
+        let blended = edge_jump(&g.inpaint(&input, &hole).unwrap());
         // What is left is the random network's own step from one pixel to the next.
         assert!(
             raw > 4.0 && blended < raw / 4.0,
             "edge jump: blended {blended} px against raw {raw} px"
+        );
+    }
+
+    #[test]
+    fn blending_over_a_measured_obstacle_ignores_its_fattened_outline() {
+        let dir = tempfile::tempdir().unwrap();
+        let g = GanInpainter::load(&untrained(dir.path())).unwrap();
+        let (w, h) = (120usize, 80usize);
+        let mut hole = Mask::new(w, h);
+        for y in 25..55 {
+            for x in 40..80 {
+                hole.set(x, y, 255);
+            }
+        }
+        // Background at 20 px; the obstacle (the hole) at 40 px, and the matcher has spread
+        // it over the two columns left of it.
+        let mut d = Disparity::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let obstacle =
+                    hole.get(x, y) != 0 || ((38..40).contains(&x) && (25..55).contains(&y));
+                d.set(x, y, if obstacle { 40.0 } else { 20.0 });
+            }
+        }
+        let left_mean = |out: &Disparity| {
+            let v: Vec<f32> = (25..55)
+                .flat_map(|y| (40..43).map(move |x| (x, y)))
+                .map(|(x, y)| out.get(x, y))
+                .collect();
+            v.iter().sum::<f32>() / v.len() as f32
+        };
+        let guarded = left_mean(&g.inpaint(&d, &hole).unwrap());
+        // The same edge with nothing measured inside the hole: no occluder known, every edge
+        // pixel is blended to, the outline's 40 px included.
+        let unguarded = left_mean(&g.inpaint(&d.without(&hole), &hole).unwrap());
+        assert!(
+            guarded < unguarded - 5.0,
+            "left edge of the fill: {guarded} px with the obstacle measured, {unguarded} px without"
         );
     }
 
