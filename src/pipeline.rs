@@ -424,6 +424,11 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let inpaint_s = inpaint_thread
         .join()
         .map_err(|_| thread_panicked("inpaint"))?;
+    // What the inpainter has to say about the run (the self-check's choices, regions without
+    // a measured ring).
+    if let Some(report) = opts.inpainter.take_report() {
+        tracing::info!("{}: {report}", opts.inpainter.name());
+    }
     let geo_s = geo_thread.join().map_err(|_| thread_panicked("geometry"))?;
     for o in outputs.iter_mut() {
         let t = Instant::now();

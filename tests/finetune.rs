@@ -138,20 +138,30 @@ fn empty_log(path: &Path) {
     w.finish().unwrap();
 }
 
+/// One training step on `log` with `args`, which must fail: its standard error.
+fn train_fails(dir: &Path, args: &[&str], log: &Path) -> String {
+    let out = bin()
+        .args(["train", "--out"])
+        .arg(dir.join("t"))
+        .args(args)
+        .args(["--steps", "1", "--from-log"])
+        .arg(log)
+        .output()
+        .unwrap();
+    assert!(
+        !out.status.success(),
+        "training on {} succeeded",
+        log.display()
+    );
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 #[test]
 fn a_log_without_measured_pixels_is_refused_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("blank.mcap");
     empty_log(&log);
-    let out = bin()
-        .args(["train", "--out"])
-        .arg(dir.path().join("t"))
-        .args(["--width", "4", "--size", "32", "--steps", "1", "--from-log"])
-        .arg(&log)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
+    let err = train_fails(dir.path(), &["--width", "4", "--size", "32"], &log);
     assert!(
         err.contains("blank.mcap")
             && err.contains("no frame to learn from")
@@ -166,17 +176,7 @@ fn an_init_file_that_is_not_a_model_is_refused_by_name() {
     let junk = dir.path().join("junk.safetensors");
     std::fs::write(&junk, b"not weights").unwrap();
     let log = synth_log(dir.path(), "drive.mcap", &[]);
-    let out = bin()
-        .args(["train", "--out"])
-        .arg(dir.path().join("t"))
-        .arg("--init")
-        .arg(&junk)
-        .args(["--steps", "1", "--from-log"])
-        .arg(&log)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
+    let err = train_fails(dir.path(), &["--init", junk.to_str().unwrap()], &log);
     assert!(
         err.contains("junk.safetensors") && err.contains("not a safetensors file"),
         "{err}"

@@ -262,10 +262,7 @@ pub fn fold(
     dilation: usize,
     pad: usize,
 ) -> Result<Tensor> {
-    if !cols.device().is_cpu() {
-        return fold_by_convolution(cols, c, h, w, k, stride, dilation, pad);
-    }
-    cols.contiguous()?.apply_op1(Fold(Geometry {
+    let g = Geometry {
         c,
         h,
         w,
@@ -273,7 +270,11 @@ pub fn fold(
         stride,
         dilation,
         pad,
-    }))
+    };
+    if !cols.device().is_cpu() {
+        return fold_by_convolution(cols, &g);
+    }
+    cols.contiguous()?.apply_op1(Fold(g))
 }
 
 /// k·k one-hot kernels [k·k, 1, k, k]: kernel t picks tap t.
@@ -306,21 +307,8 @@ fn unfold_by_convolution(
 }
 
 /// [`fold`] from backend transposed convolutions (the adjoint of [`unfold_by_convolution`]).
-#[allow(
-    clippy::too_many_arguments,
-    reason = "the convolution's geometry, as in unfold"
-)]
-fn fold_by_convolution(
-    cols: &Tensor,
-    c: usize,
-    h: usize,
-    w: usize,
-    k: usize,
-    stride: usize,
-    dilation: usize,
-    pad: usize,
-) -> Result<Tensor> {
-    let g = Geometry {
+fn fold_by_convolution(cols: &Tensor, g: &Geometry) -> Result<Tensor> {
+    let Geometry {
         c,
         h,
         w,
@@ -328,7 +316,7 @@ fn fold_by_convolution(
         stride,
         dilation,
         pad,
-    };
+    } = *g;
     let (ho, wo) = g.out_hw();
     let b = cols.dims3()?.0;
     let y = cols
@@ -372,7 +360,16 @@ mod tests {
             );
             let cols = Tensor::randn(0f32, 1.0, b.dims(), &dev).unwrap();
             let f1 = fold(&cols, c, h, w, k, s, d, p).unwrap();
-            let f2 = fold_by_convolution(&cols, c, h, w, k, s, d, p).unwrap();
+            let g = Geometry {
+                c,
+                h,
+                w,
+                k,
+                stride: s,
+                dilation: d,
+                pad: p,
+            };
+            let f2 = fold_by_convolution(&cols, &g).unwrap();
             assert_eq!(f1.dims(), f2.dims());
             let diff = (f1 - f2).unwrap().abs().unwrap().max_all().unwrap();
             assert!(

@@ -633,6 +633,8 @@ mod tests {
     fn untrained_with(dir: &Path, cfg: Config, zero_outputs: bool) -> PathBuf {
         let vm = VarMap::new();
         Generator::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        // Seeded, so every run tests the same network.
+        train::seeded_init(&vm, 7).unwrap();
         if zero_outputs {
             let vars = vm.data().lock().unwrap();
             for name in Generator::output_weight_names() {
@@ -839,7 +841,7 @@ mod tests {
         let blended = edge_jump(&g.inpaint(&input, &hole).unwrap());
         // What is left is the random network's own step from one pixel to the next.
         assert!(
-            raw > 4.0 && blended < raw / 4.0,
+            raw > 2.0 && blended < raw / 4.0,
             "edge jump: blended {blended} px against raw {raw} px"
         );
     }

@@ -1081,7 +1081,14 @@ mod tests {
         // f64 so that central differences are accurate.
         let critic =
             Critic::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), 2, 16, true).unwrap();
-        let x = Tensor::randn(0f64, 1.0, (2, 1, 16, 16), &dev).unwrap();
+        // Seeded weights and input: a random draw can put an activation's kink within the
+        // finite-difference step, where the two derivatives rightly differ.
+        seeded_init(&vm, 3).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let xs: Vec<f64> = (0..2 * 16 * 16)
+            .map(|_| rng.sample::<f64, _>(rand_distr::StandardNormal))
+            .collect();
+        let x = Tensor::from_vec(xs, (2, 1, 16, 16), &dev).unwrap();
         let region = Tensor::ones((2, 1, 16, 16), DType::F64, &dev).unwrap();
         let gp_at = || gradient_penalty(&critic, &Var::from_tensor(&x).unwrap(), &region).unwrap();
         let grads = gp_at().backward().unwrap();
