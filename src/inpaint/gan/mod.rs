@@ -279,6 +279,43 @@ const OCCLUDER_MARGIN_PX: f32 = 1.0;
 /// offset of the whole fill (a normalisation that missed) goes with it. Returns the correction
 /// per pixel (0 where no edge value reaches).
 pub fn seam_correction(mismatch: &Disparity, hole: &Mask) -> Result<Vec<f32>> {
+    let (w, h) = (hole.width, hole.height);
+    let mut out = vec![0f32; w * h];
+    // Each hole region is its own system: solved in a crop of its box and one pixel around
+    // (its edge), regions side by side, instead of passes over the whole frame.
+    let parts: Vec<(Vec<usize>, Vec<f32>)> = components(hole)
+        .into_par_iter()
+        .map(|(pixels, bb)| {
+            let (x0, y0) = (bb[0].saturating_sub(1), bb[1].saturating_sub(1));
+            let (x1, y1) = ((bb[2] + 1).min(w), (bb[3] + 1).min(h));
+            let (cw, ch) = (x1 - x0, y1 - y0);
+            let mut m = Disparity::new(cw, ch);
+            let mut k = Mask::new(cw, ch);
+            for y in 0..ch {
+                for x in 0..cw {
+                    let i = (y0 + y) * w + x0 + x;
+                    m.data[y * cw + x] = mismatch.data[i];
+                    k.data[y * cw + x] = hole.data[i];
+                }
+            }
+            let c = solve_seam(&m, &k)?;
+            Ok(pixels
+                .iter()
+                .map(|&p| c[(p / w - y0) * cw + p % w - x0])
+                .collect::<Vec<f32>>())
+            .map(|v| (pixels, v))
+        })
+        .collect::<Result<_>>()?;
+    for (pixels, values) in parts {
+        for (p, v) in pixels.into_iter().zip(values) {
+            out[p] = v;
+        }
+    }
+    Ok(out)
+}
+
+/// [`seam_correction`] of one crop.
+fn solve_seam(mismatch: &Disparity, hole: &Mask) -> Result<Vec<f32>> {
     let edge: Vec<f32> = (0..mismatch.data.len())
         .filter(|&i| hole.data[i] == 0 && mismatch.data[i] != 0.0)
         .map(|i| mismatch.data[i])
