@@ -90,6 +90,25 @@ pub struct Role<'a> {
     pub path: &'a Path,
 }
 
+/// The checks before a command opens anything: each input (role, path) is a regular, non-empty
+/// file ([`check_input`]), and no output that is given resolves to an input or to another
+/// output ([`check_distinct`]).
+pub fn check_paths(inputs: &[(&str, &Path)], outputs: &[(&str, Option<&Path>)]) -> Result<()> {
+    for (_, p) in inputs {
+        check_input(p)?;
+    }
+    let roles: Vec<Role<'_>> = inputs
+        .iter()
+        .map(|&(role, path)| Role { role, path })
+        .chain(
+            outputs
+                .iter()
+                .filter_map(|&(role, p)| p.map(|path| Role { role, path })),
+        )
+        .collect();
+    check_distinct(&roles)
+}
+
 /// Refuses any output that resolves to the input or to another output, naming both.
 pub fn check_distinct(paths: &[Role<'_>]) -> Result<()> {
     let ids = paths

@@ -192,26 +192,19 @@ impl Output {
 /// Resolves and stages every output before anything is opened: an output that is the input
 /// or another output is refused, and an unwritable folder fails before any work.
 fn stage_outputs(opts: &RunOptions) -> Result<(Vec<Output>, Option<output::StagedFile>)> {
-    use output::Role;
-    let mut roles = vec![Role {
-        role: "the input",
-        path: &opts.input,
-    }];
     let rrd_file = match &opts.rerun {
-        Some(sinks::rerun::RerunTarget::File(p)) => Some(p),
+        Some(sinks::rerun::RerunTarget::File(p)) => Some(p.as_path()),
         _ => None,
     };
-    for (role, p) in [
-        ("--rrd", rrd_file),
-        ("--out", opts.out_mcap.as_ref()),
-        ("--summary-json", opts.summary_json.as_ref()),
-        ("--ply-dir", opts.ply_dir.as_ref()),
-    ] {
-        if let Some(path) = p {
-            roles.push(Role { role, path });
-        }
-    }
-    output::check_distinct(&roles)?;
+    output::check_paths(
+        &[("the input", &opts.input)],
+        &[
+            ("--rrd", rrd_file),
+            ("--out", opts.out_mcap.as_deref()),
+            ("--summary-json", opts.summary_json.as_deref()),
+            ("--ply-dir", opts.ply_dir.as_deref()),
+        ],
+    )?;
     let nc = opts.no_clobber;
     let summary = opts
         .summary_json
@@ -283,7 +276,6 @@ fn settle(outputs: Vec<Output>, keep: bool) -> (Vec<PathBuf>, Vec<PathBuf>, Opti
 
 pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let wall = Instant::now();
-    output::check_input(&opts.input)?;
     let (mut outputs, summary_file) = stage_outputs(&opts)?;
     let reader = LogReader::open(&opts.input)?;
     let channels = reader.channels();

@@ -341,31 +341,15 @@ pub(super) fn cmd_eval_stereo(a: EvalStereoArgs) -> Result<ExitCode> {
 }
 
 pub(super) fn cmd_stereo(a: StereoArgs) -> Result<ExitCode> {
-    use depthfill::output::{self, Role};
+    use depthfill::output;
     use depthfill::stereo;
-    let mut roles = vec![
-        Role {
-            role: "--left",
-            path: &a.left,
-        },
-        Role {
-            role: "--right",
-            path: &a.right,
-        },
-        Role {
-            role: "--out",
-            path: &a.out,
-        },
-    ];
-    if let Some(p) = &a.confidence {
-        roles.push(Role {
-            role: "--confidence",
-            path: p,
-        });
-    }
-    output::check_input(&a.left)?;
-    output::check_input(&a.right)?;
-    output::check_distinct(&roles)?;
+    output::check_paths(
+        &[("--left", &a.left), ("--right", &a.right)],
+        &[
+            ("--out", Some(&a.out)),
+            ("--confidence", a.confidence.as_deref()),
+        ],
+    )?;
     let cam = load_calib(&a.calib)?;
     let left = stereo::grey::read(&a.left)?;
     let right = stereo::grey::read(&a.right)?;
@@ -432,30 +416,11 @@ pub(super) fn cmd_stereo(a: StereoArgs) -> Result<ExitCode> {
 }
 
 pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
-    use depthfill::output::{self, Role};
-    let mut roles = vec![
-        Role {
-            role: "--disparity",
-            path: &a.disparity,
-        },
-        Role {
-            role: "--mask",
-            path: &a.mask,
-        },
-        Role {
-            role: "--out",
-            path: &a.out,
-        },
-    ];
-    if let Some(p) = &a.ply {
-        roles.push(Role {
-            role: "--ply",
-            path: p,
-        });
-    }
-    output::check_input(&a.disparity)?;
-    output::check_input(&a.mask)?;
-    output::check_distinct(&roles)?;
+    use depthfill::output;
+    output::check_paths(
+        &[("--disparity", &a.disparity), ("--mask", &a.mask)],
+        &[("--out", Some(&a.out)), ("--ply", a.ply.as_deref())],
+    )?;
     let d = disparity::read_disparity(&a.disparity, PngScale::from(a.common.png_scale))?;
     let mask = disparity::read_mask(&a.mask, &a.common.mask_labels)?;
     if !mask.same_size(&d) {
