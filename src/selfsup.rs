@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::disparity::{Disparity, Mask};
+use crate::disparity::Disparity;
 use crate::error::{Error, Result};
 use crate::eval::Case;
 use crate::log::assemble::{Assembler, AssemblerConfig, Event};
@@ -185,31 +185,17 @@ pub fn box_cases(
         if d.width <= bw || d.height <= bh {
             continue;
         }
-        let mut hole = Mask::new(d.width, d.height);
-        let mut placed = 0;
-        for _ in 0..per_frame * 100 {
-            if placed == per_frame {
-                break;
-            }
-            let (x0, y0) = (
-                rng.random_range(0..d.width - bw),
-                rng.random_range(0..d.height - bh),
-            );
-            let overlaps = (y0..y0 + bh).any(|y| (x0..x0 + bw).any(|x| hole.get(x, y) != 0));
-            let measured = (y0..y0 + bh)
-                .flat_map(|y| (x0..x0 + bw).map(move |x| (x, y)))
-                .filter(|&(x, y)| d.get(x, y) > 0.0)
-                .count();
-            if overlaps || measured * 10 < bw * bh * 6 {
-                continue;
-            }
-            for y in y0..y0 + bh {
-                for x in x0..x0 + bw {
-                    hole.set(x, y, 255);
-                }
-            }
-            placed += 1;
-        }
+        let draw = || {
+            let x0 = rng.random_range(0..d.width - bw);
+            (x0, rng.random_range(0..d.height - bh), bw, bh)
+        };
+        let (hole, placed) = crate::eval::place_boxes(
+            (d.width, d.height),
+            per_frame,
+            per_frame * 100,
+            draw,
+            |px| px.iter().filter(|&&i| d.data[i] > 0.0).count() * 10 >= px.len() * 6,
+        );
         if placed > 0 {
             out.push(Case {
                 input: d.without(&hole),

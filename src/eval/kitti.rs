@@ -241,28 +241,25 @@ pub fn box_cases(input: &Disparity, truth: &Disparity, cars: &Mask, seeds: &[u64
     let (w, h) = (truth.width, truth.height);
     let mut out = Vec::new();
     for &seed in seeds {
+        if w <= BOX_W.1 || h <= BOX_H.1 {
+            break;
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut hole = Mask::new(w, h);
-        let mut placed = 0;
-        let mut tries = 0;
-        while placed < BOXES && tries < 5000 && w > BOX_W.1 && h > BOX_H.1 {
-            tries += 1;
+        let draw = || {
             let bw = rng.random_range(BOX_W.0..=BOX_W.1);
             let bh = rng.random_range(BOX_H.0..=BOX_H.1);
-            let (x0, y0) = (rng.random_range(0..=w - bw), rng.random_range(0..=h - bh));
-            let px = || (y0..y0 + bh).flat_map(move |y| (x0..x0 + bw).map(move |x| y * w + x));
-            if px().any(|i| cars.data[i] != 0 || hole.data[i] != 0) {
-                continue;
-            }
-            let with_truth = px().filter(|&i| truth.data[i] > 0.0).count();
-            if (with_truth as f64) < MIN_TRUTH * (bw * bh) as f64 {
-                continue;
-            }
-            for i in px() {
-                hole.data[i] = 255;
-            }
-            placed += 1;
-        }
+            (
+                rng.random_range(0..=w - bw),
+                rng.random_range(0..=h - bh),
+                bw,
+                bh,
+            )
+        };
+        let (hole, placed) = super::place_boxes((w, h), BOXES, 5000, draw, |px| {
+            let with_truth = px.iter().filter(|&&i| truth.data[i] > 0.0).count();
+            !px.iter().any(|&i| cars.data[i] != 0)
+                && with_truth as f64 >= MIN_TRUTH * px.len() as f64
+        });
         if placed > 0 {
             out.push(Case {
                 input: input.without(&hole),

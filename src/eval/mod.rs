@@ -24,6 +24,37 @@ pub struct Case {
     pub truth: Disparity,
 }
 
+/// Rectangular holes in a `w`×`h` frame: `draw` proposes a box (x0, y0, width, height), which is
+/// kept when it overlaps no box kept before and `keep` accepts its pixel indices; at most
+/// `tries` proposals, and none after `count` boxes. Returns the mask and how many it holds.
+pub fn place_boxes(
+    (w, h): (usize, usize),
+    count: usize,
+    tries: usize,
+    mut draw: impl FnMut() -> (usize, usize, usize, usize),
+    keep: impl Fn(&[usize]) -> bool,
+) -> (Mask, usize) {
+    let mut hole = Mask::new(w, h);
+    let mut placed = 0;
+    let mut px = Vec::new();
+    for _ in 0..tries {
+        if placed == count {
+            break;
+        }
+        let (x0, y0, bw, bh) = draw();
+        px.clear();
+        px.extend((y0..y0 + bh).flat_map(|y| (x0..x0 + bw).map(move |x| y * w + x)));
+        if px.iter().any(|&i| hole.data[i] != 0) || !keep(&px) {
+            continue;
+        }
+        for &i in &px {
+            hole.data[i] = 255;
+        }
+        placed += 1;
+    }
+    (hole, placed)
+}
+
 /// Synth scenes of one split: obstacle masks with the exact background behind them.
 pub fn synth_cases(
     split: Split,
