@@ -433,6 +433,55 @@ struct Region {
     prior: Vec<f32>,
 }
 
+impl Region {
+    /// The measured pixels on the hole's edge within this region, each with its value minus
+    /// the network's fill `net` there: what Poisson blending spreads over the hole.
+    ///
+    /// A hole over a measured obstacle (the pipeline's case) has the obstacle's outline,
+    /// fattened by the matcher, on its edge: those pixels are in front of the background the
+    /// fill estimates, so edge pixels more than [`OCCLUDER_MARGIN_PX`] in front of the
+    /// region's median mismatch are left out. A hole with nothing measured inside has no
+    /// occluder to guard against.
+    fn edge_mismatch(
+        &self,
+        net: &[f32],
+        n: usize,
+        d: &Disparity,
+        hole: &Mask,
+    ) -> Vec<(usize, f32)> {
+        let (w, h) = (d.width, d.height);
+        let mut edge: Vec<(usize, f32)> = self
+            .pixels
+            .iter()
+            .filter(|&&q| {
+                hole.data[q] == 0
+                    && d.data[q] > 0.0
+                    && neighbours4(q, w, h).any(|p| hole.data[p] != 0)
+            })
+            .map(|&q| {
+                let (qx, qy) = (q % w - self.x0, q / w - self.y0);
+                let f = self
+                    .norm
+                    .inverse(data::sample_dense(net, n, n, self.cw, self.ch, qx, qy));
+                (q, d.data[q] - f)
+            })
+            .collect();
+        let occluded = self
+            .pixels
+            .iter()
+            .any(|&p| hole.data[p] != 0 && d.data[p] > 0.0);
+        if occluded {
+            let mut m: Vec<f32> = edge.iter().map(|e| e.1).collect();
+            m.sort_by(f32::total_cmp);
+            if let Some(t) = m.get(m.len() / 2) {
+                let limit = t + OCCLUDER_MARGIN_PX;
+                edge.retain(|e| e.1 <= limit);
+            }
+        }
+        edge
+    }
+}
+
 impl GanInpainter {
     /// Cuts out the crop of one grown-hole component; None when it has too little valid
     /// context for the network.
@@ -570,47 +619,16 @@ impl Inpainter for GanInpainter {
         let fade = residual.then(|| edge_distance(hole, EDGE_FADE_PX));
         let (outputs, full_prior) = (outputs?, full_prior?);
         let blend = self.seam_blend && !residual;
-        // The network's mismatch with the measurement at the hole's edge (offset by 1 px so
-        // that every value is a valid disparity for the solver), and the pixels it filled.
+        // The network's mismatch with the measurement at the hole's edge, and the pixels it
+        // filled.
         let mut mismatch = Disparity::new(w, d.height);
         let mut network_filled = Mask::new(w, d.height);
         for (batch, y) in regions.chunks(per).zip(&outputs) {
             for (k, r) in batch.iter().enumerate() {
                 let net = &y[k * n * n..(k + 1) * n * n];
                 if blend {
-                    let mut edge = Vec::new();
-                    for &q in &r.pixels {
-                        let measured = hole.data[q] == 0 && d.data[q] > 0.0;
-                        if measured && neighbours4(q, w, d.height).any(|p| hole.data[p] != 0) {
-                            let (qx, qy) = (q % w - r.x0, q / w - r.y0);
-                            let f = r
-                                .norm
-                                .inverse(data::sample_dense(net, n, n, r.cw, r.ch, qx, qy));
-                            edge.push((q, d.data[q] - f));
-                        }
-                    }
-                    // A hole over a measured obstacle (the pipeline's case) has the obstacle's
-                    // outline, fattened by the matcher, on its edge: those pixels are in front
-                    // of the background the fill estimates, so edge pixels more than
-                    // OCCLUDER_MARGIN_PX in front of the region's typical mismatch are left
-                    // out. A hole with nothing measured inside has no occluder to guard
-                    // against.
-                    let occluded = r
-                        .pixels
-                        .iter()
-                        .any(|&p| hole.data[p] != 0 && d.data[p] > 0.0);
-                    let limit = if occluded {
-                        let mut m: Vec<f32> = edge.iter().map(|e| e.1).collect();
-                        m.sort_by(f32::total_cmp);
-                        m.get(m.len() / 2)
-                            .map_or(f32::MAX, |t| t + OCCLUDER_MARGIN_PX)
-                    } else {
-                        f32::MAX
-                    };
-                    for (q, m) in edge {
-                        if m <= limit {
-                            mismatch.data[q] = m;
-                        }
+                    for (q, m) in r.edge_mismatch(net, n, d, hole) {
+                        mismatch.data[q] = m;
                     }
                 }
                 // Only the hole's pixels of the crop are needed at full resolution.
