@@ -691,11 +691,7 @@ mod tests {
         // Seeded, so every run tests the same network.
         train::seeded_init(&vm, 7).unwrap();
         if zero_outputs {
-            let vars = vm.data().lock().unwrap();
-            for name in Generator::output_weight_names() {
-                let v = &vars[name];
-                v.set(&v.as_tensor().zeros_like().unwrap()).unwrap();
-            }
+            train::zero_outputs(&vm).unwrap();
         }
         let tensors: HashMap<String, Tensor> = vm
             .data()

@@ -582,7 +582,7 @@ pub fn seeded_init(vm: &VarMap, seed: u64) -> Result<()> {
 }
 
 /// Sets a residual generator's output convolutions to zero: its first output is the prior.
-fn zero_outputs(vm: &VarMap) -> Result<()> {
+pub(super) fn zero_outputs(vm: &VarMap) -> Result<()> {
     let vars = vm.data().lock().expect("var map lock");
     for name in Generator::output_weight_names() {
         let v = vars
