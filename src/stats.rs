@@ -24,6 +24,8 @@ pub enum SkipReason {
     /// Camera images whose calibration says they are not rectified.
     Unrectified,
     MatchingFailed,
+    /// A `/tf`, odometry or pose message that could not be decoded or is not a rigid motion.
+    UndecodablePose,
 }
 
 impl SkipReason {
@@ -42,6 +44,7 @@ impl SkipReason {
             SkipReason::ImageSizeMismatch => "left and right images differ in size",
             SkipReason::Unrectified => "images not rectified",
             SkipReason::MatchingFailed => "stereo matching failed",
+            SkipReason::UndecodablePose => "undecodable pose message",
         }
     }
 }
@@ -87,6 +90,9 @@ pub struct StageSeconds {
     /// Stereo matching of image pairs (0 for logs with disparity).
     #[serde(default, rename = "match")]
     pub matching: f64,
+    /// Temporal fusion, ego-motion included (0 when off).
+    #[serde(default)]
+    pub fusion: f64,
     pub inpaint: f64,
     pub geometry: f64,
     pub sinks: f64,

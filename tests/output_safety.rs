@@ -342,7 +342,13 @@ fn the_output_prefix_is_normalised_to_a_ros2_name() {
     topics.sort();
     assert_eq!(
         topics,
-        ["/x/y/camera_info", "/x/y/disparity", "/x/y/points"]
+        [
+            "/tf",
+            "/x/y/camera_info",
+            "/x/y/disparity",
+            "/x/y/points",
+            "/x/y/provenance"
+        ]
     );
 }
 

@@ -48,7 +48,13 @@ fn round_trip(kind: &str) {
     );
     assert_eq!(
         pc["fields"],
-        serde_json::json!([["x", 0, 7], ["y", 4, 7], ["z", 8, 7], ["filled", 12, 2]])
+        serde_json::json!([
+            ["x", 0, 7],
+            ["y", 4, 7],
+            ["z", 8, 7],
+            ["filled", 12, 2],
+            ["source", 13, 2]
+        ])
     );
     // Every pixel of the scene is valid once the obstacle is filled; the box covered 1/12.
     let pixels = made["pixels"].as_u64().unwrap();
@@ -61,6 +67,28 @@ fn round_trip(kind: &str) {
         assert_eq!(n.as_u64().unwrap(), pixels);
         assert_eq!(f.as_u64().unwrap(), pixels / 12);
     }
+    // Each point says where it came from; `filled` marks the points that are not measured.
+    for ((src, n), f) in pc["sources"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(pc["points"].as_array().unwrap())
+        .zip(pc["filled"].as_array().unwrap())
+    {
+        let c: Vec<u64> = src
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        assert_eq!(c.iter().sum::<u64>(), n.as_u64().unwrap());
+        assert_eq!(c[1] + c[2], f.as_u64().unwrap());
+    }
+    let prov = &read["topics"]["/depthfill/provenance"];
+    assert_eq!(
+        prov["stamps"], made["stamps"],
+        "a provenance image per frame"
+    );
     assert_eq!(read["topics"]["/depthfill/disparity"]["encoding"], "32FC1");
     assert_eq!(
         read["topics"]["/depthfill/camera_info"]["stamps"],
@@ -100,7 +128,7 @@ fn round_trip(kind: &str) {
         .lines()
         .filter(|l| l.contains(" - /view/") && l.contains("ViewBlueprint:space_origin"))
         .count();
-    assert_eq!(views, 4, "one 3-D and three 2-D views in the blueprint");
+    assert_eq!(views, 5, "one 3-D and four 2-D views in the blueprint");
     assert!(text.contains("BlueprintActivationCommand"));
     assert!(
         text.contains("EyeControls3D:position") && text.contains("EyeControls3D:look_target"),
@@ -110,6 +138,11 @@ fn round_trip(kind: &str) {
         text.lines()
             .any(|l| l.contains("/world/points/generated") && l.contains("Points3D:positions")),
         "the generated points are an entity of their own"
+    );
+    assert!(
+        text.lines()
+            .any(|l| l.contains("/world/camera/provenance") && l.contains("Image")),
+        "the provenance picture is logged"
     );
 }
 

@@ -88,7 +88,7 @@ fn an_image_only_log_is_matched_into_disparity_close_to_the_truth_raw_png_jpeg_a
         assert_eq!(c["stamps"], d["stamps"], "{case}");
         assert!(c["max_value"][0].as_f64().unwrap() <= 1.0);
         let p = &t["/depthfill/points"];
-        assert_eq!(p["fields"][4], serde_json::json!(["rgb", 16, 7]), "{case}");
+        assert_eq!(p["fields"][5], serde_json::json!(["rgb", 16, 7]), "{case}");
         assert!(p["distinct_rgb"][0].as_u64().unwrap() > 10, "{case}: {p}");
     }
 }

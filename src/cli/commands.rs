@@ -1,6 +1,7 @@
 //! The commands: each turns its arguments into library calls and reports the result.
 
 use super::*;
+use depthfill::pose::PoseSource;
 
 fn load_calib(p: &Option<PathBuf>) -> Result<Option<StereoCamera>> {
     p.as_ref()
@@ -52,10 +53,16 @@ pub(super) fn cmd_run(a: Box<RunArgs>) -> Result<ExitCode> {
             calib: load_calib(&a.common.calib)?,
             png_scale: PngScale::from(a.common.png_scale),
             mask_labels: a.common.mask_labels.clone(),
+            read_poses: a.pose_source != PoseSource::None && a.pose_source != PoseSource::Icp,
         },
         inpainter: a.common.inpainter.build()?,
         matcher: a.matcher.config_for_any_width(),
         fill_invalid: a.common.fill_invalid,
+        fusion: depthfill::fusion::FusionConfig {
+            window: a.fusion_window as usize,
+            pose_source: a.pose_source,
+            ..Default::default()
+        },
         mesh: a.mesh.into(),
         mesh_config: MeshConfig {
             max_depth: a.common.max_depth,
@@ -498,6 +505,7 @@ pub(super) fn cmd_synth(a: SynthArgs) -> Result<ExitCode> {
         input: a.input.into(),
         images: a.images,
         look: a.look.into(),
+        motion: a.motion,
         ..SynthConfig::default()
     };
     let seq = Sequence::new(cfg)?;
@@ -558,6 +566,7 @@ pub(super) fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
         inpainter: a.inpainter.build()?,
         matcher: Default::default(),
         fill_invalid: false,
+        fusion: Default::default(),
         mesh: MeshMode::Adaptive,
         mesh_config: MeshConfig::default(),
         rerun: Some(RerunTarget::File(a.dir.join("demo.rrd"))),
@@ -815,6 +824,25 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             rows.insert(m.name(), serde_json::to_value(f)?);
         }
         json.insert(name.clone(), serde_json::Value::Object(rows));
+    }
+    if a.fusion_scenes > 0 {
+        use depthfill::eval::fusion as ef;
+        let cfg = ef::FusionEvalConfig {
+            split: a.split.into(),
+            scenes: a.fusion_scenes,
+            frames: a.fusion_frames,
+            width: a.fusion_width,
+            height: a.fusion_height,
+            fusion: depthfill::fusion::FusionConfig {
+                window: a.fusion_window,
+                pose_source: a.pose_source,
+                ..Default::default()
+            },
+        };
+        let inpainter = methods.first().context("--methods names no inpainter")?;
+        let e = ef::evaluate(&cfg, inpainter.as_ref())?;
+        md += &ef::markdown(&e);
+        json.insert("fusion".into(), serde_json::to_value(&e)?);
     }
     std::fs::write(
         a.out.join("results.json"),

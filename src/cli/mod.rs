@@ -262,6 +262,23 @@ struct EvalArgs {
     holdout: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Temporal fusion on synth sequences with varied camera motion (split as --split):
+    /// share and error of the pixels filled from other frames, hole MAE of fusion then the
+    /// first --methods inpainter against that inpainter alone, ICP's pose error against the
+    /// exact poses. 0 sequences: not run.
+    #[arg(long, default_value_t = 0)]
+    fusion_scenes: usize,
+    #[arg(long, default_value_t = 30)]
+    fusion_frames: usize,
+    #[arg(long, default_value_t = 1242)]
+    fusion_width: usize,
+    #[arg(long, default_value_t = 375)]
+    fusion_height: usize,
+    #[arg(long, default_value_t = 10)]
+    fusion_window: usize,
+    /// Ego-motion of the fusion runs (as `run --pose-source`).
+    #[arg(long, value_enum, default_value = "auto")]
+    pose_source: depthfill::pose::PoseSource,
 }
 
 #[derive(Args)]
@@ -366,6 +383,10 @@ struct SynthArgs {
     /// contrast, heavy sensor noise: a domain no shipped model was trained on).
     #[arg(long, value_enum, default_value = "day")]
     look: LookArg,
+    /// Camera motion: `straight` (level, constant speed: the datasets' motion) or `varied`
+    /// (weaving heading, pitch and roll, changing speed). The exact pose goes on `/tf`.
+    #[arg(long, value_enum, default_value = "straight")]
+    motion: depthfill::synth::Motion,
 }
 
 #[derive(Args)]
@@ -489,6 +510,16 @@ struct RunArgs {
     /// 500ms); masks recorded later than this after their frame are not paired.
     #[arg(long, default_value = "2s", value_parser = parse_duration_ns)]
     pair_window: u64,
+    /// Temporal fusion: hole pixels are first filled from what the K frames before and after
+    /// measured, where they agree; only the rest is inpainted. Outputs are delayed by K
+    /// frames; 0 turns fusion off.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u16).range(0..=60))]
+    fusion_window: u16,
+    /// Where the ego-motion for fusion comes from: `auto` (the log's /tf, else odometry,
+    /// else a PoseStamped topic, else ICP), `tf`, `odom`, `icp`, or `none` (no fusion). Log
+    /// poses are checked against ICP and set aside, with a warning, when they disagree.
+    #[arg(long, value_enum, default_value = "auto")]
+    pose_source: depthfill::pose::PoseSource,
     /// Exit 0 even when frames of a log with a mask topic got no mask (segmentation at a
     /// lower rate than disparity); they are written unfilled and counted either way.
     #[arg(long)]

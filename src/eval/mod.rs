@@ -2,6 +2,7 @@
 //! and datasets, into JSON and a Markdown table.
 
 pub mod figures;
+pub mod fusion;
 pub mod kitti;
 pub mod metrics;
 pub mod stereo;

@@ -8,8 +8,10 @@ use crate::disparity::{Disparity, Mask};
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Cloud {
     pub points: Vec<[f32; 3]>,
-    /// 1 = the point's disparity came from inpainting, 0 = measured.
+    /// 1 = the point's disparity did not come from this frame's measurement, 0 = measured.
     pub filled: Vec<u8>,
+    /// Provenance per point (`frame::source`): measured, fused from other frames, generated.
+    pub source: Vec<u8>,
     /// Row-major pixel index of each point.
     pub pixels: Vec<u32>,
 }
@@ -23,6 +25,14 @@ impl Cloud {
     }
     pub fn filled_count(&self) -> usize {
         self.filled.iter().filter(|f| **f != 0).count()
+    }
+    /// Marks the points of `fused` pixels as fused from other frames.
+    pub fn mark_fused(&mut self, fused: &Mask) {
+        for (s, &px) in self.source.iter_mut().zip(&self.pixels) {
+            if fused.data[px as usize] != 0 {
+                *s = crate::frame::source::FUSED;
+            }
+        }
     }
 }
 
@@ -47,6 +57,7 @@ pub fn reproject(
     let n = d.valid_count();
     cloud.points.reserve(n);
     cloud.filled.reserve(n);
+    cloud.source.reserve(n);
     cloud.pixels.reserve(n);
     for v in 0..h {
         let by = ((v as f64 - cam.cy) / cam.fy) as f32;
@@ -62,9 +73,9 @@ pub fn reproject(
             }
             let i = v * w + u;
             cloud.points.push([ax[u] * z, by * z, z]);
-            cloud
-                .filled
-                .push(filled.map_or(0, |m| (m.data[i] != 0) as u8));
+            let fl = filled.map_or(0, |m| (m.data[i] != 0) as u8);
+            cloud.filled.push(fl);
+            cloud.source.push(fl * crate::frame::source::GENERATED);
             cloud.pixels.push(i as u32);
         }
     }

@@ -46,6 +46,8 @@ pub struct AssemblerConfig {
     pub stereo: bool,
     /// Take the images as rectified whatever their CameraInfo's D and R say.
     pub assume_rectified: bool,
+    /// Decode `/tf`, odometry and pose topics and hand their samples on with the frames.
+    pub read_poses: bool,
 }
 
 impl Default for AssemblerConfig {
@@ -59,6 +61,7 @@ impl Default for AssemblerConfig {
             mask_labels: Vec::new(),
             stereo: false,
             assume_rectified: false,
+            read_poses: true,
         }
     }
 }
@@ -70,6 +73,7 @@ enum Role {
     CameraInfo,
     Left,
     Right,
+    Pose,
 }
 
 /// What the assembler hands on: a frame, or a frame (or message) that had to be skipped.
@@ -319,6 +323,9 @@ pub struct Assembler {
     warned_full: bool,
     next_index: u64,
     out: VecDeque<Event>,
+    /// Pose samples read since the last frame was released.
+    poses: Vec<crate::pose::PoseSample>,
+    warned_poses: bool,
 }
 
 impl Assembler {
@@ -455,6 +462,8 @@ impl Assembler {
             warned_full: false,
             next_index: 0,
             out: VecDeque::new(),
+            poses: Vec::new(),
+            warned_poses: false,
         })
     }
 
@@ -489,6 +498,11 @@ impl Assembler {
             Some(Role::Right)
         } else if Some(t) == self.mask_topic.as_deref() {
             Some(Role::Mask)
+        } else if self.cfg.read_poses
+            && info.message_encoding == "cdr"
+            && crate::pose::is_pose_schema(&info.schema_name)
+        {
+            Some(Role::Pose)
         } else if is_camera_schema(&info.schema_name)
             && (self.cfg.topics.camera_info.is_empty()
                 || self.cfg.topics.camera_info.iter().any(|c| c == t))
@@ -522,6 +536,10 @@ impl Assembler {
             .as_ref()
             .map(|s| s.name.as_str())
             .unwrap_or("");
+        if role == Role::Pose {
+            self.on_pose(msg, topic, schema);
+            return;
+        }
         if role != Role::CameraInfo && msg.log_time > self.newest_log_time {
             // What the window has passed by now goes first: a message later than the window
             // pairs with nothing older.
@@ -534,6 +552,7 @@ impl Assembler {
             Role::CameraInfo => self.on_camera(msg, topic, encoding, schema),
             Role::Left => self.on_left(msg, topic, encoding, schema),
             Role::Right => self.on_right(msg, topic, encoding, schema),
+            Role::Pose => Ok(()),
         };
         if let Err((reason, error)) = result {
             self.out.push_back(Event::Skipped { reason, error });
@@ -728,6 +747,35 @@ impl Assembler {
             Some(&mut p.mask)
         });
         Ok(())
+    }
+
+    /// Pose samples wait for the next frame; a log that sends very many before any frame
+    /// keeps the newest (static transforms always).
+    fn on_pose(&mut self, msg: &mcap::Message, topic: &str, schema: &str) {
+        const MAX_WAITING: usize = 100_000;
+        match crate::pose::decode_samples(schema, topic, &msg.data) {
+            Ok(samples) => self.poses.extend(samples),
+            Err(e) => self.out.push_back(Event::Skipped {
+                reason: SkipReason::UndecodablePose,
+                error: Error::message(topic, msg.log_time, e),
+            }),
+        }
+        if self.poses.len() > MAX_WAITING {
+            if !self.warned_poses {
+                self.warned_poses = true;
+                tracing::warn!(
+                    "{topic}: more than {MAX_WAITING} pose samples before a frame; the oldest \
+                     moving ones are dropped"
+                );
+            }
+            let excess = self.poses.len() - MAX_WAITING / 2;
+            let mut dropped = 0;
+            self.poses.retain(|s| {
+                let keep = s.kind == crate::pose::SampleKind::TfStatic || dropped >= excess;
+                dropped += (!keep) as usize;
+                keep
+            });
+        }
     }
 
     fn on_camera(
@@ -1009,6 +1057,9 @@ impl Assembler {
             camera,
             images,
             confidence: None,
+            poses: std::mem::take(&mut self.poses),
+            fused: None,
+            pose: None,
         })
     }
 

@@ -137,6 +137,71 @@ pub struct PointCloud2<'a> {
     pub is_dense: bool,
 }
 
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Vector3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
+}
+
+impl Default for Quaternion {
+    fn default() -> Self {
+        Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }
+    }
+}
+
+/// `geometry_msgs/msg/Transform`; `geometry_msgs/msg/Pose` has the same layout (a point and
+/// a quaternion), so both decode as this.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Transform {
+    pub translation: Vector3,
+    pub rotation: Quaternion,
+}
+
+/// `geometry_msgs/msg/TransformStamped`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TransformStamped {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub transform: Transform,
+}
+
+/// `tf2_msgs/msg/TFMessage`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TfMessage {
+    pub transforms: Vec<TransformStamped>,
+}
+
+/// `geometry_msgs/msg/PoseStamped`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PoseStamped {
+    pub header: Header,
+    pub pose: Transform,
+}
+
+/// The leading fields of `nav_msgs/msg/Odometry`: header, child frame and the pose. The
+/// covariances and the twist that follow are not read (CDR is read front to back, so a
+/// prefix decodes on its own).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OdometryPose {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub pose: Transform,
+}
+
 /// Decodes a CDR payload (4-byte encapsulation header, then the body), either byte order.
 pub fn decode<'a, T: Deserialize<'a>>(data: &'a [u8]) -> Result<T, String> {
     if data.len() < 4 {
@@ -184,6 +249,9 @@ pub const COMPRESSED_IMAGE_NAME: &str = "sensor_msgs/msg/CompressedImage";
 pub const DISPARITY_NAME: &str = "stereo_msgs/msg/DisparityImage";
 pub const CAMERA_INFO_NAME: &str = "sensor_msgs/msg/CameraInfo";
 pub const POINTCLOUD2_NAME: &str = "sensor_msgs/msg/PointCloud2";
+pub const TF_NAME: &str = "tf2_msgs/msg/TFMessage";
+pub const ODOMETRY_NAME: &str = "nav_msgs/msg/Odometry";
+pub const POSE_STAMPED_NAME: &str = "geometry_msgs/msg/PoseStamped";
 
 pub fn image_schema() -> String {
     format!("{IMAGE_BODY}{SEP}{HEADER_DEPS}{SEP}{TIME_DEF}")
@@ -216,6 +284,16 @@ pub fn pointcloud2_schema() -> String {
     )
 }
 
+pub fn tf_schema() -> String {
+    format!(
+        "geometry_msgs/TransformStamped[] transforms\n{SEP}MSG: geometry_msgs/TransformStamped\n\
+         std_msgs/Header header\nstring child_frame_id\nTransform transform\n{SEP}{HEADER_DEPS}\
+         {SEP}{TIME_DEF}{SEP}MSG: geometry_msgs/Transform\nVector3 translation\nQuaternion rotation\n\
+         {SEP}MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n{SEP}\
+         MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"
+    )
+}
+
 /// The `ros2msg` schema text of a message type this crate writes.
 pub fn schema_text(name: &str) -> Option<String> {
     Some(match name {
@@ -223,6 +301,7 @@ pub fn schema_text(name: &str) -> Option<String> {
         DISPARITY_NAME => disparity_schema(),
         CAMERA_INFO_NAME => camera_info_schema(),
         POINTCLOUD2_NAME => pointcloud2_schema(),
+        TF_NAME => tf_schema(),
         _ => return None,
     })
 }

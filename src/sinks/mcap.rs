@@ -1,7 +1,8 @@
-//! Output MCAP: densified `sensor_msgs/msg/PointCloud2` (x, y, z float32 + `filled` uint8,
-//! and `rgb` when the frame came from camera images), the inpainted
-//! `stereo_msgs/msg/DisparityImage`, the left `CameraInfo` and, for matched frames, the
-//! matcher's confidence, on the input's stamps, zstd-compressed chunks.
+//! Output MCAP: densified `sensor_msgs/msg/PointCloud2` (x, y, z float32, `filled` and
+//! `source` uint8, and `rgb` when the frame came from camera images), the inpainted
+//! `stereo_msgs/msg/DisparityImage` with its provenance image, the left `CameraInfo`, the
+//! camera poses used for fusion on `/tf` and, for matched frames, the matcher's confidence,
+//! on the input's stamps, zstd-compressed chunks.
 
 use std::path::Path;
 
@@ -19,15 +20,21 @@ pub struct McapSink {
     /// `<prefix>/confidence`, made when the first matched frame comes (so logs with
     /// disparity get the same output as ever).
     confidence: Option<u16>,
+    provenance: u16,
+    /// `/tf`, made when the first frame with a pose comes.
+    tf: Option<u16>,
 }
 
-/// Point layout: x, y, z float32 at 0, 4, 8; filled uint8 at 12; 16 bytes per point.
+/// Point layout: x, y, z float32 at 0, 4, 8; filled uint8 at 12 (1 = not measured in this
+/// frame); source uint8 at 13 (`frame::source`: 0 measured, 1 from other frames, 2
+/// generated); 16 bytes per point.
 pub const POINT_STEP: usize = 16;
 /// With colour: `rgb` at 16, a float32 whose bits are 0x00RRGGBB (the PCL / RViz packing).
 pub const POINT_STEP_RGB: usize = 20;
 
 impl McapSink {
-    /// Topics are `<prefix>/points`, `<prefix>/disparity`, `<prefix>/camera_info`.
+    /// Topics are `<prefix>/points`, `<prefix>/disparity`, `<prefix>/provenance`,
+    /// `<prefix>/camera_info`, and `/tf`.
     pub fn create(path: &Path, prefix: &str, compression: ChunkCompression) -> Result<Self> {
         let mut writer = Ros2Writer::create_with(
             path,
@@ -36,6 +43,7 @@ impl McapSink {
         )?;
         let points = writer.channel(ros2::POINTCLOUD2_NAME, &format!("{prefix}/points"))?;
         let disparity = writer.channel(ros2::DISPARITY_NAME, &format!("{prefix}/disparity"))?;
+        let provenance = writer.channel(ros2::IMAGE_NAME, &format!("{prefix}/provenance"))?;
         let camera_info =
             writer.channel(ros2::CAMERA_INFO_NAME, &format!("{prefix}/camera_info"))?;
         Ok(McapSink {
@@ -45,6 +53,8 @@ impl McapSink {
             camera_info,
             prefix: prefix.to_string(),
             confidence: None,
+            provenance,
+            tf: None,
         })
     }
 }
@@ -59,6 +69,7 @@ pub fn point_cloud_bytes(p: &Processed) -> Vec<u8> {
     let mut data = vec![0u8; p.cloud.len() * step];
     for (k, (pt, fl)) in p.cloud.points.iter().zip(&p.cloud.filled).enumerate() {
         let o = k * step;
+        data[o + 13] = p.cloud.source[k];
         data[o..o + 4].copy_from_slice(&pt[0].to_le_bytes());
         data[o + 4..o + 8].copy_from_slice(&pt[1].to_le_bytes());
         data[o + 8..o + 12].copy_from_slice(&pt[2].to_le_bytes());
@@ -92,6 +103,7 @@ impl Sink for McapSink {
             field("y", 4, ros2::POINT_FIELD_FLOAT32),
             field("z", 8, ros2::POINT_FIELD_FLOAT32),
             field("filled", 12, ros2::POINT_FIELD_UINT8),
+            field("source", 13, ros2::POINT_FIELD_UINT8),
         ];
         if colours.is_some() {
             fields.push(field("rgb", 16, ros2::POINT_FIELD_FLOAT32));
@@ -120,6 +132,35 @@ impl Sink for McapSink {
         let disp = ros2::disparity_message(header.clone(), d, &bytes, &f.camera);
         let msg = ros2::encode_with_capacity(&disp, bytes.len() + 256);
         self.writer.write(self.disparity, f.log_time, &msg)?;
+        let prov = super::provenance(&p.filled);
+        let img = ros2::Image {
+            header: header.clone(),
+            height: d.height as u32,
+            width: d.width as u32,
+            encoding: "mono8".into(),
+            is_bigendian: 0,
+            step: d.width as u32,
+            data: &prov,
+        };
+        let msg = ros2::encode_with_capacity(&img, prov.len() + 128);
+        self.writer.write(self.provenance, f.log_time, &msg)?;
+        if let Some(pose) = &f.pose {
+            let ch = match self.tf {
+                Some(ch) => ch,
+                None => *self.tf.insert(self.writer.channel(ros2::TF_NAME, "/tf")?),
+            };
+            let tf = ros2::TfMessage {
+                transforms: vec![ros2::TransformStamped {
+                    header: Header {
+                        stamp: header.stamp,
+                        frame_id: pose.root.clone(),
+                    },
+                    child_frame_id: f.frame_id.clone(),
+                    transform: crate::pose::transform_of(&pose.transform),
+                }],
+            };
+            self.writer.write(ch, f.log_time, &ros2::encode(&tf))?;
+        }
         if let Some(c) = &f.confidence {
             let ch = match self.confidence {
                 Some(ch) => ch,

@@ -35,3 +35,26 @@ pub fn point_colours(filled: &FilledFrame, cloud: &Cloud) -> Option<Vec<[u8; 3]>
     };
     Some(cloud.pixels.iter().map(|&i| at(i as usize)).collect())
 }
+
+/// The provenance image of a filled frame (`frame::source` codes; `NONE` where the output
+/// has no value).
+pub fn provenance(f: &FilledFrame) -> Vec<u8> {
+    use crate::frame::source;
+    f.filled
+        .data
+        .iter()
+        .zip(&f.filled_px.data)
+        .zip(&f.fused_px.data)
+        .map(|((&d, &filled), &fused)| {
+            if d <= 0.0 {
+                source::NONE
+            } else if fused != 0 {
+                source::FUSED
+            } else if filled != 0 {
+                source::GENERATED
+            } else {
+                source::MEASURED
+            }
+        })
+        .collect()
+}

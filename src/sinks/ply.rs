@@ -1,5 +1,5 @@
-//! Binary little-endian PLY point clouds (x, y, z float, filled uchar, and red, green, blue
-//! uchar for frames matched from camera images) and meshes.
+//! Binary little-endian PLY point clouds (x, y, z float, filled and source uchar, and red,
+//! green, blue uchar for frames matched from camera images) and meshes.
 
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -27,7 +27,7 @@ pub fn write_cloud(path: &Path, c: &Cloud, colours: Option<&[[u8; 3]]>) -> Resul
         f,
         "ply\nformat binary_little_endian 1.0\ncomment depthfill point cloud (camera optical frame, metres)\n\
          element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
-         property uchar filled\n{rgb}end_header\n",
+         property uchar filled\nproperty uchar source\n{rgb}end_header\n",
         c.len()
     )
     .map_err(io)?;
@@ -35,7 +35,7 @@ pub fn write_cloud(path: &Path, c: &Cloud, colours: Option<&[[u8; 3]]>) -> Resul
         for v in p {
             f.write_all(&v.to_le_bytes()).map_err(io)?;
         }
-        f.write_all(&[*fl]).map_err(io)?;
+        f.write_all(&[*fl, c.source[k]]).map_err(io)?;
         if let Some(cs) = colours {
             f.write_all(&cs[k]).map_err(io)?;
         }

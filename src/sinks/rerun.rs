@@ -13,6 +13,9 @@
 //! world/camera/normals       surface normals of the filled disparity (RGB)
 //! world/points/measured      measured points in the camera's colours (frames matched from
 //!                            camera images; they replace the back-projected depth in 3-D)
+//! world/camera/provenance    where each output pixel came from: measured (grey), other
+//!                            frames (cyan), generated (magenta)
+//! world/points/fused         points filled from other frames (cyan)
 //! world/points/generated     inpainted points (magenta)
 //! world/mesh                 triangulated surface, generated vertices magenta
 //! ```
@@ -170,6 +173,11 @@ fn send_layout(rec: &RecordingStream, camera_image: bool) -> Result<()> {
         pictures.extend([
             picture(2, "input depth and obstacle mask", &["depth/input", "mask"])?,
             picture(3, "filled depth", &["depth/filled"])?,
+            picture(
+                8,
+                "provenance: measured grey, other frames cyan, generated magenta",
+                &["provenance"],
+            )?,
             picture(4, "surface normals of the filled disparity", &["normals"])?,
         ]);
         let column = container(5, ContainerKind::Vertical, pictures)?;
@@ -203,6 +211,8 @@ const LAYOUT_ID_BASE: u128 = 0xd3f7_0000_0000_4000_8000_0000_0000_0000;
 const NORMALS_VIEW_GAIN: f32 = 8.0;
 /// Generated (inpainted) points: one fixed colour, apart from the depth colour map.
 const GENERATED_COLOR: [u8; 3] = [255, 0, 200];
+const FUSED_COLOR: [u8; 3] = [0, 200, 255];
+const MEASURED_GREY: [u8; 3] = [150, 150, 150];
 
 fn rerr(e: impl std::fmt::Display) -> Error {
     Error::Rerun(e.to_string())
@@ -223,7 +233,7 @@ fn logged_bytes(p: &Processed) -> usize {
         .images
         .as_ref()
         .map_or(0, |_| px * 3 + p.cloud.len() * 16);
-    px * (4 + 4 + 1 + 3) + p.cloud.filled_count() * 12 + mesh + matched
+    px * (4 + 4 + 1 + 3 + 3) + p.cloud.filled_count() * 12 + mesh + matched
 }
 
 impl RerunSink {
@@ -512,9 +522,37 @@ impl Sink for RerunSink {
         )
         .map_err(rerr)?;
 
+        let prov: Vec<u8> = super::provenance(&p.filled)
+            .iter()
+            .flat_map(|&s| match s {
+                crate::frame::source::MEASURED => MEASURED_GREY,
+                crate::frame::source::FUSED => FUSED_COLOR,
+                crate::frame::source::GENERATED => GENERATED_COLOR,
+                _ => [0, 0, 0],
+            })
+            .collect();
+        rec.log(
+            "world/camera/provenance",
+            &rerun::Image::from_rgb24(prov, [w as u32, h as u32]),
+        )
+        .map_err(rerr)?;
+
         let c = &p.cloud;
-        let generated = c.points.iter().zip(&c.filled).filter(|(_, f)| **f != 0);
-        let generated = generated.map(|(pt, _)| *pt);
+        let of = |code: u8| {
+            c.points
+                .iter()
+                .zip(&c.source)
+                .filter(move |(_, s)| **s == code)
+                .map(|(pt, _)| *pt)
+        };
+        let generated = of(crate::frame::source::GENERATED);
+        rec.log(
+            "world/points/fused",
+            &rerun::Points3D::new(of(crate::frame::source::FUSED))
+                .with_colors([FUSED_COLOR])
+                .with_radii([-2.0f32]),
+        )
+        .map_err(rerr)?;
         // Matched frames: the measured points in the camera's colours.
         if let Some(cs) = &p.colours {
             let measured = c

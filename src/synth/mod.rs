@@ -52,6 +52,19 @@ pub enum SynthInput {
     Matcher,
 }
 
+/// How the synth camera moves along the street.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Motion {
+    /// Straight down the lane at constant speed, level (the datasets' motion).
+    #[default]
+    Straight,
+    /// The ego path weaves across its lane as through curves (heading within about ±5°), the
+    /// camera pitches and rolls as over grade changes (about ±1°) and bobs, and the speed
+    /// varies by ±25 %: non-trivial 6-DoF ego-motion, for pose estimation and fusion.
+    Varied,
+}
+
 #[derive(Clone, Debug)]
 pub struct SynthConfig {
     pub width: usize,
@@ -74,6 +87,7 @@ pub struct SynthConfig {
     pub images: bool,
     /// The rendered images' look.
     pub look: texture::Look,
+    pub motion: Motion,
 }
 
 impl Default for SynthConfig {
@@ -91,6 +105,7 @@ impl Default for SynthConfig {
             input: SynthInput::Noise,
             images: false,
             look: texture::Look::Day,
+            motion: Motion::Straight,
         }
     }
 }
@@ -137,7 +152,13 @@ impl Sequence {
                 "synth: fps must be positive and speed non-negative".into(),
             ));
         }
-        let length = cfg.frames as f32 * cfg.speed / cfg.fps + 60.0;
+        // Varied motion drives up to 25 % faster.
+        let reach = if cfg.motion == Motion::Varied {
+            1.3
+        } else {
+            1.0
+        };
+        let length = cfg.frames as f32 * cfg.speed * reach / cfg.fps + 60.0;
         let scene = scene::generate(cfg.seed, length);
         let camera = StereoCamera::cityscapes_like(cfg.width, cfg.height);
         let style = texture::Style::of(cfg.look, &mut render::frame_rng(cfg.seed, u64::MAX));
@@ -152,13 +173,39 @@ impl Sequence {
     pub fn pose(&self, i: usize) -> render::Pose {
         let t = i as f32 / self.cfg.fps;
         let s = &self.scene;
-        render::Pose {
+        let straight = render::Pose {
             origin: [
                 s.camera_x,
                 s.ground.road_y(s.camera_x) + s.camera_height,
                 t * self.cfg.speed,
             ],
             pitch: s.camera_pitch,
+            yaw: 0.0,
+            roll: 0.0,
+        };
+        if self.cfg.motion == Motion::Straight {
+            return straight;
+        }
+        // Phases from the scene seed, so a sequence's path is reproducible.
+        let mut rng = render::frame_rng(self.cfg.seed, u64::MAX - 1);
+        let ph: [f32; 5] = std::array::from_fn(|_| rng.random_range(0.0..std::f32::consts::TAU));
+        use std::f32::consts::TAU;
+        // Speed v(t) = v0·(1 + 0.25·sin(ωt + φ)); distance is its integral.
+        let (w_v, v0) = (TAU / 7.0, self.cfg.speed);
+        let dist = v0 * (t - 0.25 / w_v * ((w_v * t + ph[0]).cos() - ph[0].cos()));
+        // Lane weave: x = x0 + A·sin(k·s + φ), heading atan(dx/ds).
+        let (a, k) = (0.8f32, TAU / 60.0);
+        let x = s.camera_x + a * ((k * dist + ph[1]).sin() - ph[1].sin());
+        let yaw = (a * k * (k * dist + ph[1]).cos()).atan();
+        let g = TAU / 45.0;
+        let pitch = s.camera_pitch + 0.02 * (g * dist + ph[2]).sin();
+        let roll = 0.01 * (g * 0.7 * dist + ph[3]).sin();
+        let bob = 0.05 * (g * dist + ph[4]).sin();
+        render::Pose {
+            origin: [x, s.ground.road_y(x) + s.camera_height + bob, dist],
+            pitch,
+            yaw,
+            roll,
         }
     }
 
@@ -261,6 +308,43 @@ pub const TOPIC_LEFT_INFO: &str = "/stereo/left/camera_info";
 pub const TOPIC_RIGHT_INFO: &str = "/stereo/right/camera_info";
 pub const TOPIC_LEFT_IMAGE: &str = "/stereo/left/image_rect";
 pub const TOPIC_RIGHT_IMAGE: &str = "/stereo/right/image_rect";
+pub const TOPIC_TF: &str = "/tf";
+pub const TOPIC_TF_STATIC: &str = "/tf_static";
+/// Frames of the synth transform tree: `map` → `base_link` (moving) → the camera (fixed).
+pub const FRAME_MAP: &str = "map";
+pub const FRAME_BASE: &str = "base_link";
+pub const FRAME_CAMERA: &str = "stereo_left_optical";
+
+/// The camera mount: `base_link` (x forward, y left, z up, on the road below the camera) →
+/// the optical frame, at the scene's camera height and pitch.
+pub fn camera_mount(scene: &scene::Scene) -> nalgebra::Isometry3<f64> {
+    let level = render::Pose {
+        origin: [0.0, scene.camera_height, 0.0],
+        pitch: scene.camera_pitch,
+        ..render::Pose::default()
+    };
+    level.to_map()
+}
+
+impl Sequence {
+    /// The exact camera (optical frame) → `map` pose of frame `i`.
+    pub fn camera_in_map(&self, i: usize) -> nalgebra::Isometry3<f64> {
+        self.pose(i).to_map()
+    }
+}
+
+fn tf_message(stamp_ns: u64, parent: &str, child: &str, t: &nalgebra::Isometry3<f64>) -> Vec<u8> {
+    ros2::encode(&ros2::TfMessage {
+        transforms: vec![ros2::TransformStamped {
+            header: Header {
+                stamp: Time::from_nanos(stamp_ns),
+                frame_id: parent.into(),
+            },
+            child_frame_id: child.into(),
+            transform: crate::pose::transform_of(t),
+        }],
+    })
+}
 
 /// Writes a ROS 2 MCAP log of the sequence (frames rendered in parallel batches).
 pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) -> Result<()> {
@@ -274,6 +358,14 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
     let ch_gt = w.channel(ros2::IMAGE_NAME, TOPIC_GROUND_TRUTH)?;
     let ch_left = w.channel(ros2::CAMERA_INFO_NAME, TOPIC_LEFT_INFO)?;
     let ch_right = w.channel(ros2::CAMERA_INFO_NAME, TOPIC_RIGHT_INFO)?;
+    let ch_tf = w.channel(ros2::TF_NAME, TOPIC_TF)?;
+    let ch_tf_static = w.channel(ros2::TF_NAME, TOPIC_TF_STATIC)?;
+    let mount = camera_mount(&seq.scene);
+    w.write(
+        ch_tf_static,
+        START_NS,
+        &tf_message(START_NS, FRAME_BASE, FRAME_CAMERA, &mount),
+    )?;
     let ch_images = if seq.cfg.images || seq.cfg.input == SynthInput::Matcher {
         Some((
             w.channel(ros2::IMAGE_NAME, TOPIC_LEFT_IMAGE)?,
@@ -286,8 +378,15 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
         let f = seq.frame(i);
         let header = Header {
             stamp: Time::from_nanos(f.stamp_ns),
-            frame_id: "stereo_left_optical".into(),
+            frame_id: FRAME_CAMERA.into(),
         };
+        // The vehicle's exact pose, published before the frame as a driver's would be.
+        let base = seq.camera_in_map(i) * mount.inverse();
+        w.write(
+            ch_tf,
+            f.stamp_ns,
+            &tf_message(f.stamp_ns, FRAME_MAP, FRAME_BASE, &base),
+        )?;
         let (wd, ht) = (f.disparity.width as u32, f.disparity.height as u32);
         let image = |enc: &str, step: u32, data: &'_ [u8]| -> Vec<u8> {
             ros2::encode(&ros2::Image {

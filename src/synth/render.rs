@@ -10,31 +10,64 @@ use super::texture::{self, Style, Surface};
 use crate::calib::StereoCamera;
 use crate::stereo::Grey;
 
-/// Camera pose: position in the world and downward pitch (radians).
-#[derive(Clone, Copy, Debug)]
+/// Camera pose: position in the world, downward pitch, heading (yaw, positive to the right,
+/// +x) and roll (radians). Applied to an optical-frame vector in the order roll, pitch, yaw;
+/// with yaw and roll zero the arithmetic is that of a pitched camera alone, bit for bit.
+#[derive(Clone, Copy, Debug, Default)]
 pub struct Pose {
     pub origin: V3,
     pub pitch: f32,
+    pub yaw: f32,
+    pub roll: f32,
 }
 
 impl Pose {
+    /// Optical-frame vector (x right, y down, z forward) → world vector.
+    #[inline]
+    pub fn rotate(&self, v: V3) -> V3 {
+        let (sr, cr) = self.roll.sin_cos();
+        let (x, y) = (v[0] * cr - v[1] * sr, v[0] * sr + v[1] * cr);
+        let (s, c) = self.pitch.sin_cos();
+        let (wy, wz) = (-y * c - v[2] * s, -y * s + v[2] * c);
+        let (sy, cy) = self.yaw.sin_cos();
+        [x * cy + wz * sy, wy, -x * sy + wz * cy]
+    }
     /// World direction of the camera-frame ray (a, b, 1); the ray parameter is then the depth Z.
     #[inline]
     fn dir(&self, a: f32, b: f32) -> V3 {
-        let (s, c) = self.pitch.sin_cos();
-        [a, -b * c - s, -b * s + c]
+        self.rotate([a, b, 1.0])
     }
     /// World point → camera optical frame (x right, y down, z forward).
     fn to_camera(self, p: V3) -> V3 {
-        let (s, c) = self.pitch.sin_cos();
         let r = [
             p[0] - self.origin[0],
             p[1] - self.origin[1],
             p[2] - self.origin[2],
         ];
-        let y = r[1] * c + r[2] * s;
-        let z = -r[1] * s + r[2] * c;
-        [r[0], -y, z]
+        let (sy, cy) = self.yaw.sin_cos();
+        let (x, z0) = (r[0] * cy - r[2] * sy, r[0] * sy + r[2] * cy);
+        let (s, c) = self.pitch.sin_cos();
+        let y = r[1] * c + z0 * s;
+        let z = -r[1] * s + z0 * c;
+        let (sr, cr) = self.roll.sin_cos();
+        let (ox, oy) = (x, -y);
+        [ox * cr + oy * sr, -ox * sr + oy * cr, z]
+    }
+    /// The camera (optical frame) → ROS `map` frame (x forward = world z, y left = −world
+    /// x, z up = world y) rigid motion. The synth world (x right, y up, z forward) is
+    /// left-handed, so only this composition is a rotation.
+    pub fn to_map(self) -> nalgebra::Isometry3<f64> {
+        let map = |v: V3| nalgebra::Vector3::new(v[2] as f64, -v[0] as f64, v[1] as f64);
+        let m = nalgebra::Matrix3::from_columns(&[
+            map(self.rotate([1.0, 0.0, 0.0])),
+            map(self.rotate([0.0, 1.0, 0.0])),
+            map(self.rotate([0.0, 0.0, 1.0])),
+        ]);
+        let rot = nalgebra::Rotation3::from_matrix_unchecked(m);
+        nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::from(map(self.origin)),
+            nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
+        )
     }
 }
 
@@ -479,8 +512,14 @@ pub fn render_images(
 ) -> (Grey, Grey) {
     let vis = visible(scene, cam, pose, time, width, height);
     let eye = |right: bool| -> Grey {
+        // The right camera sits one baseline along the left camera's x axis.
         let shift = if right { cam.baseline as f32 } else { 0.0 };
-        let origin = [pose.origin[0] + shift, pose.origin[1], pose.origin[2]];
+        let x_axis = pose.rotate([1.0, 0.0, 0.0]);
+        let origin = [
+            pose.origin[0] + shift * x_axis[0],
+            pose.origin[1] + shift * x_axis[1],
+            pose.origin[2] + shift * x_axis[2],
+        ];
         let cx = if right { cam.cx + cam.doffs } else { cam.cx };
         let ax: Vec<f32> = (0..width)
             .map(|u| ((u as f64 - cx) / cam.fx) as f32)

@@ -1,5 +1,6 @@
 """Independent consumer of depthfill's output MCAP: decodes every message with mcap_ros2 and
-prints a JSON summary per topic (stamps, PointCloud2 fields and point counts, filled flags).
+prints a JSON summary per topic (stamps, PointCloud2 fields and point counts, filled flags and
+point sources, mono8 image codes, transform edges).
 
 usage: read_output.py OUT.mcap [TRUTH.f32]
 
@@ -26,8 +27,15 @@ def main():
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for schema, channel, message, msg in reader.iter_decoded_messages():
             t = out.setdefault(channel.topic, {"schema": schema.name, "stamps": [], "log_times": []})
-            t["stamps"].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
             t["log_times"].append(message.log_time)
+            if schema.name == "tf2_msgs/msg/TFMessage":
+                for tr in msg.transforms:
+                    t["stamps"].append(tr.header.stamp.sec * 10**9 + tr.header.stamp.nanosec)
+                    t.setdefault("edges", []).append([tr.header.frame_id, tr.child_frame_id])
+                    q = tr.transform.rotation
+                    t.setdefault("quaternion_norms", []).append(math.sqrt(q.x**2 + q.y**2 + q.z**2 + q.w**2))
+                continue
+            t["stamps"].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
             if schema.name == "sensor_msgs/msg/PointCloud2":
                 t["fields"] = [(fl.name, fl.offset, fl.datatype) for fl in msg.fields]
                 rgb = [fl.offset for fl in msg.fields if fl.name == "rgb"]
@@ -38,6 +46,12 @@ def main():
                 step = msg.point_step
                 filled = sum(msg.data[k * step + 12] for k in range(msg.width))
                 t.setdefault("filled", []).append(filled)
+                src = [fl.offset for fl in msg.fields if fl.name == "source"]
+                if src:
+                    counts = [0, 0, 0]
+                    for k in range(msg.width):
+                        counts[msg.data[k * step + src[0]]] += 1
+                    t.setdefault("sources", []).append(counts)
                 zs = [struct.unpack_from("<f", msg.data, k * step + 8)[0] for k in range(0, msg.width, max(1, msg.width // 50))]
                 t.setdefault("min_z", []).append(min(zs) if zs else None)
                 t.setdefault("max_z", []).append(max(zs) if zs else None)
@@ -58,6 +72,11 @@ def main():
                 vals = struct.unpack_from("<%df" % n, bytes(msg.data))
                 t.setdefault("min_value", []).append(min(vals) if vals else None)
                 t.setdefault("max_value", []).append(max(vals) if vals else None)
+            if schema.name == "sensor_msgs/msg/Image" and msg.encoding == "mono8":
+                codes = {}
+                for b in bytes(msg.data):
+                    codes[b] = codes.get(b, 0) + 1
+                t.setdefault("codes", []).append({str(k): v for k, v in sorted(codes.items())})
             if schema.name == "sensor_msgs/msg/CameraInfo":
                 t.setdefault("p", list(msg.p))
         summary = reader.get_summary()

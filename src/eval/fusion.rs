@@ -1,0 +1,304 @@
+//! Temporal fusion and ego-motion on synth sequences with exact truth: the share of hole
+//! pixels filled from other frames and their error, the hole error of fusion then inpainting
+//! against inpainting alone, and ICP's relative pose error against synth's exact poses.
+
+use std::time::Instant;
+
+use crate::error::Result;
+use crate::frame::Frame;
+use crate::fusion::{Fusion, FusionConfig};
+use crate::inpaint::Inpainter;
+use crate::pose::{self, Iso, PoseSample, PoseSource, SampleKind};
+use crate::synth::{self, Motion, Sequence, Split, SynthConfig};
+
+#[derive(Clone, Debug)]
+pub struct FusionEvalConfig {
+    pub split: Split,
+    pub scenes: usize,
+    pub frames: usize,
+    pub width: usize,
+    pub height: usize,
+    pub fusion: FusionConfig,
+}
+
+/// Hole pixels with truth, and the absolute errors summed over them.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct HoleError {
+    pub pixels: u64,
+    pub mae_px: f64,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct PoseError {
+    pub steps: u64,
+    /// Mean and worst translation error per step, in % of the step's translation.
+    pub translation_pct_mean: f64,
+    pub translation_pct_max: f64,
+    /// Mean and worst rotation error per step, degrees.
+    pub rotation_deg_mean: f64,
+    pub rotation_deg_max: f64,
+    /// Over 10-frame spans: mean translation error (m and % of the distance) and rotation (°).
+    pub drift10_m: f64,
+    pub drift10_pct: f64,
+    pub drift10_deg: f64,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct FusionEval {
+    pub sequences: String,
+    pub inpainter: String,
+    pub window: usize,
+    pub pose_source: PoseSource,
+    /// Hole pixels with truth.
+    pub hole_px: u64,
+    /// Of those, filled from other frames (share) and their error.
+    pub fused_share: f64,
+    pub fused: HoleError,
+    /// All hole pixels (an unfilled one costs its whole disparity): fusion then the
+    /// inpainter, and the inpainter alone.
+    pub fusion_then_inpainter: HoleError,
+    pub inpainter_alone: HoleError,
+    pub ratio: f64,
+    /// ICP ego-motion against the exact poses.
+    pub icp: PoseError,
+    /// Fusion stage time per frame (ego-motion from the log's /tf, ICP check included).
+    pub fusion_ms_per_frame: f64,
+}
+
+/// A synth frame as the pipeline's reader would hand it on, with its /tf samples.
+pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
+    let mut poses = Vec::new();
+    let sample = |kind, topic: &str, parent: &str, child: &str, t: Iso| PoseSample {
+        topic: topic.into(),
+        kind,
+        stamp_ns: f.stamp_ns,
+        parent: parent.into(),
+        child: child.into(),
+        transform: t,
+    };
+    let mount = synth::camera_mount(&seq.scene);
+    if i == 0 {
+        poses.push(sample(
+            SampleKind::TfStatic,
+            synth::TOPIC_TF_STATIC,
+            synth::FRAME_BASE,
+            synth::FRAME_CAMERA,
+            mount,
+        ));
+    }
+    poses.push(sample(
+        SampleKind::Tf,
+        synth::TOPIC_TF,
+        synth::FRAME_MAP,
+        synth::FRAME_BASE,
+        seq.camera_in_map(i) * mount.inverse(),
+    ));
+    Frame {
+        index: i as u64,
+        log_time: f.stamp_ns,
+        stamp: f.stamp_ns,
+        topic: synth::TOPIC_DISPARITY.into(),
+        frame_id: synth::FRAME_CAMERA.into(),
+        disparity: f.disparity,
+        mask: Some(f.mask),
+        mask_expected: true,
+        camera: f.camera,
+        images: None,
+        confidence: None,
+        poses,
+        fused: None,
+        pose: None,
+    }
+}
+
+fn add_error(e: &mut HoleError, filled: &crate::Disparity, truth: &crate::Disparity, px: &[usize]) {
+    for &i in px {
+        let t = truth.data[i];
+        let v = filled.data[i];
+        e.mae_px += if v > 0.0 { (v - t).abs() } else { t } as f64;
+        e.pixels += 1;
+    }
+}
+
+fn finish(e: &mut HoleError) {
+    e.mae_px /= e.pixels.max(1) as f64;
+}
+
+pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<FusionEval> {
+    let mut out = FusionEval {
+        sequences: format!(
+            "synth {} split, {} sequences × {} frames, {}×{}, varied motion, moving and parked \
+             obstacles",
+            cfg.split.name(),
+            cfg.scenes,
+            cfg.frames,
+            cfg.width,
+            cfg.height
+        ),
+        inpainter: inpainter.name(),
+        window: cfg.fusion.window,
+        pose_source: cfg.fusion.pose_source,
+        ..FusionEval::default()
+    };
+    let mut fusion_s = 0.0;
+    let mut pose_err = PoseAcc::default();
+    for k in 0..cfg.scenes {
+        let seq = Sequence::new(SynthConfig {
+            width: cfg.width,
+            height: cfg.height,
+            frames: cfg.frames,
+            seed: cfg.split.seed_offset() + k as u64,
+            motion: Motion::Varied,
+            ..SynthConfig::default()
+        })?;
+        let mut truths = Vec::new();
+        let mut fusion = Fusion::new(cfg.fusion.clone());
+        let mut icp = Fusion::new(FusionConfig {
+            window: 1,
+            pose_source: PoseSource::Icp,
+            ..cfg.fusion.clone()
+        });
+        let mut fused_frames = Vec::new();
+        let mut icp_frames = Vec::new();
+        for i in 0..cfg.frames {
+            let f = seq.frame(i);
+            truths.push(f.ground_truth.clone());
+            let frame = frame_of(&seq, i, f);
+            icp_frames.extend(icp.push(frame.clone()));
+            let t = Instant::now();
+            let r = fusion.push(frame);
+            fusion_s += t.elapsed().as_secs_f64();
+            fused_frames.extend(r);
+        }
+        let t = Instant::now();
+        fused_frames.extend(fusion.finish());
+        fusion_s += t.elapsed().as_secs_f64();
+        icp_frames.extend(icp.finish());
+        let exact: Vec<Iso> = (0..cfg.frames).map(|i| seq.camera_in_map(i)).collect();
+        let est: Vec<Option<Iso>> = icp_frames
+            .iter()
+            .map(|f| f.pose.as_ref().map(|p| p.transform))
+            .collect();
+        pose_err.add(&exact, &est);
+        for frame in fused_frames {
+            let i = frame.index as usize;
+            let truth = &truths[i];
+            let mask = frame.mask.clone().expect("synth frames have masks");
+            let px: Vec<usize> = (0..mask.data.len())
+                .filter(|&p| mask.data[p] != 0 && truth.data[p] > 0.0)
+                .collect();
+            out.hole_px += px.len() as u64;
+            if let Some(fz) = &frame.fused {
+                let fpx: Vec<usize> = px.iter().copied().filter(|&p| fz.data[p] > 0.0).collect();
+                add_error(&mut out.fused, fz, truth, &fpx);
+            }
+            let mut alone = frame.clone();
+            alone.fused = None;
+            let with = crate::pipeline::fill_frame(inpainter, frame, false)?;
+            add_error(&mut out.fusion_then_inpainter, &with.filled, truth, &px);
+            let without = crate::pipeline::fill_frame(inpainter, alone, false)?;
+            add_error(&mut out.inpainter_alone, &without.filled, truth, &px);
+        }
+    }
+    out.fused_share = out.fused.pixels as f64 / out.hole_px.max(1) as f64;
+    finish(&mut out.fused);
+    finish(&mut out.fusion_then_inpainter);
+    finish(&mut out.inpainter_alone);
+    out.ratio = out.fusion_then_inpainter.mae_px / out.inpainter_alone.mae_px.max(1e-12);
+    out.icp = pose_err.finish();
+    out.fusion_ms_per_frame = fusion_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
+    Ok(out)
+}
+
+#[derive(Default)]
+struct PoseAcc {
+    steps: u64,
+    t_pct: Vec<f64>,
+    r_deg: Vec<f64>,
+    d_m: Vec<f64>,
+    d_pct: Vec<f64>,
+    d_deg: Vec<f64>,
+}
+
+impl PoseAcc {
+    /// `exact` and `est` are camera → root poses per frame (different roots).
+    fn add(&mut self, exact: &[Iso], est: &[Option<Iso>]) {
+        let rel = |p: &[Iso], a: usize, b: usize| p[a].inverse() * p[b];
+        let span = |a: usize, b: usize| -> Option<(f64, f64, f64)> {
+            let (ea, eb) = (est.get(a).copied()??, est.get(b).copied()??);
+            let truth = rel(exact, a, b);
+            let e = truth.inverse() * (ea.inverse() * eb);
+            Some((
+                e.translation.vector.norm(),
+                truth.translation.vector.norm(),
+                pose::angle_deg(&e),
+            ))
+        };
+        for i in 1..exact.len() {
+            if let Some((et, tt, er)) = span(i - 1, i) {
+                self.steps += 1;
+                self.t_pct.push(100.0 * et / tt.max(1e-9));
+                self.r_deg.push(er);
+            }
+            if i >= 10 {
+                if let Some((et, tt, er)) = span(i - 10, i) {
+                    self.d_m.push(et);
+                    self.d_pct.push(100.0 * et / tt.max(1e-9));
+                    self.d_deg.push(er);
+                }
+            }
+        }
+    }
+
+    fn finish(self) -> PoseError {
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+        PoseError {
+            steps: self.steps,
+            translation_pct_mean: mean(&self.t_pct),
+            translation_pct_max: max(&self.t_pct),
+            rotation_deg_mean: mean(&self.r_deg),
+            rotation_deg_max: max(&self.r_deg),
+            drift10_m: mean(&self.d_m),
+            drift10_pct: mean(&self.d_pct),
+            drift10_deg: mean(&self.d_deg),
+        }
+    }
+}
+
+/// The report as a Markdown table.
+pub fn markdown(e: &FusionEval) -> String {
+    format!(
+        "## Temporal fusion ({})\n\n\
+         Window ±{}, poses: {:?}, inpainter: {}.\n\n\
+         | figure | value |\n|---|---|\n\
+         | hole pixels with truth | {} |\n\
+         | filled from other frames | {:.1} % |\n\
+         | their MAE | {:.3} px |\n\
+         | hole MAE, fusion then inpainter | {:.3} px |\n\
+         | hole MAE, inpainter alone | {:.3} px |\n\
+         | ratio | {:.2}× |\n\
+         | ICP translation error per step (mean / max) | {:.2} % / {:.2} % |\n\
+         | ICP rotation error per step (mean / max) | {:.3}° / {:.3}° |\n\
+         | ICP drift over 10 frames | {:.3} m ({:.2} %), {:.3}° |\n\
+         | fusion stage | {:.1} ms/frame |\n",
+        e.sequences,
+        e.window,
+        e.pose_source,
+        e.inpainter,
+        e.hole_px,
+        100.0 * e.fused_share,
+        e.fused.mae_px,
+        e.fusion_then_inpainter.mae_px,
+        e.inpainter_alone.mae_px,
+        e.ratio,
+        e.icp.translation_pct_mean,
+        e.icp.translation_pct_max,
+        e.icp.rotation_deg_mean,
+        e.icp.rotation_deg_max,
+        e.icp.drift10_m,
+        e.icp.drift10_pct,
+        e.icp.drift10_deg,
+        e.fusion_ms_per_frame
+    )
+}

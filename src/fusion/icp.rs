@@ -1,0 +1,275 @@
+//! Ego-motion between two disparity frames: robust point-to-plane ICP with projective data
+//! association (each point is looked up at the pixel it projects to), coarse to fine, on
+//! measured pixels outside the obstacles. Sums are taken per row and added in row order, so
+//! the result does not depend on the thread count.
+
+use nalgebra::{Matrix6, UnitQuaternion, Vector3, Vector6};
+use rayon::prelude::*;
+
+use crate::calib::StereoCamera;
+use crate::disparity::{Disparity, Mask};
+use crate::pose::Iso;
+
+/// A frame's measured surface: a point and a normal per pixel (z = 0: none).
+pub struct Surface {
+    pub width: usize,
+    pub height: usize,
+    pub points: Vec<[f32; 3]>,
+    pub normals: Vec<[f32; 3]>,
+    pub camera: StereoCamera,
+}
+
+#[derive(Clone, Debug)]
+pub struct IcpConfig {
+    /// Points farther than this are left out (their disparity carries little depth).
+    pub max_depth: f32,
+    /// Disparity noise assumed for the weights, px.
+    pub sigma_px: f32,
+    /// Pixel strides of the coarse-to-fine levels, with iterations each (a level ends early
+    /// once a step moves less than 10 µm / 10 µrad).
+    pub levels: Vec<(usize, usize)>,
+}
+
+impl IcpConfig {
+    /// The cheaper fit that checks a log's pose, started at that pose.
+    pub fn check(&self) -> IcpConfig {
+        IcpConfig {
+            levels: vec![(8, 4), (4, 4)],
+            ..self.clone()
+        }
+    }
+}
+
+impl Default for IcpConfig {
+    fn default() -> Self {
+        IcpConfig {
+            max_depth: 40.0,
+            sigma_px: 0.25,
+            levels: vec![(16, 6), (8, 8), (4, 8), (2, 12)],
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct IcpResult {
+    /// Source camera → target camera.
+    pub transform: Iso,
+    /// Points matched at the last iteration.
+    pub inliers: usize,
+    /// Their RMS point-to-plane distance, m.
+    pub rms: f64,
+    /// Their mean weighted, robust squared residual (what the fit minimises).
+    pub cost: f64,
+}
+
+/// The surface of `d` outside `exclude` (obstacles, dilated by the caller).
+pub fn surface(
+    d: &Disparity,
+    exclude: Option<&Mask>,
+    cam: &StereoCamera,
+    max_depth: f32,
+) -> Surface {
+    let (w, h) = (d.width, d.height);
+    let fb = (cam.fx * cam.baseline) as f32;
+    let doffs = cam.doffs as f32;
+    let mut points = vec![[0.0f32; 3]; w * h];
+    points.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+        let by = ((v as f64 - cam.cy) / cam.fy) as f32;
+        for (u, p) in row.iter_mut().enumerate() {
+            let i = v * w + u;
+            let disp = d.data[i];
+            if disp <= 0.0 || exclude.is_some_and(|m| m.data[i] != 0) {
+                continue;
+            }
+            let z = fb / (disp + doffs);
+            if z > 0.0 && z <= max_depth {
+                *p = [((u as f64 - cam.cx) / cam.fx) as f32 * z, by * z, z];
+            }
+        }
+    });
+    let mut normals = vec![[0.0f32; 3]; w * h];
+    const S: usize = 2;
+    normals.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+        if v < S || v + S >= h {
+            return;
+        }
+        for u in S..w.saturating_sub(S) {
+            let p = points[v * w + u];
+            if p[2] == 0.0 {
+                continue;
+            }
+            let (l, r) = (points[v * w + u - S], points[v * w + u + S]);
+            let (t, b) = (points[(v - S) * w + u], points[(v + S) * w + u]);
+            // Across a depth edge the neighbours belong to another surface.
+            let near = |q: [f32; 3]| q[2] != 0.0 && (q[2] - p[2]).abs() <= 0.05 * p[2] + 0.05;
+            if !(near(l) && near(r) && near(t) && near(b)) {
+                continue;
+            }
+            let a = Vector3::new(r[0] - l[0], r[1] - l[1], r[2] - l[2]);
+            let c = Vector3::new(b[0] - t[0], b[1] - t[1], b[2] - t[2]);
+            let mut n = a.cross(&c);
+            let len = n.norm();
+            if len <= 1e-12 {
+                continue;
+            }
+            n /= len;
+            if n.dot(&Vector3::new(p[0], p[1], p[2])) > 0.0 {
+                n = -n;
+            }
+            row[u] = [n.x, n.y, n.z];
+        }
+    });
+    Surface {
+        width: w,
+        height: h,
+        points,
+        normals,
+        camera: *cam,
+    }
+}
+
+/// Fewest matched points a fit is made from.
+const MIN_POINTS: usize = 150;
+
+/// Normal equations of one row: H (upper triangle, 21), g (6), count, Σ w·r², Σ r².
+type Sums = ([f64; 21], [f64; 6], usize, f64, f64);
+
+fn zero() -> Sums {
+    ([0.0; 21], [0.0; 6], 0, 0.0, 0.0)
+}
+
+/// Aligns `src` to `dst` starting from `init` (src camera → dst camera); None when too few
+/// points match to pin down the motion.
+pub fn align(src: &Surface, dst: &Surface, init: &Iso, cfg: &IcpConfig) -> Option<IcpResult> {
+    let cam = dst.camera;
+    let fb = cam.fx * cam.baseline;
+    let (w, h) = (dst.width, dst.height);
+    let mut t = *init;
+    let mut last = (0usize, 0.0f64, 0.0f64);
+    for (level, &(stride, iters)) in cfg.levels.iter().enumerate() {
+        for it in 0..iters {
+            // Association gate, tightening as the estimate settles.
+            let gate = if level == 0 && it < 3 { 1.0 } else { 0.3 };
+            let rot = t.rotation.to_rotation_matrix();
+            let (r, tr) = (rot.matrix(), t.translation.vector);
+            let rows: Vec<Sums> = (0..src.height)
+                .into_par_iter()
+                .step_by(stride)
+                .map(|v| {
+                    let mut s = zero();
+                    for u in (0..src.width).step_by(stride) {
+                        let p = src.points[v * src.width + u];
+                        if p[2] == 0.0 {
+                            continue;
+                        }
+                        let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                        let q = r * p + tr;
+                        if q.z <= 0.1 {
+                            continue;
+                        }
+                        let pu = (cam.fx * q.x / q.z + cam.cx).round();
+                        let pv = (cam.fy * q.y / q.z + cam.cy).round();
+                        if pu < 0.0 || pv < 0.0 || pu >= w as f64 || pv >= h as f64 {
+                            continue;
+                        }
+                        let j = pv as usize * w + pu as usize;
+                        let (m, n) = (dst.points[j], dst.normals[j]);
+                        if m[2] == 0.0 || n == [0.0; 3] {
+                            continue;
+                        }
+                        let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
+                        let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+                        let diff = q - m;
+                        if diff.norm() > f64::max(gate, 0.05 * q.z) {
+                            continue;
+                        }
+                        let res = n.dot(&diff);
+                        // Depth noise of a disparity measurement grows with z².
+                        let sigma = 0.01 + q.z * q.z / fb * cfg.sigma_px as f64;
+                        let e = res / sigma;
+                        let huber = if e.abs() <= 1.5 { 1.0 } else { 1.5 / e.abs() };
+                        let wgt = huber / (sigma * sigma);
+                        let c = q.cross(&n);
+                        let jac = [c.x, c.y, c.z, n.x, n.y, n.z];
+                        let mut k = 0;
+                        for a in 0..6 {
+                            for b in a..6 {
+                                s.0[k] += wgt * jac[a] * jac[b];
+                                k += 1;
+                            }
+                            s.1[a] += wgt * jac[a] * res;
+                        }
+                        s.2 += 1;
+                        s.3 += wgt * res * res;
+                        s.4 += res * res;
+                    }
+                    s
+                })
+                .collect();
+            let mut tot = zero();
+            for s in &rows {
+                for k in 0..21 {
+                    tot.0[k] += s.0[k];
+                }
+                for k in 0..6 {
+                    tot.1[k] += s.1[k];
+                }
+                tot.2 += s.2;
+                tot.3 += s.3;
+                tot.4 += s.4;
+            }
+            if tot.2 < MIN_POINTS {
+                // Too sparse at this stride: the finer levels have more points; the finest
+                // must have enough.
+                if level + 1 < cfg.levels.len() {
+                    break;
+                }
+                return None;
+            }
+            let mut hm = Matrix6::zeros();
+            let mut k = 0;
+            for a in 0..6 {
+                for b in a..6 {
+                    hm[(a, b)] = tot.0[k];
+                    hm[(b, a)] = tot.0[k];
+                    k += 1;
+                }
+            }
+            let g = Vector6::from_column_slice(&tot.1);
+            let delta = hm.cholesky()?.solve(&(-g));
+            let step = Iso::from_parts(
+                Vector3::new(delta[3], delta[4], delta[5]).into(),
+                UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
+            );
+            t = step * t;
+            last = (tot.2, (tot.4 / tot.2 as f64).sqrt(), tot.3 / tot.2 as f64);
+            if delta.norm() < 1e-5 {
+                break;
+            }
+        }
+    }
+    Some(IcpResult {
+        transform: t,
+        inliers: last.0,
+        rms: last.1,
+        cost: last.2,
+    })
+}
+
+/// Forward motions (m along the optical axis) tried when no earlier motion is known.
+const STARTS: [f64; 7] = [0.0, 0.5, 1.0, 1.5, 2.0, 3.0, -1.0];
+
+/// [`align`] without an initial guess: down a street, forward translation is weakly
+/// constrained (road and façades are parallel to it), and from rest ICP can settle short of
+/// the true step. It starts from several forward motions and keeps the fit that matches
+/// nearly as many points as the best and has the lowest cost.
+pub fn align_from_rest(src: &Surface, dst: &Surface, cfg: &IcpConfig) -> Option<IcpResult> {
+    let fits: Vec<IcpResult> = STARTS
+        .iter()
+        .filter_map(|&z| align(src, dst, &Iso::translation(0.0, 0.0, z), cfg))
+        .collect();
+    let most = fits.iter().map(|f| f.inliers).max()?;
+    fits.into_iter()
+        .filter(|f| f.inliers * 5 >= most * 4)
+        .min_by(|a, b| a.cost.total_cmp(&b.cost))
+}

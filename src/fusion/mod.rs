@@ -1,0 +1,645 @@
+//! Temporal fusion: before anything is generated, hole pixels are filled from what the frames
+//! around them measured. Each neighbour within ±K frames is warped into the current frame
+//! (z-buffered, obstacles of every frame left out), and a hole pixel takes a value only where
+//! the views that see it agree. What no frame saw is left to the inpainter.
+//!
+//! Ego-motion between consecutive frames comes from the log's poses (`/tf`, odometry, a pose
+//! topic) or from ICP; a log pose that disagrees with ICP, a missing transform, a time jump or
+//! a change of camera is warned about with its topic and stamp, and the stage falls back to
+//! ICP or to no fusion across that frame. State depends only on the window.
+
+pub mod icp;
+
+use std::collections::VecDeque;
+
+use crate::disparity::{Grid, Mask};
+use crate::frame::{Frame, FramePose};
+use crate::pose::{self, Iso, PoseSource, PoseTracker};
+
+#[derive(Clone, Debug)]
+pub struct FusionConfig {
+    /// Frames on each side (`--fusion-window`); 0 turns fusion off.
+    pub window: usize,
+    pub pose_source: PoseSource,
+    /// Views agree when their disparities differ by at most `tolerance_px + tolerance_rel·d`.
+    pub tolerance_px: f32,
+    pub tolerance_rel: f32,
+    /// Agreeing views a pixel needs (and at least half of the views that see it).
+    pub min_views: usize,
+    /// A stamp gap longer than this between consecutive frames is a time jump, ns.
+    pub max_gap_ns: u64,
+    /// Obstacle masks of the neighbours are grown by this many pixels first (a matcher
+    /// fattens objects' outlines).
+    pub mask_dilate: usize,
+    /// Fill invalid pixels too (as `--fill-invalid` does for the inpainter).
+    pub fill_invalid: bool,
+    /// A log pose whose step differs from ICP's by more than this (m, degrees) is not used.
+    pub max_disagreement: (f64, f64),
+    pub icp: icp::IcpConfig,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        FusionConfig {
+            window: 10,
+            pose_source: PoseSource::Auto,
+            tolerance_px: 0.5,
+            tolerance_rel: 0.03,
+            min_views: 2,
+            max_gap_ns: 1_000_000_000,
+            mask_dilate: 3,
+            fill_invalid: false,
+            max_disagreement: (0.1, 0.5),
+            icp: icp::IcpConfig::default(),
+        }
+    }
+}
+
+impl FusionConfig {
+    pub fn enabled(&self) -> bool {
+        self.window > 0 && self.pose_source != PoseSource::None
+    }
+}
+
+/// What the stage did over a run.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct FusionReport {
+    /// Frame steps whose motion came from the log's poses, from ICP, or that had none.
+    pub steps_log: u64,
+    pub steps_icp: u64,
+    pub steps_none: u64,
+    /// Log poses set aside for ICP's (missing transform, disagreement).
+    pub fallbacks: u64,
+    /// Hole pixels filled from other frames, and hole pixels seen (before fusion).
+    pub fused_px: u64,
+    pub hole_px: u64,
+    pub warnings: Vec<String>,
+}
+
+/// Tiles of a frame's measured, obstacle-free disparity, for culling the warp.
+const TILE: usize = 16;
+
+struct Entry {
+    frame: Frame,
+    /// Dilated obstacle mask; None when the frame has no mask (it then contributes nothing).
+    exclude: Option<Mask>,
+    /// Per tile: (min, max) disparity of its usable pixels; min > max when none.
+    tiles: Vec<(f32, f32)>,
+    /// This camera → the previous entry's camera; None where the chain breaks.
+    step: Option<Iso>,
+    step_resolved: bool,
+}
+
+pub struct Fusion {
+    cfg: FusionConfig,
+    tracker: PoseTracker,
+    buf: VecDeque<Entry>,
+    /// Index in `buf` of the next frame to emit.
+    center: usize,
+    /// The surface of the newest resolved entry (ICP's target for the next).
+    prev_surface: Option<icp::Surface>,
+    /// The previous step: where ICP starts when the log has no pose.
+    last_motion: Option<Iso>,
+    /// Chained pose for the output `/tf`.
+    odom: Iso,
+    report: FusionReport,
+}
+
+/// Root frame of the poses written to the output `/tf`.
+pub const ODOM_FRAME: &str = "depthfill_odom";
+
+impl Fusion {
+    pub fn new(cfg: FusionConfig) -> Self {
+        Fusion {
+            cfg,
+            tracker: PoseTracker::default(),
+            buf: VecDeque::new(),
+            center: 0,
+            prev_surface: None,
+            last_motion: None,
+            odom: Iso::identity(),
+            report: FusionReport::default(),
+        }
+    }
+
+    pub fn report(&self) -> &FusionReport {
+        &self.report
+    }
+
+    fn warn(&mut self, msg: String) {
+        tracing::warn!("{msg}");
+        if self.report.warnings.len() < 20 {
+            self.report.warnings.push(msg);
+        }
+    }
+
+    /// Takes the next frame (in stream order); returns the frames now complete.
+    pub fn push(&mut self, mut frame: Frame) -> Vec<Frame> {
+        for s in std::mem::take(&mut frame.poses) {
+            self.tracker.add(s);
+        }
+        if !self.cfg.enabled() {
+            return vec![frame];
+        }
+        // The previous frame's motion is resolved now: the poses logged up to this frame
+        // are known.
+        self.resolve_last();
+        let exclude = frame
+            .mask
+            .as_ref()
+            .map(|m| crate::inpaint::gan::dilate(m, self.cfg.mask_dilate));
+        let tiles = tiles(&frame, exclude.as_ref());
+        self.buf.push_back(Entry {
+            frame,
+            exclude,
+            tiles,
+            step: None,
+            step_resolved: false,
+        });
+        self.emit(false)
+    }
+
+    /// End of the stream: the frames still held.
+    pub fn finish(&mut self) -> Vec<Frame> {
+        if !self.cfg.enabled() {
+            return Vec::new();
+        }
+        self.resolve_last();
+        self.emit(true)
+    }
+
+    fn emit(&mut self, all: bool) -> Vec<Frame> {
+        let k = self.cfg.window;
+        let mut out = Vec::new();
+        // A frame is complete once K resolved frames follow it.
+        while self.center < self.buf.len() {
+            let resolved_after = self
+                .buf
+                .iter()
+                .skip(self.center + 1)
+                .filter(|e| e.step_resolved)
+                .count();
+            if !all && resolved_after < k {
+                break;
+            }
+            let fused = self.fuse(self.center);
+            let e = &mut self.buf[self.center];
+            // The neighbours need the disparity and mask only: the images move on.
+            let (images, confidence) = (e.frame.images.take(), e.frame.confidence.take());
+            let mut f = e.frame.clone();
+            (f.images, f.confidence) = (images, confidence);
+            f.fused = fused.map(Box::new);
+            out.push(f);
+            self.center += 1;
+            while self.center > k {
+                self.buf.pop_front();
+                self.center -= 1;
+            }
+        }
+        out
+    }
+
+    /// Finds the motion of the newest entry relative to the one before.
+    fn resolve_last(&mut self) {
+        let n = self.buf.len();
+        if n == 0 || self.buf[n - 1].step_resolved {
+            return;
+        }
+        let cur = &self.buf[n - 1];
+        let surface = icp::surface(
+            &cur.frame.disparity,
+            cur.exclude.as_ref(),
+            &cur.frame.camera,
+            self.cfg.icp.max_depth,
+        );
+        let step = self.motion(n - 1, &surface);
+        self.last_motion = step;
+        // Camera → odom: P_this = P_prev · (this → prev).
+        if let Some(s) = &step {
+            self.odom *= s;
+        }
+        let odom = self.odom;
+        let e = &mut self.buf[n - 1];
+        e.step = step;
+        e.step_resolved = true;
+        e.frame.pose = Some(Box::new(FramePose {
+            root: ODOM_FRAME.into(),
+            transform: odom,
+        }));
+        self.prev_surface = Some(surface);
+    }
+
+    /// This camera → previous camera for entry `i`, or None (with a warning where it is a
+    /// fault of the log rather than its start).
+    fn motion(&mut self, i: usize, surface: &icp::Surface) -> Option<Iso> {
+        if i == 0 {
+            return None;
+        }
+        let (prev, cur) = (&self.buf[i - 1].frame, &self.buf[i].frame);
+        let what = cur.describe();
+        if prev.disparity.width != cur.disparity.width
+            || prev.disparity.height != cur.disparity.height
+            || prev.frame_id != cur.frame_id
+            || prev.camera != cur.camera
+        {
+            self.warn(format!(
+                "{what}: the camera or frame size changed; not fused with the frames before"
+            ));
+            self.report.steps_none += 1;
+            return None;
+        }
+        if cur.stamp <= prev.stamp || cur.stamp - prev.stamp > self.cfg.max_gap_ns {
+            self.warn(format!(
+                "{what}: stamp {} ns after the previous frame's {} ns (a time jump or frames out \
+                 of order); not fused with the frames before",
+                cur.stamp, prev.stamp
+            ));
+            self.report.steps_none += 1;
+            return None;
+        }
+        let log_wanted = matches!(self.cfg.pose_source, PoseSource::Tf | PoseSource::Odom)
+            || (self.cfg.pose_source == PoseSource::Auto
+                && (self.tracker.has_tf() || self.tracker.has_odom() || self.tracker.has_pose()));
+        let mut from_log = None;
+        if log_wanted {
+            let (fid, ps, cs) = (cur.frame_id.clone(), prev.stamp, cur.stamp);
+            let src = self.cfg.pose_source;
+            match (
+                self.tracker.camera_pose(&fid, ps, src),
+                self.tracker.camera_pose(&fid, cs, src),
+            ) {
+                (Ok(a), Ok(b)) if a.root == b.root => {
+                    from_log = Some((a.transform.inverse() * b.transform, b.source))
+                }
+                (Ok(a), Ok(b)) => {
+                    let msg = format!(
+                        "{what}: poses in different roots ({} and {}); using ICP",
+                        a.root, b.root
+                    );
+                    self.report.fallbacks += 1;
+                    self.warn(msg);
+                }
+                (Err(e), _) | (_, Err(e)) => {
+                    self.report.fallbacks += 1;
+                    self.warn(format!("{what}: no pose from the log ({e}); using ICP"));
+                }
+            }
+        }
+        // Checking a log pose starts at it and needs only a coarser fit. Down a straight
+        // street the forward translation is weakly constrained, so a pose wrong only in the
+        // distance driven can pass; errors across the street, in height or in rotation are
+        // caught.
+        let icp = self
+            .prev_surface
+            .as_ref()
+            .and_then(|dst| match (&from_log, &self.last_motion) {
+                (Some((log, _)), _) => icp::align(surface, dst, log, &self.cfg.icp.check()),
+                (None, Some(prev)) => icp::align(surface, dst, prev, &self.cfg.icp),
+                (None, None) => icp::align_from_rest(surface, dst, &self.cfg.icp),
+            });
+        match (from_log, icp) {
+            (Some((log, source)), Some(icp)) => {
+                let d = icp.transform.inverse() * log;
+                let (dt, da) = (d.translation.vector.norm(), pose::angle_deg(&d));
+                let (max_t, max_a) = self.cfg.max_disagreement;
+                if dt > max_t + 0.1 * icp.transform.translation.vector.norm() || da > max_a {
+                    self.report.fallbacks += 1;
+                    self.warn(format!(
+                        "{what}: the step from {source} differs from ICP's by {dt:.3} m and \
+                         {da:.2}°; using ICP"
+                    ));
+                    // Refined with the full fit from the check's result.
+                    let dst = self.prev_surface.as_ref()?;
+                    let full = icp::align(surface, dst, &icp.transform, &self.cfg.icp)
+                        .map_or(icp.transform, |f| f.transform);
+                    self.report.steps_icp += 1;
+                    Some(full)
+                } else {
+                    self.report.steps_log += 1;
+                    Some(log)
+                }
+            }
+            (Some((log, _)), None) => {
+                self.report.steps_log += 1;
+                Some(log)
+            }
+            (None, Some(icp)) => {
+                self.report.steps_icp += 1;
+                Some(icp.transform)
+            }
+            (None, None) => {
+                self.report.steps_none += 1;
+                self.warn(format!(
+                    "{what}: no ego-motion (too few measured points for ICP); not fused with \
+                     the frames before"
+                ));
+                None
+            }
+        }
+    }
+
+    /// Neighbour `j` camera → camera `c`, chained through the steps between them.
+    fn relative(&self, c: usize, j: usize) -> Option<Iso> {
+        let mut t = Iso::identity();
+        if j < c {
+            for i in (j + 1..=c).rev() {
+                t *= self.buf[i].step?.inverse();
+            }
+        } else {
+            for i in c + 1..=j {
+                t *= self.buf[i].step?;
+            }
+        }
+        Some(t)
+    }
+
+    /// Disparity filled from the neighbours at hole pixels of entry `c` (0 elsewhere), or
+    /// None when the frame has no hole.
+    fn fuse(&mut self, c: usize) -> Option<Grid<f32>> {
+        let cur = &self.buf[c].frame;
+        let hole =
+            crate::pipeline::hole_mask(&cur.disparity, cur.mask.as_ref(), self.cfg.fill_invalid)?;
+        let (w, h) = (hole.width, hole.height);
+        let (mut u0, mut u1, mut v0, mut v1) = (w, 0, h, 0);
+        let mut slot = vec![u32::MAX; w * h];
+        let mut n_hole = 0u32;
+        for v in 0..h {
+            for u in 0..w {
+                if hole.data[v * w + u] != 0 {
+                    (u0, u1, v0, v1) = (u0.min(u), u1.max(u + 1), v0.min(v), v1.max(v + 1));
+                    slot[v * w + u] = n_hole;
+                    n_hole += 1;
+                }
+            }
+        }
+        if n_hole == 0 {
+            return None;
+        }
+        self.report.hole_px += n_hole as u64;
+        let lo = c.saturating_sub(self.cfg.window);
+        let hi = (c + self.cfg.window).min(self.buf.len() - 1);
+        let views = hi - lo;
+        let mut cands = vec![0.0f32; n_hole as usize * views.max(1)];
+        let mut count = vec![0u8; n_hole as usize];
+        let cam = cur.camera;
+        let (bw, bh) = (u1 - u0, v1 - v0);
+        let occ = HoleTiles::new(&hole);
+        // Neighbours into their own z-buffers, as many side by side as there are workers
+        // (so memory holds that many buffers, not the window's). The vote sorts its
+        // candidates, so the merge order does not matter.
+        let jobs: Vec<(usize, Iso)> = (lo..=hi)
+            .filter(|&j| j != c && self.buf[j].exclude.is_some())
+            .filter_map(|j| Some((j, self.relative(c, j)?)))
+            .collect();
+        let workers = rayon::current_num_threads().max(1);
+        let mut zbufs = vec![vec![0.0f32; bw * bh]; workers.min(jobs.len())];
+        for group in jobs.chunks(workers) {
+            use rayon::prelude::*;
+            let buf = &self.buf;
+            zbufs
+                .par_iter_mut()
+                .zip(group.par_iter())
+                .for_each(|(zbuf, (j, t))| {
+                    zbuf.fill(0.0);
+                    warp_into(&buf[*j], t, &cam, (u0, v0, bw, bh), &hole, &occ, zbuf);
+                });
+            for zbuf in zbufs.iter().take(group.len()) {
+                for v in v0..v1 {
+                    for u in u0..u1 {
+                        let s = slot[v * w + u];
+                        let z = zbuf[(v - v0) * bw + (u - u0)];
+                        if s == u32::MAX || z <= 0.0 {
+                            continue;
+                        }
+                        // A background point in front of what this frame measured there is
+                        // impossible.
+                        let d_cur = cur.disparity.data[v * w + u];
+                        if d_cur > 0.0 && z > d_cur + self.tol(d_cur) {
+                            continue;
+                        }
+                        let k = count[s as usize] as usize;
+                        cands[s as usize * views + k] = z;
+                        count[s as usize] += 1;
+                    }
+                }
+            }
+        }
+        let mut out = Grid {
+            width: w,
+            height: h,
+            data: vec![0.0f32; w * h],
+        };
+        let mut fused = 0u64;
+        let mut buf = Vec::with_capacity(views);
+        for v in v0..v1 {
+            for u in u0..u1 {
+                let s = slot[v * w + u];
+                if s == u32::MAX {
+                    continue;
+                }
+                let n = count[s as usize] as usize;
+                if n < self.cfg.min_views {
+                    continue;
+                }
+                buf.clear();
+                buf.extend_from_slice(&cands[s as usize * views..s as usize * views + n]);
+                if let Some(d) = self.vote(&mut buf) {
+                    out.data[v * w + u] = d;
+                    fused += 1;
+                }
+            }
+        }
+        self.report.fused_px += fused;
+        Some(out)
+    }
+
+    fn tol(&self, d: f32) -> f32 {
+        self.cfg.tolerance_px + self.cfg.tolerance_rel * d
+    }
+
+    /// The value the views agree on: the largest group within the tolerance (the nearest on
+    /// a tie), if it has `min_views` and at least half of the views.
+    fn vote(&self, c: &mut [f32]) -> Option<f32> {
+        c.sort_by(|a, b| b.total_cmp(a));
+        let (mut best, mut at) = (0usize, 0usize);
+        for i in 0..c.len() {
+            let tol = self.tol(c[i]);
+            let n = c[i..].iter().take_while(|&&x| c[i] - x <= tol).count();
+            if n > best {
+                (best, at) = (n, i);
+            }
+        }
+        if best < self.cfg.min_views || 2 * best < c.len() {
+            return None;
+        }
+        Some(c[at + best / 2])
+    }
+}
+
+fn tiles(frame: &Frame, exclude: Option<&Mask>) -> Vec<(f32, f32)> {
+    let d = &frame.disparity;
+    let (tw, th) = (d.width.div_ceil(TILE), d.height.div_ceil(TILE));
+    let mut t = vec![(f32::MAX, f32::MIN); tw * th];
+    let Some(ex) = exclude else {
+        return t;
+    };
+    for v in 0..d.height {
+        for u in 0..d.width {
+            let i = v * d.width + u;
+            let x = d.data[i];
+            if x > 0.0 && ex.data[i] == 0 {
+                let e = &mut t[(v / TILE) * tw + u / TILE];
+                e.0 = e.0.min(x);
+                e.1 = e.1.max(x);
+            }
+        }
+    }
+    t
+}
+
+/// Which tiles of the current frame hold hole pixels, as a summed-area table.
+struct HoleTiles {
+    tw: usize,
+    th: usize,
+    sum: Vec<u32>,
+}
+
+impl HoleTiles {
+    fn new(hole: &Mask) -> Self {
+        let (tw, th) = (hole.width.div_ceil(TILE), hole.height.div_ceil(TILE));
+        let mut occ = vec![0u32; tw * th];
+        for (i, &m) in hole.data.iter().enumerate() {
+            if m != 0 {
+                occ[(i / hole.width / TILE) * tw + (i % hole.width) / TILE] = 1;
+            }
+        }
+        let mut sum = vec![0u32; (tw + 1) * (th + 1)];
+        for y in 0..th {
+            for x in 0..tw {
+                sum[(y + 1) * (tw + 1) + x + 1] =
+                    occ[y * tw + x] + sum[y * (tw + 1) + x + 1] + sum[(y + 1) * (tw + 1) + x]
+                        - sum[y * (tw + 1) + x];
+            }
+        }
+        HoleTiles { tw, th, sum }
+    }
+
+    /// Whether the pixel box [u0, u1] × [v0, v1] (clipped) touches a tile with a hole pixel.
+    fn any(&self, u0: f32, u1: f32, v0: f32, v1: f32) -> bool {
+        let clip = |x: f32, n: usize| (x.max(0.0) as usize / TILE).min(n);
+        let (x0, x1) = (clip(u0, self.tw), clip(u1, self.tw - 1) + 1);
+        let (y0, y1) = (clip(v0, self.th), clip(v1, self.th - 1) + 1);
+        if u1 < 0.0 || v1 < 0.0 || x0 >= x1 || y0 >= y1 {
+            return false;
+        }
+        let s = |x: usize, y: usize| self.sum[y * (self.tw + 1) + x];
+        s(x1, y1) + s(x0, y0) > s(x0, y1) + s(x1, y0)
+    }
+}
+
+/// Forward-warps neighbour `nb`'s usable pixels into the box `(u0, v0, bw, bh)` of the
+/// current frame, keeping the nearest disparity per hole pixel. Tiles whose 8 corners (in
+/// pixel and disparity range) project onto no tile holding a hole pixel are skipped: the
+/// projection of that convex frustum piece lies within the corners' hull.
+fn warp_into(
+    nb: &Entry,
+    t: &Iso,
+    cam: &crate::calib::StereoCamera,
+    (u0, v0, bw, bh): (usize, usize, usize, usize),
+    hole: &Mask,
+    occ: &HoleTiles,
+    zbuf: &mut [f32],
+) {
+    let Some(excl) = nb.exclude.as_ref() else {
+        return;
+    };
+    let d = &nb.frame.disparity;
+    let ncam = nb.frame.camera;
+    let nfb = (ncam.fx * ncam.baseline) as f32;
+    let ndoffs = ncam.doffs as f32;
+    let (w, h) = (d.width, d.height);
+    let tw = w.div_ceil(TILE);
+    let rot = t.rotation.to_rotation_matrix();
+    let m = rot.matrix().cast::<f32>();
+    let tr = t.translation.vector.cast::<f32>();
+    let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
+    let fb = (cam.fx * cam.baseline) as f32;
+    let doffs = cam.doffs as f32;
+    let ax: Vec<f32> = (0..=w)
+        .map(|u| (u as f32 - ncam.cx as f32) / ncam.fx as f32)
+        .collect();
+    let by = |v: usize| (v as f32 - ncam.cy as f32) / ncam.fy as f32;
+    // Point at (u, v) with disparity `disp`, in the current camera.
+    let warp = |a: f32, b: f32, disp: f32| {
+        let z = nfb / (disp + ndoffs);
+        let q = m * nalgebra::Vector3::new(a * z, b * z, z) + tr;
+        (q, z)
+    };
+    for (ti, &(dmin, dmax)) in nb.tiles.iter().enumerate() {
+        if dmin > dmax {
+            continue;
+        }
+        let (tu, tv) = ((ti % tw) * TILE, (ti / tw) * TILE);
+        let (tu1, tv1) = ((tu + TILE).min(w), (tv + TILE).min(h));
+        let mut behind = false;
+        let (mut pu0, mut pu1, mut pv0, mut pv1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+        for cu in [tu, tu1] {
+            for cv in [tv, tv1] {
+                for cd in [dmin, dmax] {
+                    let (q, _) = warp(ax[cu], by(cv), cd);
+                    if q.z <= 0.1 {
+                        behind = true;
+                        continue;
+                    }
+                    let (pu, pv) = (fx * q.x / q.z + cx, fy * q.y / q.z + cy);
+                    (pu0, pu1, pv0, pv1) = (pu0.min(pu), pu1.max(pu), pv0.min(pv), pv1.max(pv));
+                }
+            }
+        }
+        if !behind && !occ.any(pu0 - 2.0, pu1 + 2.0, pv0 - 2.0, pv1 + 2.0) {
+            continue;
+        }
+        for v in tv..tv1 {
+            let b = by(v);
+            for (u, &a) in ax.iter().enumerate().take(tu1).skip(tu) {
+                let i = v * w + u;
+                let disp = d.data[i];
+                if disp <= 0.0 || excl.data[i] != 0 {
+                    continue;
+                }
+                let (q, z) = warp(a, b, disp);
+                if q.z <= 0.1 {
+                    continue;
+                }
+                let inv = 1.0 / q.z;
+                let (pu, pv) = (fx * q.x * inv + cx, fy * q.y * inv + cy);
+                let dt = fb * inv - doffs;
+                if dt <= 0.0 {
+                    continue;
+                }
+                // Closer than it was, a pixel covers more of this frame: splat it.
+                let s = (z * inv).ceil().clamp(1.0, 3.0) as i64;
+                let half = (s - 1) as f32 / 2.0;
+                let (su, sv) = ((pu - half).round() as i64, (pv - half).round() as i64);
+                for y in sv..sv + s {
+                    for x in su..su + s {
+                        if x < u0 as i64 || y < v0 as i64 {
+                            continue;
+                        }
+                        let (bx, by) = (x as usize - u0, y as usize - v0);
+                        if bx >= bw
+                            || by >= bh
+                            || hole.data[y as usize * hole.width + x as usize] == 0
+                        {
+                            continue;
+                        }
+                        let zb = &mut zbuf[by * bw + bx];
+                        if dt > *zb {
+                            *zb = dt;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,377 @@
+//! Temporal fusion and ego-motion: what other frames measured fills the holes, obstacles are
+//! never fused in, and every fault of the pose data is warned about instead of filling wrong.
+
+mod common;
+
+use common::*;
+use depthfill::eval::fusion::frame_of;
+use depthfill::frame::Frame;
+use depthfill::fusion::{Fusion, FusionConfig};
+use depthfill::pose::PoseSource;
+use depthfill::synth::{scene, Motion, Sequence, Split, SynthConfig};
+
+fn sequence(motion: Motion, speed: f32, frames: usize, seed: u64) -> Sequence {
+    Sequence::new(SynthConfig {
+        width: 480,
+        height: 240,
+        frames,
+        seed: Split::Test.seed_offset() + seed,
+        speed,
+        motion,
+        ..SynthConfig::default()
+    })
+    .unwrap()
+}
+
+fn frames(seq: &Sequence) -> Vec<Frame> {
+    (0..seq.cfg.frames)
+        .map(|i| frame_of(seq, i, seq.frame(i)))
+        .collect()
+}
+
+fn fuse_all(
+    cfg: FusionConfig,
+    frames: Vec<Frame>,
+) -> (Vec<Frame>, depthfill::fusion::FusionReport) {
+    let mut f = Fusion::new(cfg);
+    let mut out = Vec::new();
+    for fr in frames {
+        out.extend(f.push(fr));
+    }
+    out.extend(f.finish());
+    (out, f.report().clone())
+}
+
+fn window(k: usize, source: PoseSource) -> FusionConfig {
+    FusionConfig {
+        window: k,
+        pose_source: source,
+        ..FusionConfig::default()
+    }
+}
+
+/// (fused pixels, mean |fused − truth|, share within 0.5 px + 3 %) over frames with truth.
+fn fused_error(out: &[Frame], truth: &[depthfill::Disparity]) -> (usize, f64, f64) {
+    let (mut n, mut sum, mut close) = (0usize, 0.0f64, 0usize);
+    for f in out {
+        let Some(fz) = &f.fused else { continue };
+        let t = &truth[f.index as usize];
+        for (v, g) in fz.data.iter().zip(&t.data) {
+            if *v > 0.0 && *g > 0.0 {
+                n += 1;
+                sum += (v - g).abs() as f64;
+                close += ((v - g).abs() <= 0.5 + 0.03 * g) as usize;
+            }
+        }
+    }
+    (n, sum / n.max(1) as f64, close as f64 / n.max(1) as f64)
+}
+
+#[test]
+fn a_camera_moving_past_a_static_scene_fuses_the_truth_within_the_matchers_noise() {
+    let mut seq = sequence(Motion::Varied, 8.0, 16, 3);
+    for o in seq.scene.objects.iter_mut() {
+        o.velocity = [0.0; 3];
+    }
+    let truth: Vec<_> = (0..16).map(|i| seq.frame(i).ground_truth).collect();
+    for source in [PoseSource::Auto, PoseSource::Icp] {
+        let (out, report) = fuse_all(window(4, source), frames(&seq));
+        assert_eq!(out.len(), 16, "every frame comes out, in order");
+        assert!(out.windows(2).all(|w| w[0].index + 1 == w[1].index));
+        let (n, mae, close) = fused_error(&out, &truth);
+        assert!(
+            n > 1000,
+            "{source:?}: the moving viewpoint uncovers background ({n} px)"
+        );
+        assert!(mae < 0.3, "{source:?}: fused MAE {mae:.3} px");
+        assert!(close > 0.95, "{source:?}: {close:.3} within tolerance");
+        assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+        match source {
+            PoseSource::Auto => assert_eq!(report.steps_log, 15, "poses from /tf"),
+            _ => assert_eq!(report.steps_icp, 15, "poses from ICP"),
+        }
+    }
+}
+
+#[test]
+fn a_car_moving_across_a_static_scene_uncovers_background_that_is_fused_and_is_never_fused_itself()
+{
+    // A parked camera; one car crossing the street 14 m ahead in front of the scenery.
+    let mut seq = sequence(Motion::Straight, 0.0, 12, 5);
+    seq.scene.objects.retain(|o| !o.is_obstacle());
+    let o = seq.pose(0).origin;
+    let z = 14.0;
+    seq.scene.objects.push(scene::Object {
+        parts: vec![scene::Shape::Box {
+            min: [o[0] - 4.0, 0.2, o[2] + z],
+            max: [o[0] - 1.5, 1.6, o[2] + z + 1.8],
+        }],
+        class: scene::CAR,
+        instance: 1,
+        velocity: [4.0, 0.0, 0.0],
+    });
+    let truth: Vec<_> = (0..12).map(|i| seq.frame(i).ground_truth).collect();
+    // The car's far face: everything of the car is at this disparity or nearer.
+    let car_far = (seq.camera.fx * seq.camera.baseline / (z as f64 + 1.8)) as f32;
+    let (out, report) = fuse_all(window(5, PoseSource::Auto), frames(&seq));
+    let (n, mae, close) = fused_error(&out, &truth);
+    let hole: usize = out.iter().map(|f| f.mask.as_ref().unwrap().count()).sum();
+    assert!(
+        n * 3 > hole,
+        "most background behind the moving car is seen in other frames: {n} of {hole}"
+    );
+    assert!(mae < 0.3 && close > 0.95, "MAE {mae:.3}, {close:.3} close");
+    for f in &out {
+        let fz = f.fused.as_ref().unwrap();
+        let top = fz.data.iter().copied().fold(0.0f32, f32::max);
+        assert!(
+            top <= car_far * 1.03 + 0.5,
+            "frame {}: fused {top} px, the car is at {car_far} px and nearer",
+            f.index
+        );
+    }
+    assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+}
+
+#[test]
+fn neighbours_without_a_mask_contribute_nothing() {
+    let seq = sequence(Motion::Varied, 8.0, 7, 3);
+    let mut fr = frames(&seq);
+    for (i, f) in fr.iter_mut().enumerate() {
+        if i != 3 {
+            f.mask = None;
+        }
+    }
+    let (out, _) = fuse_all(window(3, PoseSource::Auto), fr);
+    let center = &out[3];
+    assert!(center.mask.is_some());
+    let fused = center.fused.as_ref().unwrap();
+    assert!(
+        fused.data.iter().all(|v| *v == 0.0),
+        "their obstacles are unknown"
+    );
+}
+
+#[test]
+fn a_frame_depends_only_on_its_window() {
+    let seq = sequence(Motion::Varied, 8.0, 14, 4);
+    let all = frames(&seq);
+    let (whole, _) = fuse_all(window(3, PoseSource::Auto), all.clone());
+    // Frames 5..=13 only (the log read from a later start): frame 10's window is the same.
+    let mut part: Vec<Frame> = all[5..].to_vec();
+    // The static mount came with frame 0: a reader starting later still finds it.
+    part[0].poses.splice(0..0, all[0].poses.iter().cloned());
+    let (tail, _) = fuse_all(window(3, PoseSource::Auto), part);
+    let a = whole.iter().find(|f| f.index == 10).unwrap();
+    let b = tail.iter().find(|f| f.index == 10).unwrap();
+    assert_eq!(a.fused, b.fused);
+}
+
+/// Runs fusion and returns the report; the fused frames must still be sane.
+fn faulty(frames: Vec<Frame>, source: PoseSource) -> depthfill::fusion::FusionReport {
+    let n = frames.len();
+    let (out, report) = fuse_all(window(3, source), frames);
+    assert_eq!(out.len(), n);
+    report
+}
+
+#[test]
+fn a_tf_tree_without_a_path_to_the_camera_is_warned_about_and_icp_takes_over() {
+    let seq = sequence(Motion::Varied, 8.0, 6, 3);
+    let mut fr = frames(&seq);
+    for f in fr.iter_mut() {
+        f.frame_id = "front_stereo_optical".into();
+    }
+    let r = faulty(fr, PoseSource::Auto);
+    assert_eq!(r.steps_icp, 5);
+    assert!(r.fallbacks >= 5);
+    let w = &r.warnings[0];
+    assert!(
+        w.contains("/stereo/disparity")
+            && w.contains("stamp")
+            && w.contains("front_stereo_optical"),
+        "{w}"
+    );
+}
+
+#[test]
+fn a_pose_source_that_disagrees_with_icp_is_set_aside() {
+    let seq = sequence(Motion::Varied, 8.0, 6, 3);
+    let mut fr = frames(&seq);
+    // /tf has the car drift half a metre to the left every frame, and climb 0.2 m.
+    for (i, f) in fr.iter_mut().enumerate() {
+        for s in f.poses.iter_mut() {
+            if s.kind == depthfill::pose::SampleKind::Tf {
+                s.transform.translation.vector.y += 0.5 * i as f64;
+                s.transform.translation.vector.z += 0.2 * i as f64;
+            }
+        }
+    }
+    let r = faulty(fr, PoseSource::Tf);
+    assert_eq!(r.steps_log, 0);
+    assert_eq!(r.steps_icp, 5);
+    assert!(
+        r.warnings.iter().all(|w| w.contains("differs from ICP")),
+        "{:?}",
+        r.warnings
+    );
+}
+
+#[test]
+fn a_time_jump_or_frames_out_of_order_break_the_chain_with_a_warning() {
+    let seq = sequence(Motion::Varied, 8.0, 8, 3);
+    let mut fr = frames(&seq);
+    for f in fr.iter_mut().skip(4) {
+        f.stamp += 5_000_000_000;
+    }
+    let r = faulty(fr, PoseSource::Icp);
+    assert_eq!(r.steps_none, 1);
+    assert!(r.warnings[0].contains("time jump"), "{:?}", r.warnings);
+
+    let mut fr = frames(&seq);
+    fr.swap(3, 4);
+    let r = faulty(fr, PoseSource::Icp);
+    assert!(r.steps_none >= 1);
+    assert!(
+        r.warnings.iter().any(|w| w.contains("out of order")),
+        "{:?}",
+        r.warnings
+    );
+}
+
+/// The pipeline on a synth log with its /tf: points and pixels carry their provenance, the
+/// poses used go out on /tf, the summary counts each source, and an independent reader
+/// decodes all of it.
+#[test]
+fn a_run_with_fusion_writes_provenance_and_poses_that_standard_tools_read() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("street.mcap");
+    run_ok(
+        bin()
+            .args([
+                "synth", "--frames", "12", "--width", "320", "--height", "160",
+            ])
+            .args(["--motion", "varied", "--split", "test", "--out"])
+            .arg(&log),
+    );
+    let out = dir.path().join("out.mcap");
+    let summary = dir.path().join("summary.json");
+    let ply = dir.path().join("ply");
+    run_ok(
+        bin()
+            .arg("run")
+            .arg(&log)
+            .args([
+                "--inpainter",
+                "classical:harmonic",
+                "--no-progress",
+                "--no-rerun",
+            ])
+            .args(["--fusion-window", "4", "--out"])
+            .arg(&out)
+            .arg("--ply-dir")
+            .arg(&ply)
+            .arg("--summary-json")
+            .arg(&summary),
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(s["fusion"]["steps_log"], 11, "{}", s["fusion"]);
+    let fused = s["sources"]["fused"].as_u64().unwrap();
+    let generated = s["sources"]["generated"].as_u64().unwrap();
+    assert!(fused > 0 && generated > 0, "{}", s["sources"]);
+
+    let read = read_output(&py, &out);
+    let pc = &read["topics"]["/depthfill/points"];
+    let per_msg: u64 = pc["sources"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c[1].as_u64().unwrap())
+        .sum();
+    assert_eq!(
+        per_msg, fused,
+        "the clouds' source field counts what the summary counts"
+    );
+    let prov = &read["topics"]["/depthfill/provenance"];
+    let codes: u64 = prov["codes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.get("1").and_then(|v| v.as_u64()).unwrap_or(0))
+        .sum();
+    assert!(codes >= fused, "provenance images mark the fused pixels");
+    let tf = &read["topics"]["/tf"];
+    assert_eq!(tf["stamps"], pc["stamps"], "a pose per frame");
+    assert!(tf["edges"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|e| e == &serde_json::json!(["depthfill_odom", "stereo_left_optical"])));
+    assert!(tf["quaternion_norms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|q| (q.as_f64().unwrap() - 1.0).abs() < 1e-6));
+    // PLY points carry the same codes.
+    let first = std::fs::read_dir(&ply)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_string_lossy().contains("cloud"))
+        .unwrap();
+    let head = std::fs::read(&first).unwrap();
+    let text = String::from_utf8_lossy(&head[..400.min(head.len())]);
+    assert!(
+        text.contains("property uchar filled\nproperty uchar source\n"),
+        "{text}"
+    );
+}
+
+/// Memory is bounded by the fusion window, not the log: once a log is long enough to fill the
+/// window (±10 frames) and the stages after it, 40 and 400 frames peak within 15 %.
+#[test]
+fn peak_memory_with_fusion_does_not_grow_with_log_length() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut peaks = Vec::new();
+    for frames in [40, 400] {
+        let log = dir.path().join(format!("s{frames}.mcap"));
+        run_ok(
+            bin()
+                .args([
+                    "synth", "--width", "320", "--height", "160", "--motion", "varied",
+                ])
+                .args(["--frames", &frames.to_string(), "--out"])
+                .arg(&log),
+        );
+        let summary = dir.path().join(format!("s{frames}.json"));
+        run_ok(
+            bin()
+                .arg("run")
+                .arg(&log)
+                .args([
+                    "--inpainter",
+                    "classical:row",
+                    "--no-progress",
+                    "--no-rerun",
+                ])
+                .args(["--fusion-window", "10", "--mesh", "none", "--summary-json"])
+                .arg(&summary)
+                .arg("--out")
+                .arg(dir.path().join(format!("o{frames}.mcap"))),
+        );
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+        assert_eq!(s["frames_written"], frames);
+        match s["peak_rss_mib"].as_f64() {
+            Some(p) => peaks.push(p),
+            None => return, // not Linux
+        }
+    }
+    assert!(
+        peaks[1] <= peaks[0] * 1.15,
+        "peak RSS {:.1} MiB for 40 frames, {:.1} MiB for 400",
+        peaks[0],
+        peaks[1]
+    );
+}
