@@ -394,6 +394,7 @@ fn pipeline_figures(r: &Run) -> Value {
         "frames_per_s": s.frames_written as f64 / sec.wall,
         "ms_per_frame": {
             "read": 1e3 * sec.read / frames,
+            "fusion": 1e3 * sec.fusion / frames,
             "inpaint": 1e3 * sec.inpaint / frames,
             "geometry": 1e3 * sec.geometry / frames,
             "sinks": 1e3 * sec.sinks / frames,
@@ -604,6 +605,16 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     let full = pipeline_run(cfg, &log, &model, cores, Outputs::ALL, &[], "full")?;
     progress("pipeline: shipped model, Rerun + MCAP, one core");
     let one = pipeline_run(cfg, &log, &model, 1, Outputs::ALL, &[], "one_core")?;
+    progress("pipeline: shipped model, Rerun + MCAP, fusion off");
+    let no_fusion = pipeline_run(
+        cfg,
+        &log,
+        &model,
+        cores,
+        Outputs::ALL,
+        &["--fusion-window", "0"],
+        "no_fusion",
+    )?;
     progress("pipeline: without the inpainting stage");
     let bare = pipeline_run(cfg, &log, "none", cores, Outputs::ALL, &[], "no_inpaint")?;
     progress("pipeline: shipped model, Rerun + MCAP, no meshing");
@@ -651,6 +662,11 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(&str)) -> Result<Value> {
     );
     p.insert(format!("gan_{cores}_cores"), pipeline_figures(&full));
     p.insert("gan_1_core".into(), pipeline_figures(&one));
+    p.insert("gan_fusion_off".into(), pipeline_figures(&no_fusion));
+    p.insert(
+        "fusion_on_over_off_fps".into(),
+        (fps(&full) / fps(&no_fusion)).into(),
+    );
     p.insert("no_inpaint".into(), pipeline_figures(&bare));
     p.insert("gan_no_mesh".into(), pipeline_figures(&no_mesh));
     p.insert(

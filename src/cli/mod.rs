@@ -128,7 +128,8 @@ depthfill run drive.mcap --disparity-topic /stereo/disparity --mask-topic /seg/m
 depthfill run kitti.mcap --calib calib/kitti_calib_cam_to_cam.txt --mesh grid --ply-dir ply/\n  \
 depthfill run drive.mcap --spawn --inpainter classical:row\n  \
 depthfill run cameras.mcap --left-topic /stereo/left/image_rect --right-topic /stereo/right/image_rect\n  \
-depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap")]
+depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap\n  \
+depthfill run drive.mcap --fusion-window 5 --pose-source icp --out filled.mcap")]
     Run(Box<RunArgs>),
     /// Inpaint one disparity image (PFM or PNG) with a mask image.
     #[command(after_help = "Examples:\n  \
