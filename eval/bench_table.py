@@ -39,12 +39,15 @@ def main():
     print(f"| pipeline without the inpainting stage (`--inpainter none`) | {bare['frames_per_s']:.2f} frames/s | |")
     nm = p["gan_no_mesh"]
     print(f"| pipeline, shipped GAN, Rerun + MCAP, `--mesh none` | {nm['frames_per_s']:.2f} frames/s | |")
+    nf = p.get("gan_fusion_off")
+    if nf:
+        print(f"| pipeline, shipped GAN, Rerun + MCAP, `--fusion-window 0` (the runs above fuse ±10 frames) | {nf['frames_per_s']:.2f} frames/s (fusion on: {p['fusion_on_over_off_fps']:.2f}× of that) | |")
     print(f"| everything but inpainting, over inpainting (stage seconds) | {p['other_stages_over_inpaint']:.2f} | ≤ 0.10: {ok(p['other_stages_over_inpaint'] <= 0.10)} |")
     if "other_cpu_over_inpaint_cpu" in p:
         print(f"| everything but inpainting, over inpainting (CPU time: the `none` run against the GAN run's extra) | {p['other_cpu_over_inpaint_cpu']:.2f} | ≤ 0.10: {ok(p['other_cpu_over_inpaint_cpu'] <= 0.10)} |")
     cum = p.get("other_cpu_cumulative")
     if cum:
-        names = {"read_reproject": "read + decode + reprojection, no outputs",
+        names = {"read_reproject": "read + decode + fusion + reprojection, no outputs",
                  "mcap_uncompressed": "+ MCAP output, uncompressed",
                  "mcap_zstd": "+ zstd chunk compression",
                  "rerun": "+ Rerun recording",
@@ -61,14 +64,18 @@ def main():
             prev = v
     print()
     print("Per-stage milliseconds per frame (work done in each stage's thread, not waits):\n")
-    print("| run | read | inpaint | geometry | sinks | wall s | CPU ms/frame | peak RSS MiB |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, run in [(f"GAN, {cores} cores", full), ("GAN, 1 core", one), ("no inpainting", bare),
-                      ("GAN, no meshing", p["gan_no_mesh"])]:
+    print("| run | read | fusion | inpaint | geometry | sinks | wall s | CPU ms/frame | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    runs = [(f"GAN, {cores} cores", full), ("GAN, 1 core", one), ("no inpainting", bare),
+            ("GAN, no meshing", p["gan_no_mesh"])]
+    if nf:
+        runs.append(("GAN, fusion off", nf))
+    for name, run in runs:
         s = run["ms_per_frame"]
         cpu = run.get("cpu_ms_per_frame")
         cpu = f"{cpu:.0f}" if cpu is not None else "–"
-        print(f"| {name} | {s['read']:.0f} | {s['inpaint']:.0f} | {s['geometry']:.0f} | {s['sinks']:.0f} | {run['wall_s']:.1f} | {cpu} | {run['peak_rss_mib']:.0f} |")
+        fu = s.get("fusion", 0.0)
+        print(f"| {name} | {s['read']:.0f} | {fu:.0f} | {s['inpaint']:.0f} | {s['geometry']:.0f} | {s['sinks']:.0f} | {run['wall_s']:.1f} | {cpu} | {run['peak_rss_mib']:.0f} |")
     print()
     mem = b["memory_320x160"]
     print("| outputs (320×160, `classical:row`) | peak RSS, short log | peak RSS, long log | long / short | target ≤ 1.15 |")

@@ -21,11 +21,13 @@ pub struct FusionEvalConfig {
     pub fusion: FusionConfig,
 }
 
-/// Hole pixels with truth, and the absolute errors summed over them.
+/// Hole pixels with truth, their mean absolute error, and the share within the fusion vote's
+/// own tolerance (0.5 px + 3 %).
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct HoleError {
     pub pixels: u64,
     pub mae_px: f64,
+    pub within_tolerance: f64,
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
@@ -115,13 +117,16 @@ fn add_error(e: &mut HoleError, filled: &crate::Disparity, truth: &crate::Dispar
     for &i in px {
         let t = truth.data[i];
         let v = filled.data[i];
-        e.mae_px += if v > 0.0 { (v - t).abs() } else { t } as f64;
+        let err = if v > 0.0 { (v - t).abs() } else { t };
+        e.mae_px += err as f64;
+        e.within_tolerance += (err <= 0.5 + 0.03 * t) as u8 as f64;
         e.pixels += 1;
     }
 }
 
 fn finish(e: &mut HoleError) {
     e.mae_px /= e.pixels.max(1) as f64;
+    e.within_tolerance /= e.pixels.max(1) as f64;
 }
 
 pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<FusionEval> {
@@ -275,6 +280,7 @@ pub fn markdown(e: &FusionEval) -> String {
          | hole pixels with truth | {} |\n\
          | filled from other frames | {:.1} % |\n\
          | their MAE | {:.3} px |\n\
+         | of them within 0.5 px + 3 % of the truth | {:.1} % |\n\
          | hole MAE, fusion then inpainter | {:.3} px |\n\
          | hole MAE, inpainter alone | {:.3} px |\n\
          | ratio | {:.2}× |\n\
@@ -289,6 +295,7 @@ pub fn markdown(e: &FusionEval) -> String {
         e.hole_px,
         100.0 * e.fused_share,
         e.fused.mae_px,
+        100.0 * e.fused.within_tolerance,
         e.fusion_then_inpainter.mae_px,
         e.inpainter_alone.mae_px,
         e.ratio,

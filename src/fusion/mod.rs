@@ -24,7 +24,7 @@ pub struct FusionConfig {
     /// Views agree when their disparities differ by at most `tolerance_px + tolerance_rel·d`.
     pub tolerance_px: f32,
     pub tolerance_rel: f32,
-    /// Agreeing views a pixel needs (and at least half of the views that see it).
+    /// Agreeing views a pixel needs (the nearest such group wins).
     pub min_views: usize,
     /// A stamp gap longer than this between consecutive frames is a time jump, ns.
     pub max_gap_ns: u64,
@@ -457,22 +457,19 @@ impl Fusion {
         self.cfg.tolerance_px + self.cfg.tolerance_rel * d
     }
 
-    /// The value the views agree on: the largest group within the tolerance (the nearest on
-    /// a tie), if it has `min_views` and at least half of the views.
+    /// The value the views agree on: the nearest group of at least `min_views` views within
+    /// the tolerance. In a static world a surface that two views saw on this pixel's ray
+    /// hides whatever lies behind it, however many views saw past it from elsewhere.
     fn vote(&self, c: &mut [f32]) -> Option<f32> {
         c.sort_by(|a, b| b.total_cmp(a));
-        let (mut best, mut at) = (0usize, 0usize);
         for i in 0..c.len() {
             let tol = self.tol(c[i]);
             let n = c[i..].iter().take_while(|&&x| c[i] - x <= tol).count();
-            if n > best {
-                (best, at) = (n, i);
+            if n >= self.cfg.min_views {
+                return Some(c[i + n / 2]);
             }
         }
-        if best < self.cfg.min_views || 2 * best < c.len() {
-            return None;
-        }
-        Some(c[at + best / 2])
+        None
     }
 }
 
@@ -618,7 +615,7 @@ fn warp_into(
                     continue;
                 }
                 // Closer than it was, a pixel covers more of this frame: splat it.
-                let s = (z * inv).ceil().clamp(1.0, 3.0) as i64;
+                let s = (z * inv).round().clamp(1.0, 3.0) as i64;
                 let half = (s - 1) as f32 / 2.0;
                 let (su, sv) = ((pu - half).round() as i64, (pv - half).round() as i64);
                 for y in sv..sv + s {
