@@ -503,6 +503,75 @@ mod tests {
             .is_err());
     }
 
+    /// `nav_msgs/msg/Odometry` in full, as a driver writes it (the crate reads its prefix).
+    #[derive(serde::Serialize)]
+    struct Odometry {
+        header: ros2::Header,
+        child_frame_id: String,
+        pose: ros2::Transform,
+        pose_covariance: [[f64; 6]; 6],
+        twist: [f64; 6],
+        twist_covariance: [[f64; 6]; 6],
+    }
+
+    #[test]
+    fn odometry_chains_with_the_static_mount_and_a_pose_topic_is_base_links_pose() {
+        let mount = Iso::from_parts(
+            Translation3::new(1.2, 0.0, 1.4),
+            UnitQuaternion::from_euler_angles(-1.57, 0.0, -1.57),
+        );
+        let at = |stamp: u64| ros2::Header {
+            stamp: ros2::Time::from_nanos(stamp),
+            frame_id: "odom".into(),
+        };
+        let mut tr = PoseTracker::default();
+        tr.add(sample(SampleKind::TfStatic, 0, "base_link", "cam", mount));
+        for (k, x) in [0.0, 1.0].iter().enumerate() {
+            let stamp = 1_000_000_000 + k as u64 * 100_000_000;
+            let msg = Odometry {
+                header: at(stamp),
+                child_frame_id: "base_link".into(),
+                pose: transform_of(&moving(*x)),
+                pose_covariance: [[0.5; 6]; 6],
+                twist: [9.0; 6],
+                twist_covariance: [[0.5; 6]; 6],
+            };
+            let s = decode_samples(ros2::ODOMETRY_NAME, "/odom", &ros2::encode(&msg)).unwrap();
+            assert_eq!(
+                (s[0].parent.as_str(), s[0].child.as_str()),
+                ("odom", "base_link")
+            );
+            tr.add(s.into_iter().next().unwrap());
+        }
+        let p = tr
+            .camera_pose("cam", 1_050_000_000, PoseSource::Odom)
+            .unwrap();
+        assert_eq!(p.root, "odom");
+        let want = moving(0.5) * mount;
+        assert!((p.transform.translation.vector - want.translation.vector).norm() < 1e-9);
+        // Without /tf, `auto` takes the odometry.
+        assert_eq!(
+            tr.camera_pose("cam", 1_050_000_000, PoseSource::Auto)
+                .unwrap()
+                .source,
+            "odometry"
+        );
+
+        // A PoseStamped topic alone: its pose is base_link's, the mount is chained on.
+        let mut tr = PoseTracker::default();
+        tr.add(sample(SampleKind::TfStatic, 0, "base_link", "cam", mount));
+        let msg = ros2::PoseStamped {
+            header: at(5),
+            pose: transform_of(&moving(3.0)),
+        };
+        let s = decode_samples(ros2::POSE_STAMPED_NAME, "/pose", &ros2::encode(&msg)).unwrap();
+        tr.add(s.into_iter().next().unwrap());
+        let p = tr.camera_pose("cam", 5, PoseSource::Auto).unwrap();
+        assert_eq!(p.source, "pose topic");
+        let want = moving(3.0) * mount;
+        assert!((p.transform.translation.vector - want.translation.vector).norm() < 1e-9);
+    }
+
     #[test]
     fn tf_messages_round_trip_through_cdr() {
         let t = Iso::from_parts(
