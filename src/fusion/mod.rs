@@ -138,7 +138,9 @@ impl Fusion {
         for s in std::mem::take(&mut frame.poses) {
             self.tracker.add(s);
         }
-        if !self.cfg.enabled() {
+        // A log without a mask topic has nothing to fuse into (unless invalid pixels are
+        // filled too): its frames pass at once, without ego-motion.
+        if !self.cfg.enabled() || (!frame.mask_expected && !self.cfg.fill_invalid) {
             return vec![frame];
         }
         // The previous frame's motion is resolved now: the poses logged up to this frame

@@ -83,6 +83,27 @@ pub fn point_cloud_bytes(p: &Processed) -> Vec<u8> {
     data
 }
 
+/// An encoded `sensor_msgs/msg/Image` of `bytes_per_px`-byte pixels.
+fn image(
+    header: &Header,
+    width: usize,
+    height: usize,
+    encoding: &str,
+    bytes_per_px: usize,
+    data: &[u8],
+) -> Vec<u8> {
+    let img = ros2::Image {
+        header: header.clone(),
+        height: height as u32,
+        width: width as u32,
+        encoding: encoding.into(),
+        is_bigendian: 0,
+        step: (width * bytes_per_px) as u32,
+        data,
+    };
+    ros2::encode_with_capacity(&img, data.len() + 128)
+}
+
 impl Sink for McapSink {
     fn write(&mut self, p: &Processed) -> Result<()> {
         let f = &p.filled.frame;
@@ -133,16 +154,7 @@ impl Sink for McapSink {
         let msg = ros2::encode_with_capacity(&disp, bytes.len() + 256);
         self.writer.write(self.disparity, f.log_time, &msg)?;
         let prov = super::provenance(&p.filled);
-        let img = ros2::Image {
-            header: header.clone(),
-            height: d.height as u32,
-            width: d.width as u32,
-            encoding: "mono8".into(),
-            is_bigendian: 0,
-            step: d.width as u32,
-            data: &prov,
-        };
-        let msg = ros2::encode_with_capacity(&img, prov.len() + 128);
+        let msg = image(&header, d.width, d.height, "mono8", 1, &prov);
         self.writer.write(self.provenance, f.log_time, &msg)?;
         if let Some(pose) = &f.pose {
             let ch = match self.tf {
@@ -171,16 +183,7 @@ impl Sink for McapSink {
                 }
             };
             let bytes = ros2::f32_le_bytes(&c.data);
-            let img = ros2::Image {
-                header: header.clone(),
-                height: c.height as u32,
-                width: c.width as u32,
-                encoding: "32FC1".into(),
-                is_bigendian: 0,
-                step: c.width as u32 * 4,
-                data: &bytes,
-            };
-            let msg = ros2::encode_with_capacity(&img, bytes.len() + 128);
+            let msg = image(&header, c.width, c.height, "32FC1", 4, &bytes);
             self.writer.write(ch, f.log_time, &msg)?;
         }
         let info = ros2::camera_info_for(&f.camera, d.width, d.height, header, false);
