@@ -138,86 +138,108 @@ fn zero() -> Sums {
     ([0.0; 21], [0.0; 6], 0, 0.0, 0.0)
 }
 
-/// Aligns `src` to `dst` starting from `init` (src camera → dst camera); None when too few
-/// points match to pin down the motion.
-pub fn align(src: &Surface, dst: &Surface, init: &Iso, cfg: &IcpConfig) -> Option<IcpResult> {
+/// The normal equations of `src` against `dst` at `t`, every `stride`-th pixel, pairs within
+/// `gate` metres (or 5 % of the depth).
+fn accumulate(
+    src: &Surface,
+    dst: &Surface,
+    t: &Iso,
+    stride: usize,
+    gate: f64,
+    cfg: &IcpConfig,
+) -> Sums {
     let cam = dst.camera;
     let fb = cam.fx * cam.baseline;
     let (w, h) = (dst.width, dst.height);
+    let rot = t.rotation.to_rotation_matrix();
+    let (r, tr) = (rot.matrix(), t.translation.vector);
+    let rows: Vec<Sums> = (0..src.height)
+        .into_par_iter()
+        .step_by(stride)
+        .map(|v| {
+            let mut s = zero();
+            for u in (0..src.width).step_by(stride) {
+                let p = src.points[v * src.width + u];
+                if p[2] == 0.0 {
+                    continue;
+                }
+                let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let q = r * p + tr;
+                if q.z <= 0.1 {
+                    continue;
+                }
+                let pu = (cam.fx * q.x / q.z + cam.cx).round();
+                let pv = (cam.fy * q.y / q.z + cam.cy).round();
+                if pu < 0.0 || pv < 0.0 || pu >= w as f64 || pv >= h as f64 {
+                    continue;
+                }
+                let j = pv as usize * w + pu as usize;
+                let (m, n) = (dst.points[j], dst.normals[j]);
+                if m[2] == 0.0 || n == [0.0; 3] {
+                    continue;
+                }
+                let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
+                let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+                let diff = q - m;
+                if diff.norm() > f64::max(gate, 0.05 * q.z) {
+                    continue;
+                }
+                let res = n.dot(&diff);
+                // Depth noise of a disparity measurement grows with z².
+                let sigma = 0.01 + q.z * q.z / fb * cfg.sigma_px as f64;
+                let e = res / sigma;
+                let huber = if e.abs() <= 1.5 { 1.0 } else { 1.5 / e.abs() };
+                let wgt = huber / (sigma * sigma);
+                let c = q.cross(&n);
+                let jac = [c.x, c.y, c.z, n.x, n.y, n.z];
+                let mut k = 0;
+                for a in 0..6 {
+                    for b in a..6 {
+                        s.0[k] += wgt * jac[a] * jac[b];
+                        k += 1;
+                    }
+                    s.1[a] += wgt * jac[a] * res;
+                }
+                s.2 += 1;
+                s.3 += wgt * res * res;
+                s.4 += res * res;
+            }
+            s
+        })
+        .collect();
+    let mut tot = zero();
+    for s in &rows {
+        for k in 0..21 {
+            tot.0[k] += s.0[k];
+        }
+        for k in 0..6 {
+            tot.1[k] += s.1[k];
+        }
+        tot.2 += s.2;
+        tot.3 += s.3;
+        tot.4 += s.4;
+    }
+    tot
+}
+
+/// How well `t` (src camera → dst camera) fits: the points matched at the finest level of
+/// `cfg` and their mean weighted, robust squared residual.
+pub fn fit_at(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) -> (usize, f64) {
+    let stride = cfg.levels.last().map_or(4, |l| l.0);
+    let tot = accumulate(src, dst, t, stride, 0.3, cfg);
+    (tot.2, tot.3 / tot.2.max(1) as f64)
+}
+
+/// Aligns `src` to `dst` starting from `init` (src camera → dst camera); None when too few
+/// points match to pin down the motion.
+pub fn align(src: &Surface, dst: &Surface, init: &Iso, cfg: &IcpConfig) -> Option<IcpResult> {
     let mut t = *init;
     let mut last = (0usize, 0.0f64, 0.0f64);
     for (level, &(stride, iters)) in cfg.levels.iter().enumerate() {
         for it in 0..iters {
             // Association gate, tightening as the estimate settles.
             let gate = if level == 0 && it < 3 { 1.0 } else { 0.3 };
-            let rot = t.rotation.to_rotation_matrix();
-            let (r, tr) = (rot.matrix(), t.translation.vector);
-            let rows: Vec<Sums> = (0..src.height)
-                .into_par_iter()
-                .step_by(stride)
-                .map(|v| {
-                    let mut s = zero();
-                    for u in (0..src.width).step_by(stride) {
-                        let p = src.points[v * src.width + u];
-                        if p[2] == 0.0 {
-                            continue;
-                        }
-                        let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                        let q = r * p + tr;
-                        if q.z <= 0.1 {
-                            continue;
-                        }
-                        let pu = (cam.fx * q.x / q.z + cam.cx).round();
-                        let pv = (cam.fy * q.y / q.z + cam.cy).round();
-                        if pu < 0.0 || pv < 0.0 || pu >= w as f64 || pv >= h as f64 {
-                            continue;
-                        }
-                        let j = pv as usize * w + pu as usize;
-                        let (m, n) = (dst.points[j], dst.normals[j]);
-                        if m[2] == 0.0 || n == [0.0; 3] {
-                            continue;
-                        }
-                        let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
-                        let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
-                        let diff = q - m;
-                        if diff.norm() > f64::max(gate, 0.05 * q.z) {
-                            continue;
-                        }
-                        let res = n.dot(&diff);
-                        // Depth noise of a disparity measurement grows with z².
-                        let sigma = 0.01 + q.z * q.z / fb * cfg.sigma_px as f64;
-                        let e = res / sigma;
-                        let huber = if e.abs() <= 1.5 { 1.0 } else { 1.5 / e.abs() };
-                        let wgt = huber / (sigma * sigma);
-                        let c = q.cross(&n);
-                        let jac = [c.x, c.y, c.z, n.x, n.y, n.z];
-                        let mut k = 0;
-                        for a in 0..6 {
-                            for b in a..6 {
-                                s.0[k] += wgt * jac[a] * jac[b];
-                                k += 1;
-                            }
-                            s.1[a] += wgt * jac[a] * res;
-                        }
-                        s.2 += 1;
-                        s.3 += wgt * res * res;
-                        s.4 += res * res;
-                    }
-                    s
-                })
-                .collect();
-            let mut tot = zero();
-            for s in &rows {
-                for k in 0..21 {
-                    tot.0[k] += s.0[k];
-                }
-                for k in 0..6 {
-                    tot.1[k] += s.1[k];
-                }
-                tot.2 += s.2;
-                tot.3 += s.3;
-                tot.4 += s.4;
-            }
+            let tot = accumulate(src, dst, &t, stride, gate, cfg);
             if tot.2 < MIN_POINTS {
                 // Too sparse at this stride: the finer levels have more points; the finest
                 // must have enough.

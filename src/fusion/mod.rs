@@ -304,7 +304,17 @@ impl Fusion {
                 let d = icp.transform.inverse() * log;
                 let (dt, da) = (d.translation.vector.norm(), pose::angle_deg(&d));
                 let (max_t, max_a) = self.cfg.max_disagreement;
-                if dt > max_t + 0.1 * icp.transform.translation.vector.norm() || da > max_a {
+                // ICP can settle wrong where the street leaves a direction unconstrained: the
+                // log pose is set aside only when the data fit it clearly worse.
+                let fits_worse = || {
+                    let dst = self.prev_surface.as_ref().expect("ICP ran against it");
+                    let (n_log, c_log) = icp::fit_at(surface, dst, &log, &self.cfg.icp);
+                    let (n_icp, c_icp) = icp::fit_at(surface, dst, &icp.transform, &self.cfg.icp);
+                    n_log * 20 < n_icp * 19 || c_log > 1.25 * c_icp
+                };
+                if (dt > max_t + 0.1 * icp.transform.translation.vector.norm() || da > max_a)
+                    && fits_worse()
+                {
                     self.report.fallbacks += 1;
                     self.warn(format!(
                         "{what}: the step from {source} differs from ICP's by {dt:.3} m and \
