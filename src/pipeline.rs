@@ -892,6 +892,7 @@ fn geometry_stage(
                     }
                 };
                 let colours = crate::sinks::point_colours(&filled, &cloud);
+                let provenance = crate::sinks::provenance(&filled);
                 seconds += t.elapsed().as_secs_f64();
                 Item::Ok(Processed {
                     filled,
@@ -899,6 +900,7 @@ fn geometry_stage(
                     mesh,
                     mesh_stats,
                     colours,
+                    provenance,
                 })
             }
         };

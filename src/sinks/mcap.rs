@@ -153,8 +153,7 @@ impl Sink for McapSink {
         let disp = ros2::disparity_message(header.clone(), d, &bytes, &f.camera);
         let msg = ros2::encode_with_capacity(&disp, bytes.len() + 256);
         self.writer.write(self.disparity, f.log_time, &msg)?;
-        let prov = super::provenance(&p.filled);
-        let msg = image(&header, d.width, d.height, "mono8", 1, &prov);
+        let msg = image(&header, d.width, d.height, "mono8", 1, &p.provenance);
         self.writer.write(self.provenance, f.log_time, &msg)?;
         if let Some(pose) = &f.pose {
             let ch = match self.tf {

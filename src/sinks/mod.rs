@@ -18,6 +18,8 @@ pub struct Processed {
     /// The colour of each point, for frames matched from camera images (see
     /// [`point_colours`]); computed once for every sink.
     pub colours: Option<Vec<[u8; 3]>>,
+    /// Where each pixel's value came from (see [`provenance`]); computed once for every sink.
+    pub provenance: Vec<u8>,
 }
 
 pub trait Sink {

@@ -522,7 +522,8 @@ impl Sink for RerunSink {
         )
         .map_err(rerr)?;
 
-        let prov: Vec<u8> = super::provenance(&p.filled)
+        let prov: Vec<u8> = p
+            .provenance
             .iter()
             .flat_map(|&s| match s {
                 crate::frame::source::MEASURED => MEASURED_GREY,
