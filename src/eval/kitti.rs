@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::Case;
-use crate::disparity::{neighbours4, Disparity, Mask};
+use crate::disparity::{dilate, neighbours4, Disparity, Mask};
 
 /// Box sizes (px) and count of the protocol.
 pub const BOX_W: (usize, usize) = (120, 220);
@@ -64,20 +64,6 @@ pub fn dense_blobs(truth: &Disparity) -> Mask {
             for &p in &region {
                 out.data[p] = 255;
             }
-        }
-    }
-    out
-}
-
-/// Every pixel with a set pixel within `margin` px (Chebyshev).
-pub fn dilate(m: &Mask, margin: usize) -> Mask {
-    let (w, h) = (m.width, m.height);
-    let set: Vec<bool> = m.data.iter().map(|&v| v != 0).collect();
-    let sum = integral(&set, w, h);
-    let mut out = Mask::new(w, h);
-    for i in 0..w * h {
-        if window_sum(&sum, w, h, i % w, i / w, margin).0 > 0 {
-            out.data[i] = 255;
         }
     }
     out

@@ -149,14 +149,15 @@ impl Fusion {
         let exclude = frame
             .mask
             .as_ref()
-            .map(|m| crate::inpaint::gan::dilate(m, self.cfg.mask_dilate));
+            .map(|m| crate::disparity::dilate(m, self.cfg.mask_dilate));
         let tiles = tiles(&frame, exclude.as_ref());
+        // The pose is this stage's to set: it marks the entry resolved.
+        frame.pose = None;
         self.buf.push_back(Entry {
             frame,
             exclude,
             tiles,
             step: None,
-            step_resolved: false,
         });
         self.emit(false)
     }

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 pub use model::{Config, Generator};
 
 use super::{check_inputs, Inpainter};
-use crate::disparity::{neighbours4, Disparity, Mask};
+use crate::disparity::{dilate, neighbours4, Disparity, Mask};
 use crate::error::{Error, Result};
 
 /// Metadata key of the model configuration in a weights file.
@@ -378,42 +378,6 @@ pub fn components(m: &Mask) -> Vec<(Vec<usize>, [usize; 4])> {
             }
         }
         out.push((px, bb));
-    }
-    out
-}
-
-/// Square dilation by `r` pixels: a row pass then a column pass, each testing its window
-/// with a running count of set pixels.
-pub fn dilate(m: &Mask, r: usize) -> Mask {
-    let (w, h) = (m.width, m.height);
-    // One line of `n` pixels: `set(i)` reads a flag, `out(i)` marks a dilated one.
-    fn pass(n: usize, r: usize, set: impl Fn(usize) -> bool, mut out: impl FnMut(usize)) {
-        let mut prefix = vec![0u32; n + 1];
-        for i in 0..n {
-            prefix[i + 1] = prefix[i] + set(i) as u32;
-        }
-        for i in 0..n {
-            if prefix[(i + r + 1).min(n)] > prefix[i.saturating_sub(r)] {
-                out(i);
-            }
-        }
-    }
-    let mut rows = Mask::new(w, h);
-    for y in 0..h {
-        let (src, dst) = (
-            &m.data[y * w..(y + 1) * w],
-            &mut rows.data[y * w..(y + 1) * w],
-        );
-        pass(w, r, |x| src[x] != 0, |x| dst[x] = 255);
-    }
-    let mut out = Mask::new(w, h);
-    for x in 0..w {
-        pass(
-            h,
-            r,
-            |y| rows.data[y * w + x] != 0,
-            |y| out.data[y * w + x] = 255,
-        );
     }
     out
 }
