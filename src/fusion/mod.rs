@@ -85,9 +85,9 @@ struct Entry {
     exclude: Option<Mask>,
     /// Per tile: (min, max) disparity of its usable pixels; min > max when none.
     tiles: Vec<(f32, f32)>,
-    /// This camera → the previous entry's camera; None where the chain breaks.
+    /// This camera → the previous entry's camera; None where the chain breaks. Known once
+    /// the entry's `frame.pose` is set.
     step: Option<Iso>,
-    step_resolved: bool,
 }
 
 pub struct Fusion {
@@ -180,7 +180,7 @@ impl Fusion {
                 .buf
                 .iter()
                 .skip(self.center + 1)
-                .filter(|e| e.step_resolved)
+                .filter(|e| e.resolved())
                 .count();
             if !all && resolved_after < k {
                 break;
@@ -205,7 +205,7 @@ impl Fusion {
     /// Finds the motion of the newest entry relative to the one before.
     fn resolve_last(&mut self) {
         let n = self.buf.len();
-        if n == 0 || self.buf[n - 1].step_resolved {
+        if n == 0 || self.buf[n - 1].resolved() {
             return;
         }
         let cur = &self.buf[n - 1];
@@ -224,7 +224,6 @@ impl Fusion {
         let odom = self.odom;
         let e = &mut self.buf[n - 1];
         e.step = step;
-        e.step_resolved = true;
         e.frame.pose = Some(Box::new(FramePose {
             root: ODOM_FRAME.into(),
             transform: odom,
@@ -483,6 +482,13 @@ impl Fusion {
             }
         }
         None
+    }
+}
+
+impl Entry {
+    /// Whether its motion has been worked out (every resolved entry has a pose).
+    fn resolved(&self) -> bool {
+        self.frame.pose.is_some()
     }
 }
 
