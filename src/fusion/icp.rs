@@ -72,6 +72,9 @@ pub fn surface(
     let (w, h) = (d.width, d.height);
     let fb = (cam.fx * cam.baseline) as f32;
     let doffs = cam.doffs as f32;
+    let ax: Vec<f32> = (0..w)
+        .map(|u| ((u as f64 - cam.cx) / cam.fx) as f32)
+        .collect();
     let mut points = vec![[0.0f32; 3]; w * h];
     points.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let by = ((v as f64 - cam.cy) / cam.fy) as f32;
@@ -83,7 +86,7 @@ pub fn surface(
             }
             let z = fb / (disp + doffs);
             if z > 0.0 && z <= max_depth {
-                *p = [((u as f64 - cam.cx) / cam.fx) as f32 * z, by * z, z];
+                *p = [ax[u] * z, by * z, z];
             }
         }
     });
