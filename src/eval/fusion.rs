@@ -78,14 +78,13 @@ pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
         child: child.into(),
         transform: t,
     };
-    let mount = synth::camera_mount(&seq.scene);
     if i == 0 {
         poses.push(sample(
             SampleKind::TfStatic,
             synth::TOPIC_TF_STATIC,
             synth::FRAME_BASE,
             synth::FRAME_CAMERA,
-            mount,
+            synth::camera_mount(&seq.scene),
         ));
     }
     poses.push(sample(
@@ -93,7 +92,7 @@ pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
         synth::TOPIC_TF,
         synth::FRAME_MAP,
         synth::FRAME_BASE,
-        seq.camera_in_map(i) * mount.inverse(),
+        seq.base_in_map(i),
     ));
     Frame {
         index: i as u64,

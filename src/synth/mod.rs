@@ -331,6 +331,10 @@ impl Sequence {
     pub fn camera_in_map(&self, i: usize) -> nalgebra::Isometry3<f64> {
         self.pose(i).to_map()
     }
+    /// The exact `base_link` → `map` pose of frame `i`: what `/tf` carries.
+    pub fn base_in_map(&self, i: usize) -> nalgebra::Isometry3<f64> {
+        self.camera_in_map(i) * camera_mount(&self.scene).inverse()
+    }
 }
 
 fn tf_message(stamp_ns: u64, parent: &str, child: &str, t: &nalgebra::Isometry3<f64>) -> Vec<u8> {
@@ -381,7 +385,7 @@ pub fn write_mcap(path: &Path, seq: &Sequence, mut progress: impl FnMut(usize)) 
             frame_id: FRAME_CAMERA.into(),
         };
         // The vehicle's exact pose, published before the frame as a driver's would be.
-        let base = seq.camera_in_map(i) * mount.inverse();
+        let base = seq.base_in_map(i);
         w.write(
             ch_tf,
             f.stamp_ns,
