@@ -155,6 +155,15 @@ struct Series {
 }
 
 impl Series {
+    /// An empty history of the transform `s` belongs to.
+    fn of(s: &PoseSample) -> Self {
+        Series {
+            parent: s.parent.clone(),
+            topic: s.topic.clone(),
+            samples: VecDeque::new(),
+        }
+    }
+
     fn at(&self, stamp: u64, child: &str) -> Result<Iso, String> {
         let s = &self.samples;
         let (first, last) = match (s.front(), s.back()) {
@@ -238,28 +247,21 @@ impl PoseTracker {
     /// Adds a sample; one older than the newest of its transform is dropped with a warning
     /// naming its topic and stamp.
     pub fn add(&mut self, s: PoseSample) {
-        let map = match s.kind {
+        let series = match s.kind {
             SampleKind::TfStatic => {
                 self.fixed.insert(s.child, (s.parent, s.transform));
                 return;
             }
-            SampleKind::Tf => &mut self.tf,
-            SampleKind::Odom => &mut self.odom,
-            SampleKind::Pose => {
-                let series = self.pose.get_or_insert_with(|| Series {
-                    parent: s.parent.clone(),
-                    topic: s.topic.clone(),
-                    samples: VecDeque::new(),
-                });
-                Self::push(series, &s, &mut self.out_of_order);
-                return;
-            }
+            SampleKind::Tf => self
+                .tf
+                .entry(s.child.clone())
+                .or_insert_with(|| Series::of(&s)),
+            SampleKind::Odom => self
+                .odom
+                .entry(s.child.clone())
+                .or_insert_with(|| Series::of(&s)),
+            SampleKind::Pose => self.pose.get_or_insert_with(|| Series::of(&s)),
         };
-        let series = map.entry(s.child.clone()).or_insert_with(|| Series {
-            parent: s.parent.clone(),
-            topic: s.topic.clone(),
-            samples: VecDeque::new(),
-        });
         Self::push(series, &s, &mut self.out_of_order);
     }
 
