@@ -125,6 +125,11 @@ pub enum Error {
          gradient penalty's parameter gradients"
     )]
     GradientMode,
+    /// A file or object that could not be read or written (local, or object storage).
+    #[error(transparent)]
+    Storage(#[from] crate::storage::StorageError),
+    #[error(transparent)]
+    Fleet(crate::fleet::FleetError),
     #[error("{0}")]
     Invalid(String),
 }

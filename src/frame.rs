@@ -45,6 +45,9 @@ pub struct Frame {
     pub fused: Option<Box<Grid<f32>>>,
     /// The camera's pose used for fusion, once known.
     pub pose: Option<Box<FramePose>>,
+    /// Read only as a neighbour for fusion (a unit's frames beyond its time range): dropped
+    /// after the fusion stage, never written.
+    pub context: bool,
 }
 
 /// A camera (optical frame) pose in a named root frame.

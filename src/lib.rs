@@ -9,6 +9,7 @@ pub mod calib;
 pub mod disparity;
 pub mod error;
 pub mod eval;
+pub mod fleet;
 pub mod frame;
 pub mod fusion;
 pub mod fuzz;
@@ -22,6 +23,7 @@ pub mod selfsup;
 pub mod sinks;
 pub mod stats;
 pub mod stereo;
+pub mod storage;
 pub mod surface;
 pub mod synth;
 

@@ -52,7 +52,7 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
-            Exit::Fatal.into()
+            Exit::of_error(&e).into()
         }
     }
 }

@@ -25,7 +25,11 @@ use crate::stats::{SkipReason, StageSeconds, UnfilledReason};
 pub type Progress = Box<dyn FnMut(u64, Option<u64>) + Send>;
 
 pub struct RunOptions {
-    pub input: PathBuf,
+    /// The log: a local path or an object-store URI.
+    pub input: crate::storage::Location,
+    /// Only the frames whose message log time falls in this range are written (a fleet
+    /// unit); the frames around it that fusion needs are read as context.
+    pub range: Option<TimeRange>,
     pub assembler: AssemblerConfig,
     pub inpainter: Arc<dyn Inpainter>,
     /// Settings of the stereo matcher, for logs whose frames are image pairs.
@@ -51,6 +55,69 @@ pub struct RunOptions {
     pub max_frames: Option<u64>,
     /// Set (by a signal handler) to stop reading; frames in flight are still finished.
     pub stop: Arc<AtomicBool>,
+}
+
+/// A half-open range of log time, ns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct TimeRange {
+    pub start: u64,
+    pub end: u64,
+}
+
+impl TimeRange {
+    pub fn contains(&self, t: u64) -> bool {
+        t >= self.start && t < self.end
+    }
+}
+
+/// What a ranged run reads: its own frames, the frames fusion needs around them
+/// (`context`, inclusive), and the messages to read for both (masks may come up to the
+/// pairing window before or after their frame).
+#[derive(Clone, Debug)]
+struct Window {
+    own: TimeRange,
+    context: (u64, u64),
+    read: crate::log::reader::ReadRange,
+}
+
+/// The window of a ranged run; `k` frames each side are context (fusion's window).
+fn window(
+    reader: &LogReader,
+    assembler: &Assembler,
+    channels: Option<&[crate::log::reader::ChannelInfo]>,
+    own: TimeRange,
+    k: usize,
+    pair_window_ns: u64,
+) -> Result<Window> {
+    let frame_channel = channels.and_then(|chs| {
+        let t = assembler.disparity_topic()?;
+        chs.iter().find(|c| c.topic == t).map(|c| c.id)
+    });
+    let context = match frame_channel {
+        Some(ch) if k > 0 && own.start < own.end => {
+            reader.neighbour_times(ch, own.start, own.end, k)?
+        }
+        None if k > 0 => {
+            tracing::warn!(
+                "{}: no chunk index, so the {k} frames around the range that fusion uses are                  not found; frames at its edges are fused from one side only",
+                reader.path().display()
+            );
+            (own.start, own.end)
+        }
+        _ => (own.start, own.end),
+    };
+    let latched = channels
+        .map(|chs| chs.iter().filter(|c| c.latched).map(|c| c.id).collect())
+        .unwrap_or_default();
+    Ok(Window {
+        own,
+        context,
+        read: crate::log::reader::ReadRange {
+            start: context.0.saturating_sub(pair_window_ns),
+            end: context.1.saturating_add(1).saturating_add(pair_window_ns),
+            latched,
+        },
+    })
 }
 
 /// What a run did, for the final report and for tests.
@@ -147,6 +214,8 @@ struct ReaderReport {
     seconds: f64,
     log_error: Option<String>,
     interrupted: bool,
+    /// The input's storage failed (after its retries): the run fails.
+    storage_error: Option<Error>,
 }
 
 /// Where a sink's file goes: staged beside its target until the run ends.
@@ -216,8 +285,14 @@ fn stage_outputs(opts: &RunOptions) -> Result<(Vec<Output>, Option<output::Stage
         Some(sinks::rerun::RerunTarget::File(p)) => Some(p.as_path()),
         _ => None,
     };
+    let input = opts.input.local().unwrap_or(std::path::Path::new(""));
+    let inputs: &[(&str, &std::path::Path)] = if opts.input.is_remote() {
+        &[]
+    } else {
+        &[("the input", input)]
+    };
     output::check_paths(
-        &[("the input", &opts.input)],
+        inputs,
         &[
             ("--rrd", rrd_file),
             ("--out", opts.out_mcap.as_deref()),
@@ -297,17 +372,37 @@ fn settle(outputs: Vec<Output>, keep: bool) -> (Vec<PathBuf>, Vec<PathBuf>, Opti
 pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let wall = Instant::now();
     let (mut outputs, summary_file) = stage_outputs(&opts)?;
-    let reader = LogReader::open(&opts.input)?;
+    let reader = LogReader::open_at(&opts.input)?;
     let channels = reader.channels();
     let assembler =
         Assembler::new(opts.assembler.clone(), channels.as_deref()).map_err(|e| Error::Log {
-            path: opts.input.clone(),
+            path: reader.path().to_path_buf(),
             err: Box::new(e),
         })?;
     let expected = channels.as_ref().and_then(|chs| {
         let t = assembler.disparity_topic()?;
         chs.iter().find(|c| c.topic == t)?.message_count
     });
+    let fusion_k = if opts.fusion.enabled() {
+        opts.fusion.window
+    } else {
+        0
+    };
+    let window = opts
+        .range
+        .map(|r| {
+            window(
+                &reader,
+                &assembler,
+                channels.as_deref(),
+                r,
+                fusion_k,
+                opts.assembler.pair_window_ns,
+            )
+        })
+        .transpose()?;
+    // A range's frame count is not known up front.
+    let expected = expected.filter(|_| window.is_none());
 
     let (tx_frames, rx_frames) = bounded::<Item<Frame>>(DEPTH);
     let (tx_matched, rx_matched) = bounded::<Item<Frame>>(DEPTH);
@@ -317,14 +412,14 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
 
     let stop = opts.stop.clone();
     let max_frames = opts.max_frames;
-    let path = opts.input.clone();
+    let path = reader.path().to_path_buf();
     let spawn_err = |stage: &'static str, e: std::io::Error| Error::Stage {
         stage,
         msg: format!("could not start: {e}"),
     };
     let reader_thread = std::thread::Builder::new()
         .name("read".into())
-        .spawn(move || read_stage(reader, assembler, tx_frames, stop, max_frames, path))
+        .spawn(move || read_stage(reader, assembler, tx_frames, stop, max_frames, path, window))
         .map_err(|e| spawn_err("reader", e))?;
     let matcher = opts.matcher;
     let match_thread = std::thread::Builder::new()
@@ -475,6 +570,20 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         drop(sink);
         sink_seconds += t.elapsed().as_secs_f64();
     }
+    let mut reader_report = reader_report;
+    if let Some(e) = reader_report.storage_error.take() {
+        // Nothing of a run whose input failed is kept: a retry redoes it whole.
+        for o in outputs {
+            // Dropping a staged folder removes it.
+            if let Staged::File(s) = o.staged {
+                s.discard();
+            }
+        }
+        if let Some(s) = summary_file {
+            s.discard();
+        }
+        return Err(e);
+    }
     if let Some(e) = sink_error {
         let (_, partial, _) = settle(outputs, false);
         if let Some(s) = summary_file {
@@ -568,36 +677,59 @@ fn read_stage(
     stop: Arc<AtomicBool>,
     max_frames: Option<u64>,
     path: PathBuf,
+    window: Option<Window>,
 ) -> ReaderReport {
     let mut report = ReaderReport {
         seconds: 0.0,
         log_error: None,
         interrupted: false,
+        storage_error: None,
     };
     let mut sent = 0u64;
+    let mut carried: Vec<crate::pose::PoseSample> = Vec::new();
     let mut t = Instant::now();
-    let mut forward =
-        |assembler: &mut Assembler, report: &mut ReaderReport, t: &mut Instant| -> bool {
-            while let Some(ev) = assembler.pop() {
-                report.seconds += t.elapsed().as_secs_f64();
-                let item = match ev {
-                    Event::Frame(f) => {
+    let mut forward = |assembler: &mut Assembler,
+                       report: &mut ReaderReport,
+                       t: &mut Instant|
+     -> bool {
+        while let Some(ev) = assembler.pop() {
+            report.seconds += t.elapsed().as_secs_f64();
+            let item = match (ev, &window) {
+                (Event::Frame(f), None) => {
+                    sent += 1;
+                    Item::Ok(f)
+                }
+                (Event::Frame(mut f), Some(w)) => {
+                    if w.own.contains(f.log_time) {
                         sent += 1;
-                        Item::Ok(f)
+                    } else if f.log_time >= w.context.0 && f.log_time <= w.context.1 {
+                        f.context = true;
+                    } else {
+                        // Read only for pairing: its pose samples (static transforms
+                        // among them) go on with the next frame.
+                        carried.append(&mut f.poses);
+                        continue;
                     }
-                    Event::Skipped { reason, error } => Item::Skipped { reason, error },
-                };
-                if tx.send(item).is_err() {
-                    return false;
+                    if !carried.is_empty() {
+                        carried.append(&mut f.poses);
+                        f.poses = std::mem::take(&mut carried);
+                    }
+                    Item::Ok(f)
                 }
-                *t = Instant::now();
-                if max_frames.is_some_and(|m| sent >= m) {
-                    return false;
-                }
+                (Event::Skipped { log_time, .. }, Some(w)) if !w.own.contains(log_time) => continue,
+                (Event::Skipped { reason, error, .. }, _) => Item::Skipped { reason, error },
+            };
+            if tx.send(item).is_err() {
+                return false;
             }
-            true
-        };
-    let messages = match reader.messages() {
+            *t = Instant::now();
+            if max_frames.is_some_and(|m| sent >= m) {
+                return false;
+            }
+        }
+        true
+    };
+    let messages = match reader.messages_in(window.as_ref().map(|w| &w.read)) {
         Ok(m) => m,
         Err(e) => {
             report.log_error = Some(e.to_string());
@@ -629,6 +761,14 @@ fn read_stage(
                     break;
                 }
                 continue;
+            }
+            Err(fault) if fault.storage().is_some() => {
+                // Not damage in the log: the storage failed, so the run fails rather than
+                // write outputs with a gap.
+                let e = crate::log::reader::log_error(&path, fault.err);
+                tracing::error!("{e}");
+                report.storage_error = Some(e);
+                break;
             }
             Err(fault) => {
                 let e = Error::Mcap {
@@ -803,7 +943,7 @@ fn fusion_stage(
                 continue;
             }
         };
-        for f in ready {
+        for f in ready.into_iter().filter(|f| !f.context) {
             if tx.send(Item::Ok(f)).is_err() {
                 return (seconds, None);
             }
@@ -812,7 +952,7 @@ fn fusion_stage(
     let t = Instant::now();
     let rest = fusion.finish();
     seconds += t.elapsed().as_secs_f64();
-    for f in rest {
+    for f in rest.into_iter().filter(|f| !f.context) {
         if tx.send(Item::Ok(f)).is_err() {
             break;
         }

@@ -100,3 +100,19 @@ pub struct StageSeconds {
     pub settle: f64,
     pub wall: f64,
 }
+
+impl StageSeconds {
+    /// (name, seconds) of every stage, as the JSON names them.
+    pub fn named(&self) -> [(&'static str, f64); 8] {
+        [
+            ("read", self.read),
+            ("match", self.matching),
+            ("fusion", self.fusion),
+            ("inpaint", self.inpaint),
+            ("geometry", self.geometry),
+            ("sinks", self.sinks),
+            ("settle", self.settle),
+            ("wall", self.wall),
+        ]
+    }
+}

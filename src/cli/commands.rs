@@ -13,7 +13,7 @@ fn load_calib(p: &Option<PathBuf>) -> Result<Option<StereoCamera>> {
 
 /// Stops reading at the first SIGINT/SIGTERM (the frames in flight are finished and the
 /// outputs closed); a second signal ends the process at once.
-fn stop_on_signal() -> Arc<AtomicBool> {
+pub(super) fn stop_on_signal() -> Arc<AtomicBool> {
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     let _ = ctrlc::set_handler(move || {
@@ -26,7 +26,60 @@ fn stop_on_signal() -> Arc<AtomicBool> {
 }
 
 pub(super) fn cmd_run(a: Box<RunArgs>) -> Result<ExitCode> {
-    let stop = stop_on_signal();
+    let store = a.store.options();
+    let log = a.log.clone().context("no input log given")?;
+    let input = depthfill::storage::Location::parse(&log, &store)?;
+    let range = time_range(&a, &input)?;
+    let opts = run_options(&a, input, range, stop_on_signal())?;
+    execute(opts, a.allow_unmasked)
+}
+
+/// `--start` / `--end` as a log-time range (seconds are counted from the log's first
+/// message).
+fn time_range(
+    a: &RunArgs,
+    input: &depthfill::storage::Location,
+) -> Result<Option<pipeline::TimeRange>> {
+    if a.start.is_none() && a.end.is_none() {
+        return Ok(None);
+    }
+    let needs_start = [a.start, a.end]
+        .iter()
+        .any(|t| matches!(t, Some(LogTime::FromStart(_))));
+    let origin = if needs_start {
+        let reader = depthfill::log::LogReader::open_at(input)?;
+        reader
+            .start_time()?
+            .with_context(|| format!("{input}: the log has no messages to count seconds from"))?
+    } else {
+        0
+    };
+    let at = |t: Option<LogTime>, default: u64| match t {
+        None => default,
+        Some(LogTime::Ns(ns)) => ns,
+        Some(LogTime::FromStart(s)) => origin.saturating_add((s * 1e9).round() as u64),
+    };
+    let r = pipeline::TimeRange {
+        start: at(a.start, 0),
+        end: at(a.end, u64::MAX),
+    };
+    if r.start >= r.end {
+        bail!(
+            "--start ({} ns) must be before --end ({} ns)",
+            r.start,
+            r.end
+        );
+    }
+    Ok(Some(r))
+}
+
+/// The pipeline's options from `run`'s arguments.
+pub(super) fn run_options(
+    a: &RunArgs,
+    input: depthfill::storage::Location,
+    range: Option<pipeline::TimeRange>,
+    stop: Arc<AtomicBool>,
+) -> Result<RunOptions> {
     let rerun = if a.no_rerun {
         None
     } else if a.spawn {
@@ -36,15 +89,16 @@ pub(super) fn cmd_run(a: Box<RunArgs>) -> Result<ExitCode> {
     } else {
         Some(RerunTarget::File(a.rrd.clone()))
     };
-    let opts = RunOptions {
-        input: a.log.clone(),
+    Ok(RunOptions {
+        input,
+        range,
         assembler: AssemblerConfig {
             topics: TopicFlags {
-                disparity: a.disparity_topic,
-                mask: a.mask_topic,
-                camera_info: a.camera_info_topic,
-                left: a.left_topic,
-                right: a.right_topic,
+                disparity: a.disparity_topic.clone(),
+                mask: a.mask_topic.clone(),
+                camera_info: a.camera_info_topic.clone(),
+                left: a.left_topic.clone(),
+                right: a.right_topic.clone(),
             },
             stereo: a.stereo,
             assume_rectified: a.assume_rectified,
@@ -68,9 +122,9 @@ pub(super) fn cmd_run(a: Box<RunArgs>) -> Result<ExitCode> {
             max_depth: a.common.max_depth,
             ..MeshConfig::default()
         },
-        rerun: rerun.clone(),
+        rerun,
         out_mcap: a.out.clone(),
-        out_prefix: a.out_prefix,
+        out_prefix: a.out_prefix.clone(),
         compression: a.compression.into(),
         ply_dir: a.ply_dir.clone(),
         summary_json: a.summary_json.clone(),
@@ -78,15 +132,19 @@ pub(super) fn cmd_run(a: Box<RunArgs>) -> Result<ExitCode> {
         progress: (!a.no_progress).then(frame_progress),
         max_frames: a.max_frames,
         stop,
-    };
-    execute(opts, a.allow_unmasked)
+    })
 }
 
 /// Runs the pipeline, reports, and maps the summary to the exit status.
 fn execute(opts: RunOptions, allow_unmasked: bool) -> Result<ExitCode> {
     let input = opts.input.clone();
-    let summary = pipeline::run(opts).with_context(|| format!("processing {}", input.display()))?;
-    report(&summary);
+    let summary = pipeline::run(opts).with_context(|| format!("processing {input}"))?;
+    Ok(outcome(&summary, allow_unmasked).into())
+}
+
+/// Reports a finished run and gives its exit status.
+pub(super) fn outcome(summary: &RunSummary, allow_unmasked: bool) -> Exit {
+    report(summary);
     for p in &summary.outputs {
         eprintln!("written: {}", p.display());
     }
@@ -100,16 +158,16 @@ fn execute(opts: RunOptions, allow_unmasked: bool) -> Result<ExitCode> {
     if unpaired > 0 && allow_unmasked {
         tracing::info!("{unpaired} frames without a mask written unfilled (--allow-unmasked)");
     }
-    Ok(if summary.frames_written == 0 {
-        Exit::Nothing.into()
+    if summary.frames_written == 0 {
+        Exit::Nothing
     } else if summary.skipped_total() > 0
         || summary.log_error.is_some()
         || (unpaired > 0 && !allow_unmasked)
     {
-        Exit::Partial.into()
+        Exit::Partial
     } else {
-        Exit::Success.into()
-    })
+        Exit::Success
+    }
 }
 
 fn report(s: &RunSummary) {
@@ -561,7 +619,8 @@ pub(super) fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     );
     // The defaults of `depthfill run`, with the demo's outputs.
     let opts = RunOptions {
-        input,
+        input: depthfill::storage::Location::Local(input),
+        range: None,
         assembler: AssemblerConfig::default(),
         inpainter: a.inpainter.build()?,
         matcher: Default::default(),

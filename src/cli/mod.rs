@@ -2,6 +2,7 @@
 //! [`commands`].
 
 mod commands;
+mod fleet;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -88,6 +89,44 @@ pub(crate) enum Exit {
     Partial = 2,
     /// Not a single frame could be processed.
     Nothing = 3,
+    /// A manifest, or the line of it a unit needs, that does not parse.
+    BadManifest = 4,
+    /// A unit index beyond the manifest, or none given.
+    BadIndex = 5,
+    /// Object storage: no credentials for the scheme, an unreachable store, a read or upload
+    /// that failed after its retries.
+    Storage = 6,
+    /// The unit's input (or model) changed since planning.
+    InputChanged = 7,
+}
+
+impl Exit {
+    /// The status of a failed command: the fleet and storage errors have their own.
+    pub(crate) fn of_error(e: &anyhow::Error) -> Exit {
+        use depthfill::fleet::FleetError;
+        for cause in e.chain() {
+            let fleet = cause
+                .downcast_ref::<FleetError>()
+                .or(match cause.downcast_ref() {
+                    Some(depthfill::Error::Fleet(f)) => Some(f),
+                    _ => None,
+                });
+            match fleet {
+                Some(FleetError::BadManifest { .. }) => return Exit::BadManifest,
+                Some(FleetError::BadIndex { .. }) => return Exit::BadIndex,
+                Some(FleetError::InputChanged { .. }) => return Exit::InputChanged,
+                None => {}
+            }
+            if cause
+                .downcast_ref::<depthfill::storage::StorageError>()
+                .is_some()
+                || matches!(cause.downcast_ref(), Some(depthfill::Error::Storage(_)))
+            {
+                return Exit::Storage;
+            }
+        }
+        Exit::Fatal
+    }
 }
 
 impl From<Exit> for ExitCode {
@@ -108,7 +147,9 @@ Logging: RUST_LOG=depthfill=debug for detail (default: info).\n\
 Exit status: 0 all frames processed; 2 some frames skipped, frames without their mask \
 (unless --allow-unmasked) or the log ended early; 3 nothing could be processed; 1 a fatal \
 error (bad options, unreadable input, an output that is the input or another output, a \
-failing output)."
+failing output); fleet units: 4 a manifest line that does not parse, 5 a unit index out of \
+range, 6 object storage (no credentials, unreachable, a read or upload failed after retries), \
+7 the input changed since planning."
 )]
 pub(crate) struct Cli {
     /// Worker threads for the parallel parts (default: one per core).
@@ -131,6 +172,23 @@ depthfill run cameras.mcap --left-topic /stereo/left/image_rect --right-topic /s
 depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap\n  \
 depthfill run drive.mcap --fusion-window 5 --pose-source icp --out filled.mcap")]
     Run(Box<RunArgs>),
+    /// Cut logs into work units for a batch engine (one JSON line each), from their
+    /// summaries alone.
+    #[command(after_help = "Examples:\n  \
+depthfill plan drive1.mcap drive2.mcap --outputs out/ --out units.jsonl\n  \
+depthfill plan s3://fleet/logs/2026-12-01/ --outputs s3://fleet/depthfill/ --window 60 \\\n      \
+--out s3://fleet/depthfill/units.jsonl -- --fusion-window 5 --inpainter classical:harmonic\n  \
+depthfill plan logs/ --outputs out/ --dry-run\n\n\
+Options after `--` are `depthfill run` options that every unit uses (output locations are \
+the plan's). Then each task runs one unit: depthfill run --manifest units.jsonl --index N \
+(N from JOB_COMPLETION_INDEX, SLURM_ARRAY_TASK_ID or AWS_BATCH_JOB_ARRAY_INDEX when not \
+given). See examples/fleet/ for Ray, Kubernetes, Slurm and AWS Batch.")]
+    Plan(fleet::PlanArgs),
+    /// Merge unit summaries into a fleet report (JSON and a Markdown table).
+    #[command(after_help = "Examples:\n  \
+depthfill report --manifest units.jsonl --json fleet.json --markdown fleet.md\n  \
+depthfill report out/drive1/*/summary.json")]
+    Report(fleet::ReportArgs),
     /// Inpaint one disparity image (PFM or PNG) with a mask image.
     #[command(after_help = "Examples:\n  \
 depthfill inpaint --disparity disp0.pfm --mask mask.png --out filled.pfm\n  \
@@ -473,9 +531,30 @@ struct CommonArgs {
 }
 
 #[derive(Args)]
-struct RunArgs {
-    /// Input MCAP log.
-    log: PathBuf,
+pub(crate) struct RunArgs {
+    /// Input MCAP log: a path, or an s3://, gs://, az://, http(s):// or file:// URI.
+    #[arg(required_unless_present = "manifest")]
+    log: Option<String>,
+    /// Only the frames from this log time on: ns, or seconds from the log's start with an
+    /// `s` suffix (`12.5s`). Fusion still reads the frames just before it.
+    #[arg(long, value_parser = parse_log_time, conflicts_with = "manifest")]
+    start: Option<LogTime>,
+    /// Only the frames before this log time (half-open; as --start).
+    #[arg(long, value_parser = parse_log_time, conflicts_with = "manifest")]
+    end: Option<LogTime>,
+    /// Run one work unit of a manifest written by `depthfill plan` (path or URI); its
+    /// settings and output locations are the plan's.
+    #[arg(long, conflicts_with_all = ["out", "ply_dir", "summary_json", "spawn", "connect", "max_frames"])]
+    manifest: Option<String>,
+    /// The unit's line in the manifest, from 0 (default: $JOB_COMPLETION_INDEX,
+    /// $SLURM_ARRAY_TASK_ID or $AWS_BATCH_JOB_ARRAY_INDEX).
+    #[arg(long, requires = "manifest")]
+    index: Option<usize>,
+    /// Redo a unit whose outputs are already complete.
+    #[arg(long, requires = "manifest")]
+    force: bool,
+    #[command(flatten)]
+    store: StoreArgs,
     #[command(flatten)]
     common: CommonArgs,
     /// Disparity topic (default: detected by schema name).
@@ -564,6 +643,51 @@ struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     no_progress: bool,
+}
+
+/// Retries of object-storage requests.
+#[derive(Args, Clone, Copy)]
+pub(crate) struct StoreArgs {
+    /// Retries of a failed object-storage request (server errors, dropped connections).
+    #[arg(long, default_value_t = 5, env = "DEPTHFILL_STORE_RETRIES")]
+    pub(crate) store_retries: usize,
+    /// Give up retrying a request after this long (e.g. 2min, 30s).
+    #[arg(long, default_value = "120s", value_parser = parse_duration_ns, env = "DEPTHFILL_STORE_RETRY_TIMEOUT")]
+    pub(crate) store_retry_timeout: u64,
+}
+
+impl StoreArgs {
+    pub(crate) fn options(&self) -> depthfill::storage::StoreOptions {
+        depthfill::storage::StoreOptions {
+            retries: self.store_retries,
+            retry_timeout: std::time::Duration::from_nanos(self.store_retry_timeout),
+        }
+    }
+}
+
+/// A log time given on the command line.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum LogTime {
+    Ns(u64),
+    /// Seconds after the log's first message.
+    FromStart(f64),
+}
+
+/// `1700000000123456789` (ns) or `12.5s` (seconds from the log's start).
+fn parse_log_time(s: &str) -> Result<LogTime, String> {
+    let s = s.trim();
+    if let Some(v) = s.strip_suffix('s') {
+        let v: f64 = v
+            .parse()
+            .map_err(|_| format!("{s:?}: expected ns, or seconds from the log start with `s`"))?;
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(format!("{s:?}: must be a non-negative number of seconds"));
+        }
+        return Ok(LogTime::FromStart(v));
+    }
+    s.parse::<u64>()
+        .map(LogTime::Ns)
+        .map_err(|_| format!("{s:?}: expected ns, or seconds from the log start with `s`"))
 }
 
 #[derive(Args)]
@@ -733,7 +857,10 @@ fn parse_topic_prefix(s: &str) -> Result<String, String> {
 pub(crate) fn dispatch(cli: Cli) -> Result<ExitCode> {
     use commands::*;
     match cli.command {
+        Command::Run(a) if a.manifest.is_some() => fleet::cmd_run_unit(a),
         Command::Run(a) => cmd_run(a),
+        Command::Plan(a) => fleet::cmd_plan(a),
+        Command::Report(a) => fleet::cmd_report(a),
         Command::Inpaint(a) => cmd_inpaint(a),
         Command::Stereo(a) => cmd_stereo(a),
         Command::EvalStereo(a) => cmd_eval_stereo(a),

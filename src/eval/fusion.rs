@@ -109,6 +109,7 @@ pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
         poses,
         fused: None,
         pose: None,
+        context: false,
     }
 }
 

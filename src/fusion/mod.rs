@@ -102,6 +102,8 @@ pub struct Fusion {
     last_motion: Option<Iso>,
     /// Chained pose for the output `/tf`.
     odom: Iso,
+    /// The camera's pose in the log's root, when the step just found came from the log.
+    anchor: Option<Iso>,
     report: FusionReport,
 }
 
@@ -118,6 +120,7 @@ impl Fusion {
             prev_surface: None,
             last_motion: None,
             odom: Iso::identity(),
+            anchor: None,
             report: FusionReport::default(),
         }
     }
@@ -215,11 +218,20 @@ impl Fusion {
             &cur.frame.camera,
             self.cfg.icp.max_depth,
         );
+        self.anchor = None;
         let step = self.motion(n - 1, &surface);
         self.last_motion = step;
-        // Camera → odom: P_this = P_prev · (this → prev).
-        if let Some(s) = &step {
-            self.odom *= s;
+        // Where the log gives the camera's pose, the output pose is that pose (so
+        // `depthfill_odom` is the log's root, and a fleet unit's poses match a whole run's);
+        // elsewhere the steps chain on: P_this = P_prev · (this → prev).
+        match (self.anchor.take(), &step) {
+            (Some(p), _) => self.odom = p,
+            (None, Some(s)) => self.odom *= s,
+            (None, None) => {
+                if let Some(p) = self.log_pose(n - 1) {
+                    self.odom = p;
+                }
+            }
         }
         let odom = self.odom;
         let e = &mut self.buf[n - 1];
@@ -229,6 +241,25 @@ impl Fusion {
             transform: odom,
         }));
         self.prev_surface = Some(surface);
+    }
+
+    /// Whether steps are to come from the log's poses.
+    fn log_wanted(&self) -> bool {
+        matches!(self.cfg.pose_source, PoseSource::Tf | PoseSource::Odom)
+            || (self.cfg.pose_source == PoseSource::Auto
+                && (self.tracker.has_tf() || self.tracker.has_odom() || self.tracker.has_pose()))
+    }
+
+    /// Entry `i`'s camera pose from the log, where poses come from it.
+    fn log_pose(&self, i: usize) -> Option<Iso> {
+        if !self.log_wanted() {
+            return None;
+        }
+        let f = &self.buf[i].frame;
+        self.tracker
+            .camera_pose(&f.frame_id, f.stamp, self.cfg.pose_source)
+            .ok()
+            .map(|p| p.transform)
     }
 
     /// This camera → previous camera for entry `i`, or None (with a warning where it is a
@@ -259,11 +290,8 @@ impl Fusion {
             self.report.steps_none += 1;
             return None;
         }
-        let log_wanted = matches!(self.cfg.pose_source, PoseSource::Tf | PoseSource::Odom)
-            || (self.cfg.pose_source == PoseSource::Auto
-                && (self.tracker.has_tf() || self.tracker.has_odom() || self.tracker.has_pose()));
         let mut from_log = None;
-        if log_wanted {
+        if self.log_wanted() {
             let (fid, ps, cs) = (cur.frame_id.clone(), prev.stamp, cur.stamp);
             let src = self.cfg.pose_source;
             match (
@@ -271,7 +299,7 @@ impl Fusion {
                 self.tracker.camera_pose(&fid, cs, src),
             ) {
                 (Ok(a), Ok(b)) if a.root == b.root => {
-                    from_log = Some((a.transform.inverse() * b.transform, b.source))
+                    from_log = Some((a.transform.inverse() * b.transform, b.source, b.transform))
                 }
                 (Ok(a), Ok(b)) => {
                     let msg = format!(
@@ -295,12 +323,12 @@ impl Fusion {
             .prev_surface
             .as_ref()
             .and_then(|dst| match (&from_log, &self.last_motion) {
-                (Some((log, _)), _) => icp::align(surface, dst, log, &self.cfg.icp.check()),
+                (Some((log, _, _)), _) => icp::align(surface, dst, log, &self.cfg.icp.check()),
                 (None, Some(prev)) => icp::align(surface, dst, prev, &self.cfg.icp),
                 (None, None) => icp::align_from_rest(surface, dst, &self.cfg.icp),
             });
         match (from_log, icp) {
-            (Some((log, source)), Some(icp)) => {
+            (Some((log, source, pose)), Some(icp)) => {
                 let d = icp.transform.inverse() * log;
                 let (dt, da) = (d.translation.vector.norm(), pose::angle_deg(&d));
                 let (max_t, max_a) = self.cfg.max_disagreement;
@@ -328,11 +356,13 @@ impl Fusion {
                     Some(full)
                 } else {
                     self.report.steps_log += 1;
+                    self.anchor = Some(pose);
                     Some(log)
                 }
             }
-            (Some((log, _)), None) => {
+            (Some((log, _, pose)), None) => {
                 self.report.steps_log += 1;
+                self.anchor = Some(pose);
                 Some(log)
             }
             (None, Some(icp)) => {

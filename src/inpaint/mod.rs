@@ -85,6 +85,15 @@ impl std::str::FromStr for InpainterSpec {
 }
 
 impl InpainterSpec {
+    /// The weights file a GAN spec loads (resolved as [`resolve_model`] does).
+    pub fn model_path(&self) -> Option<std::path::PathBuf> {
+        match self {
+            InpainterSpec::Gan(p) => Some(resolve_model(&p.to_string_lossy())),
+            InpainterSpec::Check(inner) => inner.model_path(),
+            _ => None,
+        }
+    }
+
     pub fn build(&self) -> Result<Arc<dyn Inpainter>> {
         Ok(match self {
             InpainterSpec::None => Arc::new(RemoveOnly),

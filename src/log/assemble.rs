@@ -80,7 +80,12 @@ enum Role {
 #[derive(Debug)]
 pub enum Event {
     Frame(Frame),
-    Skipped { reason: SkipReason, error: Error },
+    Skipped {
+        reason: SkipReason,
+        error: Error,
+        /// Log time of the message concerned.
+        log_time: u64,
+    },
 }
 
 fn is_raw_image_schema(schema: &str) -> bool {
@@ -488,6 +493,7 @@ impl Assembler {
                 .unwrap_or_default(),
             message_encoding: channel.message_encoding.clone(),
             message_count: None,
+            latched: super::reader::is_latched(channel),
         };
         let t = info.topic.as_str();
         let role = if Some(t) == self.disparity_topic.as_deref() {
@@ -555,7 +561,11 @@ impl Assembler {
             Role::Pose => Ok(()),
         };
         if let Err((reason, error)) = result {
-            self.out.push_back(Event::Skipped { reason, error });
+            self.out.push_back(Event::Skipped {
+                reason,
+                error,
+                log_time: msg.log_time,
+            });
         }
         self.release(false);
     }
@@ -758,6 +768,7 @@ impl Assembler {
             Err(e) => self.out.push_back(Event::Skipped {
                 reason: SkipReason::UndecodablePose,
                 error: Error::message(topic, msg.log_time, e),
+                log_time: msg.log_time,
             }),
         }
         if self.poses.len() > MAX_WAITING {
@@ -1018,6 +1029,7 @@ impl Assembler {
                 return Event::Skipped {
                     reason: SkipReason::NoCalibration,
                     error: Error::message(&p.topic, p.stamp, e.to_string()),
+                    log_time: p.log_time,
                 }
             }
         };
@@ -1025,6 +1037,7 @@ impl Assembler {
             if !m.same_size(&p.disparity) {
                 return Event::Skipped {
                     reason: SkipReason::MaskSizeMismatch,
+                    log_time: p.log_time,
                     error: Error::message(
                         &p.topic,
                         p.stamp,
@@ -1040,7 +1053,13 @@ impl Assembler {
             None => None,
             Some(pair) => match self.stereo_images(&p.topic, p.stamp, &p.frame_id, pair) {
                 Ok(i) => Some(Box::new(i)),
-                Err((reason, error)) => return Event::Skipped { reason, error },
+                Err((reason, error)) => {
+                    return Event::Skipped {
+                        reason,
+                        error,
+                        log_time: p.log_time,
+                    }
+                }
             },
         };
         let index = self.next_index;
@@ -1060,6 +1079,7 @@ impl Assembler {
             poses: std::mem::take(&mut self.poses),
             fused: None,
             pose: None,
+            context: false,
         })
     }
 
@@ -1318,6 +1338,7 @@ mod tests {
             schema_name: schema.into(),
             message_encoding: "cdr".into(),
             message_count: None,
+            latched: false,
         }
     }
 

@@ -2,7 +2,8 @@
 files with the official Python packages, so depthfill is tested against logs it did not write.
 
 usage: make_logs.py ros2|foxglove OUT.mcap [--frames N] [--width W] [--height H]
-                    [--chunk-size BYTES] [--compression zstd|lz4|none]  (ros2 only)
+                    [--chunk-size BYTES] [--compression zstd|lz4|none]
+                    [--camera-info-once]  (ros2 only: CameraInfo with the first frame only)
 
 Scene: a slanted plane (disparity affine in u, v) with a box obstacle (larger disparity)
 covered by the mask; every pixel is valid, so after filling every pixel reprojects.
@@ -55,7 +56,7 @@ def stamp(i):
     return ns, {"sec": ns // 10**9, "nanosec": ns % 10**9}
 
 
-def ros2(path, frames, w, h, chunk_size=1 << 20, compression="zstd"):
+def ros2(path, frames, w, h, chunk_size=1 << 20, compression="zstd", camera_info_once=False):
     from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
@@ -70,6 +71,8 @@ def ros2(path, frames, w, h, chunk_size=1 << 20, compression="zstd"):
             ns, st = stamp(i)
             header = {"stamp": st, "frame_id": "left_optical"}
             for topic, right in (("/cam/left/camera_info", False), ("/cam/right/camera_info", True)):
+                if camera_info_once and i > 0:
+                    break
                 cx = (w - 1) / 2
                 wr.write_message(topic, s_info, {
                     "header": header, "height": h, "width": w, "distortion_model": "plumb_bob", "d": [0.0] * 5,
@@ -124,9 +127,10 @@ def main():
     ap.add_argument("--height", type=int, default=48)
     ap.add_argument("--chunk-size", type=int, default=1 << 20)
     ap.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
+    ap.add_argument("--camera-info-once", action="store_true")
     a = ap.parse_args()
     if a.kind == "ros2":
-        ros2(a.out, a.frames, a.width, a.height, a.chunk_size, a.compression)
+        ros2(a.out, a.frames, a.width, a.height, a.chunk_size, a.compression, a.camera_info_once)
     else:
         foxglove(a.out, a.frames, a.width, a.height)
     json.dump({"stamps": [stamp(i)[0] for i in range(a.frames)], "pixels": a.width * a.height}, sys.stdout)

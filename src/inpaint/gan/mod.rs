@@ -97,7 +97,7 @@ static SHIPPED_WEIGHTS: &[u8] = include_bytes!(concat!(
 /// A weights file's bytes. A file that is not there but is named as the shipped model
 /// (`…/models/depthfill-urban-v1.safetensors`) is the copy compiled into the binary; a file
 /// that is there always wins, so a retrained model in its place is used.
-fn read_weights(path: &Path) -> Result<Vec<u8>> {
+pub fn read_weights(path: &Path) -> Result<Vec<u8>> {
     match std::fs::read(path) {
         Ok(bytes) => Ok(bytes),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound && path.ends_with(SHIPPED_MODEL) => {
