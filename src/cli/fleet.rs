@@ -362,8 +362,13 @@ pub(super) fn cmd_run_unit(a: Box<RunArgs>) -> Result<ExitCode> {
     summary_at
         .write_all(&serde_json::to_vec_pretty(&summary)?)
         .with_context(|| format!("unit {index}: its summary"))?;
-    eprintln!("unit {index} done: {}", unit.outputs.dir);
-    Ok(exit.into())
+    // A complete unit succeeds whatever frames it skipped (the summary and the fleet report
+    // count them): a retry would only find it complete.
+    eprintln!(
+        "unit {index} done (run status {}): {}",
+        exit as u8, unit.outputs.dir
+    );
+    Ok(Exit::Success.into())
 }
 
 pub(super) fn cmd_report(a: ReportArgs) -> Result<ExitCode> {

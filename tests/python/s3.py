@@ -119,7 +119,11 @@ class Server(socketserver.ThreadingMixIn, http.server.HTTPServer):
 
 
 def serve():
+    import logging
+
     from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
 
     direct = free_port()
     moto = ThreadedMotoServer(ip_address="127.0.0.1", port=direct, verbose=False)
