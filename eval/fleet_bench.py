@@ -3,7 +3,7 @@ against unit length and log size, and Ray throughput with 2 workers against 1 wi
 engine's per-unit overhead, on object storage (moto's S3 server on loopback).
 
 usage: python eval/fleet_bench.py --depthfill target/release/depthfill --out eval/fleet
-                                  [--work DIR] [--big-gb 2.0] [--units 8]
+                                  [--work DIR] [--big-gb 2.3] [--units 8]
 Needs the test packages (tests/python/requirements.txt). Writes OUT/results.json and
 OUT/results.md. The big log is synthesised once into --work and kept there.
 """
@@ -37,7 +37,7 @@ def units_of(manifest):
     return [json.loads(l) for l in Path(manifest).read_text().splitlines() if l.strip()]
 
 
-def plan_timing(dfill, work, big_gb):
+def plan_timing(dfill, work, big_gb, py):
     # 2048×1024 frames are about 10 MB each in the log.
     big = work / "big.mcap"
     frames = 20
@@ -64,26 +64,59 @@ def plan_timing(dfill, work, big_gb):
             "plan_seconds_median": statistics.median(times),
             "plan_seconds_max": max(times),
         }
+    # The same log in object storage: the plan reads its footer and summary with range requests.
+    s3 = S3Server(py)
+    try:
+        # moto's own cost of one ranged GET on this object (it copies the object per request).
+        s3.tool("put", "fleet", "logs/big.mcap", big)
+        probe = sh([s3.py, "-c", "import boto3, os, time\n"
+                    "c = boto3.client('s3', endpoint_url=os.environ['S3_DIRECT'], aws_access_key_id='test',"
+                    " aws_secret_access_key='test', region_name='us-east-1')\n"
+                    "t = time.perf_counter()\n"
+                    "c.get_object(Bucket='fleet', Key='logs/big.mcap', Range='bytes=0-1023')['Body'].read()\n"
+                    "print(time.perf_counter() - t)"], env=dict(os.environ, S3_DIRECT=s3.direct))
+        times = []
+        s3.tool("fault", "none")
+        for _ in range(5):
+            t = time.perf_counter()
+            p = sh([dfill, "plan", "s3://fleet/logs/big.mcap", "--outputs", "s3://fleet/plan-out/", "--window", "5",
+                    "--dry-run"], env=s3.env(proxy=True))
+            times.append(time.perf_counter() - t)
+        seen = json.loads(s3.tool("fault", "none"))
+        out["big_s3"] = {
+            "log_bytes": big.stat().st_size,
+            "units": len([l for l in p.stdout.splitlines() if l.strip()]),
+            "plan_seconds_median": statistics.median(times),
+            "plan_seconds_max": max(times),
+            "requests_per_plan": seen["requests"] / 5,
+            "bytes_per_plan": seen["bytes"] / 5,
+            "moto_seconds_per_ranged_get": float(probe.stdout.strip()),
+        }
+    finally:
+        s3.close()
     return out
 
 
 def unit_memory(dfill, work):
-    """Peak RSS of one unit: short vs long unit of the same log, and the same unit length
-    from a short vs a long log (1242×375, GAN, fusion on)."""
+    """Peak RSS of one unit (1242×375, GAN, fusion on, adaptive meshes): every 1 s unit of a
+    40-frame and of a 200-frame log against one unit that is the whole 200-frame log. A unit's
+    peak follows its worst frame (the largest hole the GAN fills), so the 1 s units are
+    summed up by their maximum."""
     short_log = synth(dfill, work / "mem_short.mcap", 40, 1242, 375, 4)
     long_log = synth(dfill, work / "mem_long.mcap", 200, 1242, 375, 4)
     res = {}
-    for name, log, window in (("log40_unit1s", short_log, "1"), ("log40_unit4s", short_log, "100"),
-                              ("log200_unit1s", long_log, "1"), ("log200_unit20s", long_log, "100")):
+    for name, log, window in (("log40_units1s", short_log, "1"), ("log200_units1s", long_log, "1"),
+                              ("log200_unit20s", long_log, "100")):
         m = work / f"mem_{name}.jsonl"
-        sh([dfill, "plan", log, "--outputs", work / f"mem_out_{name}", "--window", window, "--out", m, "--",
-            "--mesh", "adaptive"])
-        us = units_of(m)
-        i = len(us) // 2
-        sh([dfill, "run", "--manifest", m, "--index", i, "--force"])
-        s = json.loads(Path(us[i]["outputs"]["summary"]).read_text())
-        res[name] = {"frames": s["run"]["frames_written"], "peak_rss_mib": s["run"]["peak_rss_mib"],
-                     "log_bytes": log.stat().st_size}
+        sh([dfill, "plan", log, "--outputs", work / f"mem_out_{name}", "--window", window, "--out", m])
+        peaks, frames = [], 0
+        for i, u in enumerate(units_of(m)):
+            sh([dfill, "run", "--manifest", m, "--index", i, "--force"])
+            s = json.loads(Path(u["outputs"]["summary"]).read_text())
+            peaks.append(s["run"]["peak_rss_mib"])
+            frames = max(frames, s["run"]["frames_written"])
+        res[name] = {"units": len(peaks), "frames_per_unit": frames, "peak_rss_mib_max": max(peaks),
+                     "peak_rss_mib_median": statistics.median(peaks), "log_bytes": log.stat().st_size}
     return res
 
 
@@ -99,9 +132,9 @@ class S3Server:
         env = dict(os.environ, S3_DIRECT=self.direct, S3_PROXY=self.endpoint)
         return sh([self.py, ROOT / "tests/python/s3.py", *args], env=env).stdout
 
-    def env(self):
+    def env(self, proxy=False):
         return dict(os.environ, AWS_ACCESS_KEY_ID="test", AWS_SECRET_ACCESS_KEY="test",
-                    AWS_REGION="us-east-1", AWS_ENDPOINT_URL=self.direct)
+                    AWS_REGION="us-east-1", AWS_ENDPOINT_URL=self.endpoint if proxy else self.direct)
 
     def close(self):
         self.p.stdin.close()
@@ -159,7 +192,7 @@ def main():
     ap.add_argument("--python", default=os.environ.get("DEPTHFILL_PYTHON", sys.executable))
     ap.add_argument("--out", default=str(ROOT / "eval/fleet"))
     ap.add_argument("--work", default="/tmp/depthfill-fleet-bench")
-    ap.add_argument("--big-gb", type=float, default=2.0)
+    ap.add_argument("--big-gb", type=float, default=2.3)
     ap.add_argument("--units", type=int, default=8)
     ap.add_argument("--only", choices=["plan", "memory", "ray"], default=None)
     a = ap.parse_args()
@@ -170,7 +203,7 @@ def main():
     res = json.loads(res_path.read_text()) if res_path.exists() else {}
     res["machine"] = f"{os.cpu_count()} cores"
     if a.only in (None, "plan"):
-        res["plan"] = plan_timing(a.depthfill, work, a.big_gb)
+        res["plan"] = plan_timing(a.depthfill, work, a.big_gb, a.python)
         print(json.dumps(res["plan"]), flush=True)
     if a.only in (None, "memory"):
         res["unit_memory"] = unit_memory(a.depthfill, work)
@@ -184,11 +217,17 @@ def main():
         md += ["| plan | log | units | median s | max s |", "|---|---:|---:|---:|---:|"]
         for k, v in res["plan"].items():
             md.append(f"| {k} | {v['log_bytes'] / 1e9:.2f} GB | {v['units']} | {v['plan_seconds_median']:.3f} | {v['plan_seconds_max']:.3f} |")
+        b = res["plan"].get("big_s3")
+        if b:
+            md += ["", f"On S3 (moto on loopback) a plan of the big log made {b['requests_per_plan']:.0f} requests "
+                   f"returning {b['bytes_per_plan'] / 1e3:.0f} kB; moto alone takes {b['moto_seconds_per_ranged_get']:.2f} s "
+                   "for any ranged GET of that object (it copies the object per request)."]
         md.append("")
     if "unit_memory" in res:
-        md += ["| unit | log | frames | peak RSS MiB |", "|---|---:|---:|---:|"]
+        md += ["| units | log | units run | frames a unit | peak RSS MiB, max | median |", "|---|---:|---:|---:|---:|---:|"]
         for k, v in res["unit_memory"].items():
-            md.append(f"| {k} | {v['log_bytes'] / 1e6:.0f} MB | {v['frames']} | {v['peak_rss_mib']:.0f} |")
+            md.append(f"| {k} | {v['log_bytes'] / 1e6:.0f} MB | {v['units']} | {v['frames_per_unit']} | "
+                      f"{v['peak_rss_mib_max']:.0f} | {v['peak_rss_mib_median']:.0f} |")
         md.append("")
     if "ray" in res:
         r = res["ray"]

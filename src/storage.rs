@@ -247,7 +247,10 @@ impl Location {
                 let base = &url[..url::Position::BeforePath];
                 let b = object_store::http::HttpBuilder::new()
                     .with_url(base)
-                    .with_retry(retry);
+                    .with_retry(retry)
+                    .with_client_options(
+                        object_store::ClientOptions::new().with_allow_http(scheme == "http"),
+                    );
                 let st = built(b.build().map(|s| Arc::new(s) as _))?;
                 (st, url.path().to_string(), false)
             }
@@ -359,7 +362,7 @@ impl Location {
             Location::Remote(r) => match block_on(r.store.head(&r.path)) {
                 Ok(m) => Ok(Some(Meta {
                     size: m.size,
-                    etag: m.e_tag,
+                    etag: m.e_tag.as_deref().map(bare_etag),
                     mtime_ns: None,
                 })),
                 Err(object_store::Error::NotFound { .. }) => Ok(None),
@@ -551,7 +554,7 @@ impl Location {
                         });
                         let meta = Meta {
                             size: m.size,
-                            etag: m.e_tag,
+                            etag: m.e_tag.as_deref().map(bare_etag),
                             mtime_ns: None,
                         };
                         (loc, meta)
@@ -573,6 +576,12 @@ impl Location {
             Path::new(p).is_dir()
         }
     }
+}
+
+/// An ETag without its quotes: stores quote it in one answer and not in another (Azure's
+/// listings and HEAD).
+fn bare_etag(e: &str) -> String {
+    e.trim_start_matches("W/").trim_matches('"').to_string()
 }
 
 enum UploadError {
@@ -757,10 +766,13 @@ impl Read for Cursor {
         let in_block =
             self.pos >= self.block_at && self.pos < self.block_at + self.block.len() as u64;
         if !in_block {
-            let n = (self.block_size as u64).min(len - self.pos) as usize;
+            // Near the end the block reaches back instead, so the footer and the summary
+            // before it (what a plan reads) come in one request.
+            let at = self.pos.min(len.saturating_sub(self.block_size as u64));
+            let n = (self.block_size as u64).min(len - at) as usize;
             self.block.resize(n, 0);
-            self.src.read_at(self.pos, &mut self.block)?;
-            self.block_at = self.pos;
+            self.src.read_at(at, &mut self.block)?;
+            self.block_at = at;
         }
         let from = (self.pos - self.block_at) as usize;
         let n = out.len().min(self.block.len() - from);

@@ -570,6 +570,25 @@ fn s3_logs_are_planned_run_and_reported_in_place() {
         frames += stamps.len();
     }
     assert_eq!(frames, 32, "all frames of both logs, once");
+    // A log over plain HTTP(S) (the same object, made public, unsigned, from the server).
+    s3.tool(&["public", "fleet", "logs/day1/a.mcap"]);
+    let http = format!("{}/fleet/logs/day1/a.mcap", s3.direct);
+    let local = dir.path().join("from_http.mcap");
+    let o = bin()
+        .args(["run", &http, "--no-rerun", "--out"])
+        .arg(&local)
+        .args(RUN_ARGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let read = read_output(&py, &local);
+    assert_eq!(
+        read["topics"]["/depthfill/points"]["stamps"]
+            .as_array()
+            .unwrap()
+            .len(),
+        16
+    );
     let report = dir.path().join("fleet.json");
     let o = s3
         .depthfill()
@@ -771,4 +790,159 @@ fn ray_runs_a_fleet_and_a_killed_worker_s_unit_is_retried_to_the_same_outputs() 
         let c = compare(&py, &whole, &parts);
         assert_eq!(c["equal"], true, "log {i}: {c}");
     }
+}
+
+/// Azurite (the Azure blob emulator, from npm) on a free port, for one test.
+struct Azurite {
+    child: Child,
+    url: String,
+    py: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+impl Azurite {
+    fn start() -> Option<Azurite> {
+        let py = python()?;
+        let bin = std::env::var_os("DEPTHFILL_AZURITE")
+            .map(PathBuf::from)
+            .or_else(|| {
+                let home = std::env::var_os("HOME")?;
+                let p =
+                    Path::new(&home).join(".cache/depthfill-node/node_modules/.bin/azurite-blob");
+                p.exists().then_some(p)
+            });
+        let has_client = Command::new(&py)
+            .args(["-c", "import azure.storage.blob"])
+            .status()
+            .is_ok_and(|s| s.success());
+        let Some(bin) = bin.filter(|_| has_client) else {
+            if std::env::var_os("CI").is_some() {
+                panic!("Azurite or azure-storage-blob is missing (.ci/run installs them)");
+            }
+            eprintln!("SKIPPED: no Azurite (set DEPTHFILL_AZURITE) or no azure-storage-blob");
+            return None;
+        };
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let dir = tempfile::tempdir().unwrap();
+        let child = Command::new(bin)
+            .args([
+                "--blobHost",
+                "127.0.0.1",
+                "--blobPort",
+                &port.to_string(),
+                "--silent",
+            ])
+            .args(["--skipApiVersionCheck", "--location"])
+            .arg(dir.path())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let t = Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(
+                t.elapsed() < Duration::from_secs(30),
+                "Azurite did not start"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let az = Azurite {
+            child,
+            url: format!("http://127.0.0.1:{port}"),
+            py,
+            _dir: dir,
+        };
+        az.tool(&["mkcontainer", "fleet"]);
+        Some(az)
+    }
+
+    fn tool(&self, args: &[&str]) -> String {
+        let o = run_ok(
+            Command::new(&self.py)
+                .arg(root().join("tests/python/azure_blob.py"))
+                .args(args)
+                .env("AZURITE_BLOB_STORAGE_URL", &self.url),
+        );
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    }
+
+    fn depthfill(&self) -> Command {
+        let mut c = bin();
+        c.env("AZURE_STORAGE_USE_EMULATOR", "true")
+            .env("AZURITE_BLOB_STORAGE_URL", &self.url)
+            .env("DEPTHFILL_STORE_RETRIES", "2");
+        c
+    }
+}
+
+impl Drop for Azurite {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[test]
+fn azure_blobs_are_planned_run_and_reported_in_place() {
+    let Some(az) = Azurite::start() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("a.mcap");
+    synth_log(&log, 16, 11);
+    az.tool(&["put", "fleet", "logs/a.mcap", log.to_str().unwrap()]);
+    let o = az
+        .depthfill()
+        .args([
+            "plan",
+            "az://fleet/logs/",
+            "--outputs",
+            "az://fleet/out/",
+            "--window",
+            "1",
+        ])
+        .args(["--out", "az://fleet/units.jsonl", "--"])
+        .args(RUN_ARGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let manifest = dir.path().join("units.jsonl");
+    az.tool(&["get", "fleet", "units.jsonl", manifest.to_str().unwrap()]);
+    let us = units(&manifest);
+    assert!(us.len() >= 2, "{} units", us.len());
+    let mut parts = Vec::new();
+    for (i, u) in us.iter().enumerate() {
+        let o = az
+            .depthfill()
+            .args([
+                "run",
+                "--manifest",
+                "az://fleet/units.jsonl",
+                "--index",
+                &i.to_string(),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "unit {i}: {}", stderr(&o));
+        let key = u["outputs"]["mcap"]
+            .as_str()
+            .unwrap()
+            .strip_prefix("az://fleet/")
+            .unwrap();
+        let local = dir.path().join(format!("part{i}.mcap"));
+        az.tool(&["get", "fleet", key, local.to_str().unwrap()]);
+        parts.push(local);
+    }
+    let whole = dir.path().join("whole.mcap");
+    whole_run(&log, &whole);
+    let c = compare(&az.py, &whole, &parts);
+    assert_eq!(c["equal"], true, "{c}");
+    let o = az
+        .depthfill()
+        .args(["report", "--manifest", "az://fleet/units.jsonl"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
 }

@@ -6,13 +6,15 @@ usage:
                                    JSON line, then serve until stdin closes
   s3.py mkbucket BUCKET            (client commands talk to $S3_DIRECT, moto itself)
   s3.py put BUCKET KEY FILE
+  s3.py public BUCKET KEY           make an object readable without credentials (plain HTTP)
   s3.py get BUCKET KEY FILE
   s3.py list BUCKET [PREFIX]       print the keys as a JSON list
   s3.py fault MODE [N]             set the proxy's fault (talks to $S3_PROXY):
                                    none; get_503_after N (object GETs after the first N answer
                                    503); get_cut_after N (they send half the body and close);
                                    upload_500 (multipart parts and completions answer 500)
-Each fault also counts the requests it failed: `s3.py fault none` prints that count.
+Setting a fault prints what the proxy saw since the last one: {"failed", "requests", "bytes"}
+(requests it failed, requests it passed on, body bytes it returned).
 """
 import http.client
 import http.server
@@ -35,6 +37,9 @@ class Fault:
     after = 0
     seen = 0
     failed = 0
+    # Every request through the proxy and the body bytes it returned, since the last `fault`.
+    requests = 0
+    bytes_out = 0
     lock = threading.Lock()
 
 
@@ -62,10 +67,10 @@ def make_proxy(upstream_port):
             if self.path.startswith("/__fault__"):
                 cfg = json.loads(data or b"{}")
                 with Fault.lock:
-                    count = Fault.failed
+                    stats = {"failed": Fault.failed, "requests": Fault.requests, "bytes": Fault.bytes_out}
                     Fault.mode, Fault.after = cfg.get("mode", "none"), int(cfg.get("after", 0))
-                    Fault.seen = Fault.failed = 0
-                return self.reply(200, json.dumps({"failed": count}).encode())
+                    Fault.seen = Fault.failed = Fault.requests = Fault.bytes_out = 0
+                return self.reply(200, json.dumps(stats).encode())
             is_object_get = self.command == "GET" and "?" not in self.path and self.path.count("/") >= 2
             is_upload = (self.command == "PUT" and "partNumber=" in self.path) or (
                 self.command == "POST" and "uploadId=" in self.path)
@@ -87,6 +92,9 @@ def make_proxy(upstream_port):
             conn.request(self.command, self.path, body=data, headers=headers)
             r = conn.getresponse()
             payload = r.read()
+            with Fault.lock:
+                Fault.requests += 1
+                Fault.bytes_out += len(payload)
             self.send_response(r.status)
             for k, v in r.getheaders():
                 # A HEAD answer keeps the object's length; others carry the body read here.
@@ -165,6 +173,8 @@ def main():
         c.create_bucket(Bucket=sys.argv[2])
     elif cmd == "put":
         c.upload_file(sys.argv[4], sys.argv[2], sys.argv[3])
+    elif cmd == "public":
+        c.put_object_acl(Bucket=sys.argv[2], Key=sys.argv[3], ACL="public-read")
     elif cmd == "get":
         c.download_file(sys.argv[2], sys.argv[3], sys.argv[4])
     elif cmd == "list":
