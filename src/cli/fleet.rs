@@ -323,6 +323,13 @@ pub(super) fn cmd_run_unit(a: Box<RunArgs>) -> Result<ExitCode> {
             return Err(e);
         }
     };
+    if run.interrupted {
+        // Stopped by a signal (an engine preempting the task): nothing is put in place, so
+        // the retry redoes the unit whole.
+        let msg = format!("unit {index}: interrupted by a signal; no output was put in place");
+        fail(msg.clone(), started);
+        bail!(msg);
+    }
     let exit = outcome(&run, args.allow_unmasked);
     // Outputs first, the summary last: a summary with status ok means the unit is whole.
     let upload = Instant::now();
