@@ -136,7 +136,7 @@ pub enum Error {
 
 /// An error's message followed by its causes (the mcap crate's I/O errors keep "No space
 /// left on device" in their source).
-fn with_cause(e: &dyn std::error::Error) -> String {
+pub(crate) fn with_cause(e: &dyn std::error::Error) -> String {
     let mut s = e.to_string();
     let mut cause = e.source();
     while let Some(c) = cause {

@@ -17,6 +17,8 @@ use futures::TryStreamExt;
 use object_store::path::Path as ObjPath;
 use object_store::{ObjectStore, ObjectStoreExt, RetryConfig};
 
+use crate::error::with_cause;
+
 /// Why a storage operation failed.
 #[derive(Debug, thiserror::Error)]
 pub enum StorageError {
@@ -338,7 +340,7 @@ impl Location {
             object_store::Error::NotFound { .. } => StorageError::NotFound {
                 uri: self.to_string(),
             },
-            e => self.failed(chain(&e)),
+            e => self.failed(with_cause(&e)),
         }
     }
 
@@ -484,7 +486,7 @@ impl Location {
                         self.failed(format!("reading {}: {e}", local.display()))
                     }
                     UploadError::Store(e) => {
-                        self.failed(format!("upload failed, aborted: {}", chain(&e)))
+                        self.failed(format!("upload failed, aborted: {}", with_cause(&e)))
                     }
                 })
             }
@@ -633,20 +635,6 @@ fn read_full(f: &mut File, buf: &mut [u8]) -> io::Result<usize> {
     Ok(n)
 }
 
-/// An error with its causes (object_store keeps the HTTP status and the retries in them).
-fn chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
-    let mut cause = e.source();
-    while let Some(c) = cause {
-        let t = c.to_string();
-        if !s.contains(&t) {
-            s = format!("{s}: {t}");
-        }
-        cause = c.source();
-    }
-    s
-}
-
 /// An I/O error of the storage itself (a request that failed after its retries, a disk
 /// error), as opposed to a file that is short or damaged: it travels inside `io::Error` so
 /// that readers can tell the two apart. A run stops on it rather than skipping data.
@@ -719,7 +707,7 @@ impl ByteSource for RemoteSource {
             ));
         }
         let got = block_on(self.remote.store.get_range(&self.remote.path, offset..end))
-            .map_err(|e| io::Error::other(SourceFailure(chain(&e))))?;
+            .map_err(|e| io::Error::other(SourceFailure(with_cause(&e))))?;
         if got.len() != buf.len() {
             return Err(io::Error::new(
                 io::ErrorKind::UnexpectedEof,

@@ -426,6 +426,70 @@ fn bad_manifests_indexes_credentials_and_changed_inputs_each_have_their_own_exit
     );
 }
 
+/// An object store under test, with a bucket (container) named `fleet`.
+trait Bucket {
+    /// The URI depthfill is given for `key`.
+    fn uri(&self, key: &str) -> String;
+    /// The test's own client (Python), independent of depthfill.
+    fn put(&self, key: &str, file: &Path);
+    fn get(&self, key: &str, file: &Path);
+    /// depthfill with this store's credentials.
+    fn depthfill(&self) -> Command;
+}
+
+/// Plans the logs under `logs/` into `units.jsonl` in the bucket, runs every unit there, and
+/// fetches the manifest and each unit's MCAP: (units, local copies of their outputs).
+fn plan_and_run_in(
+    b: &dyn Bucket,
+    dir: &Path,
+    window: &str,
+) -> (Vec<serde_json::Value>, Vec<PathBuf>) {
+    let manifest_uri = b.uri("units.jsonl");
+    let o = b
+        .depthfill()
+        .args([
+            "plan",
+            &b.uri("logs/"),
+            "--outputs",
+            &b.uri("out/"),
+            "--window",
+            window,
+        ])
+        .args(["--out", &manifest_uri, "--"])
+        .args(RUN_ARGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let manifest = dir.join("units.jsonl");
+    b.get("units.jsonl", &manifest);
+    let us = units(&manifest);
+    let mut parts = Vec::new();
+    for (i, u) in us.iter().enumerate() {
+        let o = b
+            .depthfill()
+            .args([
+                "run",
+                "--manifest",
+                &manifest_uri,
+                "--index",
+                &i.to_string(),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "unit {i}: {}", stderr(&o));
+        let key = u["outputs"]["mcap"]
+            .as_str()
+            .unwrap()
+            .strip_prefix(&b.uri(""))
+            .unwrap()
+            .to_string();
+        let local = dir.join(format!("part{i}.mcap"));
+        b.get(&key, &local);
+        parts.push(local);
+    }
+    (us, parts)
+}
+
 /// The S3 server (moto) behind the fault-injecting proxy, for one test.
 struct S3 {
     child: Child,
@@ -498,6 +562,21 @@ impl S3 {
     }
 }
 
+impl Bucket for S3 {
+    fn uri(&self, key: &str) -> String {
+        format!("s3://fleet/{key}")
+    }
+    fn put(&self, key: &str, file: &Path) {
+        self.tool(&["put", "fleet", key, file.to_str().unwrap()]);
+    }
+    fn get(&self, key: &str, file: &Path) {
+        self.tool(&["get", "fleet", key, file.to_str().unwrap()]);
+    }
+    fn depthfill(&self) -> Command {
+        S3::depthfill(self)
+    }
+}
+
 impl Drop for S3 {
     fn drop(&mut self) {
         drop(self.child.stdin.take());
@@ -513,62 +592,26 @@ fn s3_logs_are_planned_run_and_reported_in_place() {
     for (name, seed) in [("day1/a.mcap", 8), ("day1/b.mcap", 9)] {
         let p = dir.path().join(name.replace('/', "_"));
         synth_log(&p, 16, seed);
-        s3.tool(&["put", "fleet", &format!("logs/{name}"), p.to_str().unwrap()]);
+        s3.put(&format!("logs/{name}"), &p);
     }
-    let mut plan = s3.depthfill();
-    plan.args([
-        "plan",
-        "s3://fleet/logs/",
-        "--outputs",
-        "s3://fleet/out/",
-        "--window",
-        "1",
-    ])
-    .args(["--out", "s3://fleet/units.jsonl", "--"])
-    .args(RUN_ARGS);
-    let o = plan.output().unwrap();
-    assert!(o.status.success(), "{}", stderr(&o));
-    let manifest = dir.path().join("units.jsonl");
-    s3.tool(&["get", "fleet", "units.jsonl", manifest.to_str().unwrap()]);
-    let us = units(&manifest);
+    let (us, parts) = plan_and_run_in(&s3, dir.path(), "1");
     assert!(us.len() >= 4, "{} units", us.len());
     assert!(us[0]["input"]
         .as_str()
         .unwrap()
         .starts_with("s3://fleet/logs/day1/"));
     assert!(us[0]["input_meta"]["etag"].is_string(), "{}", us[0]);
-    for i in 0..us.len() {
-        let o = s3
-            .depthfill()
-            .args([
-                "run",
-                "--manifest",
-                "s3://fleet/units.jsonl",
-                "--index",
-                &i.to_string(),
-            ])
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "unit {i}: {}", stderr(&o));
-    }
-    // Read back with the independent reader: every unit's frames, in its range.
+    // Read back with the independent reader: every frame of both logs, once.
     let py = s3.py.clone();
-    let mut frames = 0;
-    for u in &us {
-        let key = u["outputs"]["mcap"]
-            .as_str()
-            .unwrap()
-            .strip_prefix("s3://fleet/")
-            .unwrap();
-        let local = dir.path().join("back.mcap");
-        s3.tool(&["get", "fleet", key, local.to_str().unwrap()]);
-        let read = read_output(&py, &local);
-        let stamps = read["topics"]["/depthfill/points"]["stamps"]
-            .as_array()
-            .unwrap()
-            .clone();
-        frames += stamps.len();
-    }
+    let frames: usize = parts
+        .iter()
+        .map(|p| {
+            read_output(&py, p)["topics"]["/depthfill/points"]["stamps"]
+                .as_array()
+                .unwrap()
+                .len()
+        })
+        .sum();
     assert_eq!(frames, 32, "all frames of both logs, once");
     // A log over plain HTTP(S) (the same object, made public, unsigned, from the server).
     s3.tool(&["public", "fleet", "logs/day1/a.mcap"]);
@@ -598,13 +641,14 @@ fn s3_logs_are_planned_run_and_reported_in_place() {
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let n = us.len() as u64;
     assert_eq!(
         (
             r["ok"].as_u64(),
             r["missing"].as_u64(),
             r["failed"].as_u64()
         ),
-        (Some(us.len() as u64), Some(0), Some(0))
+        (Some(n), Some(0), Some(0))
     );
     assert_eq!(r["frames_written"], 32);
     assert!(String::from_utf8_lossy(&o.stdout).contains("| frames written | 32 |"));
@@ -616,7 +660,7 @@ fn s3_failures_mid_read_and_mid_upload_are_retried_then_fail_without_partial_obj
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("a.mcap");
     synth_log(&log, 12, 10);
-    s3.tool(&["put", "fleet", "logs/a.mcap", log.to_str().unwrap()]);
+    s3.put("logs/a.mcap", &log);
     let o = s3
         .depthfill()
         .args([
@@ -879,6 +923,21 @@ impl Azurite {
     }
 }
 
+impl Bucket for Azurite {
+    fn uri(&self, key: &str) -> String {
+        format!("az://fleet/{key}")
+    }
+    fn put(&self, key: &str, file: &Path) {
+        self.tool(&["put", "fleet", key, file.to_str().unwrap()]);
+    }
+    fn get(&self, key: &str, file: &Path) {
+        self.tool(&["get", "fleet", key, file.to_str().unwrap()]);
+    }
+    fn depthfill(&self) -> Command {
+        Azurite::depthfill(self)
+    }
+}
+
 impl Drop for Azurite {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -892,49 +951,9 @@ fn azure_blobs_are_planned_run_and_reported_in_place() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("a.mcap");
     synth_log(&log, 16, 11);
-    az.tool(&["put", "fleet", "logs/a.mcap", log.to_str().unwrap()]);
-    let o = az
-        .depthfill()
-        .args([
-            "plan",
-            "az://fleet/logs/",
-            "--outputs",
-            "az://fleet/out/",
-            "--window",
-            "1",
-        ])
-        .args(["--out", "az://fleet/units.jsonl", "--"])
-        .args(RUN_ARGS)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", stderr(&o));
-    let manifest = dir.path().join("units.jsonl");
-    az.tool(&["get", "fleet", "units.jsonl", manifest.to_str().unwrap()]);
-    let us = units(&manifest);
+    az.put("logs/a.mcap", &log);
+    let (us, parts) = plan_and_run_in(&az, dir.path(), "1");
     assert!(us.len() >= 2, "{} units", us.len());
-    let mut parts = Vec::new();
-    for (i, u) in us.iter().enumerate() {
-        let o = az
-            .depthfill()
-            .args([
-                "run",
-                "--manifest",
-                "az://fleet/units.jsonl",
-                "--index",
-                &i.to_string(),
-            ])
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "unit {i}: {}", stderr(&o));
-        let key = u["outputs"]["mcap"]
-            .as_str()
-            .unwrap()
-            .strip_prefix("az://fleet/")
-            .unwrap();
-        let local = dir.path().join(format!("part{i}.mcap"));
-        az.tool(&["get", "fleet", key, local.to_str().unwrap()]);
-        parts.push(local);
-    }
     let whole = dir.path().join("whole.mcap");
     whole_run(&log, &whole);
     let c = compare(&az.py, &whole, &parts);
