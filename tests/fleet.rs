@@ -965,3 +965,71 @@ fn azure_blobs_are_planned_run_and_reported_in_place() {
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+#[test]
+fn the_fleet_report_names_failed_and_missing_units_and_units_keep_their_recordings() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
+    synth_log(&a, 8, 12);
+    synth_log(&b, 8, 13);
+    let m = dir.path().join("units.jsonl");
+    let mut cmd = bin();
+    cmd.args([
+        "plan",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--rrd",
+        "--window",
+        "100",
+    ])
+    .arg("--outputs")
+    .arg(dir.path().join("out"))
+    .arg("--out")
+    .arg(&m)
+    .arg("--")
+    .args(RUN_ARGS);
+    run_ok(&mut cmd);
+    let us = units(&m);
+    assert_eq!(us.len(), 2);
+    let ms = m.to_str().unwrap();
+    let o = run_unit(ms, 0);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rrd = us[0]["outputs"]["rrd"].as_str().unwrap();
+    run_ok(Command::new(rerun_cli(&py)).args(["rrd", "verify", rrd]));
+    // b changes after planning: its unit fails, and says why where its summary goes.
+    std::fs::write(&b, b"not the planned log").unwrap();
+    assert_eq!(run_unit(ms, 1).status.code(), Some(7));
+    let report = dir.path().join("fleet.json");
+    let o = bin()
+        .args(["report", "--manifest", ms, "--json"])
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "a report with a failed unit exits 2"
+    );
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(
+        (
+            r["ok"].as_u64(),
+            r["failed"].as_u64(),
+            r["missing"].as_u64()
+        ),
+        (Some(1), Some(1), Some(0))
+    );
+    assert!(r["failed_units"][0]["error"]
+        .as_str()
+        .unwrap()
+        .contains("changed since planning"));
+    // A unit with no summary at all is missing.
+    std::fs::remove_file(us[1]["outputs"]["summary"].as_str().unwrap()).unwrap();
+    let o = bin().args(["report", "--manifest", ms]).output().unwrap();
+    let md = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        md.contains("| missing | 1 |") && md.contains("Missing units"),
+        "{md}"
+    );
+}

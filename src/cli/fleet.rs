@@ -229,12 +229,39 @@ pub(super) fn cmd_run_unit(a: Box<RunArgs>) -> Result<ExitCode> {
     let manifest = a.manifest.clone().expect("dispatched on --manifest");
     let index = unit_index(&a, &manifest)?;
     let unit = fleet::unit_at(&Location::parse(&manifest, &store)?, index)?;
+    let summary_at = Location::parse(&unit.outputs.summary, &store)?;
     let started = Instant::now();
+    run_unit(&a, &unit, &summary_at, started).inspect_err(|e| {
+        // Whatever stopped the unit is recorded where its summary goes, for the fleet
+        // report (best effort: the store may be what failed).
+        let s = UnitSummary {
+            unit: unit.clone(),
+            status: "failed".into(),
+            exit: Exit::of_error(e) as u8,
+            error: Some(format!("{e:#}")),
+            outputs: Vec::new(),
+            run: None,
+            unit_seconds: started.elapsed().as_secs_f64(),
+            upload_seconds: 0.0,
+        };
+        if let Err(w) = serde_json::to_vec_pretty(&s)
+            .map_err(anyhow::Error::from)
+            .and_then(|json| Ok(summary_at.write_all(&json)?))
+        {
+            tracing::warn!("the failed unit's summary could not be written: {w:#}");
+        }
+    })
+}
+
+/// Runs one unit; its summary goes to `summary_at` when it completes.
+fn run_unit(a: &RunArgs, unit: &Unit, summary_at: &Location, started: Instant) -> Result<ExitCode> {
+    let store = a.store.options();
+    let index = unit.index;
     let input = Location::parse(&unit.input, &store)?;
     let meta = input.head()?.ok_or_else(|| StorageError::NotFound {
         uri: unit.input.clone(),
     })?;
-    fleet::check_input(&unit, &meta)?;
+    fleet::check_input(unit, &meta)?;
     let run_args = parse_run_args(&unit.input, &unit.args)
         .with_context(|| format!("unit {index}: its run options"))?;
     if model_sha256(&run_args)? != unit.model_sha256 {
@@ -248,11 +275,10 @@ pub(super) fn cmd_run_unit(a: Box<RunArgs>) -> Result<ExitCode> {
         }
         .into());
     }
-    let summary_at = Location::parse(&unit.outputs.summary, &store)?;
     if !a.force {
         if let Ok(bytes) = summary_at.read_all() {
             if let Ok(done) = serde_json::from_slice::<UnitSummary>(&bytes) {
-                if done.completes(&unit, &store) {
+                if done.completes(unit, &store) {
                     eprintln!(
                         "unit {index} ({} {}-{}) is complete already; --force redoes it",
                         unit.input, unit.start_ns, unit.end_ns
@@ -297,38 +323,12 @@ pub(super) fn cmd_run_unit(a: Box<RunArgs>) -> Result<ExitCode> {
         args.no_rerun = true;
     }
     let opts = run_options(&args, input, Some(unit.range()), stop_on_signal())?;
-    let fail = |error: String, started: Instant| {
-        let s = UnitSummary {
-            unit: unit.clone(),
-            status: "failed".into(),
-            exit: Exit::Fatal as u8,
-            error: Some(error),
-            outputs: Vec::new(),
-            run: None,
-            unit_seconds: started.elapsed().as_secs_f64(),
-            upload_seconds: 0.0,
-        };
-        if let Ok(json) = serde_json::to_vec_pretty(&s) {
-            if let Err(e) = summary_at.write_all(&json) {
-                tracing::warn!("the failed unit's summary could not be written: {e}");
-            }
-        }
-    };
-    let run = match pipeline::run(opts) {
-        Ok(r) => r,
-        Err(e) => {
-            let e =
-                anyhow::Error::from(e).context(format!("unit {index}: processing {}", unit.input));
-            fail(format!("{e:#}"), started);
-            return Err(e);
-        }
-    };
+    let run =
+        pipeline::run(opts).with_context(|| format!("unit {index}: processing {}", unit.input))?;
     if run.interrupted {
         // Stopped by a signal (an engine preempting the task): nothing is put in place, so
         // the retry redoes the unit whole.
-        let msg = format!("unit {index}: interrupted by a signal; no output was put in place");
-        fail(msg.clone(), started);
-        bail!(msg);
+        bail!("unit {index}: interrupted by a signal; no output was put in place");
     }
     let exit = outcome(&run, args.allow_unmasked);
     // Outputs first, the summary last: a summary with status ok means the unit is whole.
@@ -349,9 +349,7 @@ pub(super) fn cmd_run_unit(a: Box<RunArgs>) -> Result<ExitCode> {
             for (done, _) in &placed {
                 let _ = done.delete();
             }
-            let e = anyhow::Error::from(e).context(format!("unit {index}: output"));
-            fail(format!("{e:#}"), started);
-            return Err(e);
+            return Err(anyhow::Error::from(e).context(format!("unit {index}: output")));
         }
         placed.push((at, WrittenOutput { uri, size }));
     }
