@@ -92,6 +92,23 @@ def plan_timing(dfill, work, big_gb, py):
             "bytes_per_plan": seen["bytes"] / 5,
             "moto_seconds_per_ranged_get": float(probe.stdout.strip()),
         }
+        # Many small logs: summaries read one at a time against 16 at once.
+        small_logs = [synth(dfill, work / f"many{i}.mcap", 4, 320, 160, 100 + i) for i in range(40)]
+        for i, log in enumerate(small_logs):
+            s3.tool("put", "fleet", f"many/log{i:02}.mcap", log)
+        for readers in (1, 16):
+            times = []
+            for _ in range(3):
+                t = time.perf_counter()
+                sh([dfill, "plan", "s3://fleet/many/", "--outputs", "s3://fleet/plan-out/", "--readers", readers,
+                    "--dry-run"], env=s3.env())
+                times.append(time.perf_counter() - t)
+            out[f"s3_40_logs_readers_{readers}"] = {
+                "log_bytes": sum(l.stat().st_size for l in small_logs),
+                "units": 40,
+                "plan_seconds_median": statistics.median(times),
+                "plan_seconds_max": max(times),
+            }
     finally:
         s3.close()
     return out

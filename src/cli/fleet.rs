@@ -29,6 +29,9 @@ pub(crate) struct PlanArgs {
     /// Print the units instead of writing the manifest.
     #[arg(long)]
     dry_run: bool,
+    /// Log summaries read at once (they mostly wait on the store).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..=256))]
+    readers: u16,
     #[command(flatten)]
     store: StoreArgs,
     /// `depthfill run` options for every unit (after `--`).
@@ -52,6 +55,18 @@ pub(crate) struct ReportArgs {
     markdown: Option<PathBuf>,
     #[command(flatten)]
     store: StoreArgs,
+}
+
+/// A progress bar over logs on stderr when it is a terminal.
+fn log_bar(n: usize) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if n < 2 || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    indicatif::ProgressBar::new(n as u64).with_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} log summaries read  {eta}")
+            .expect("valid template"),
+    )
 }
 
 /// `run` options a plan may not carry: the unit's outputs are the plan's.
@@ -148,21 +163,40 @@ pub(super) fn cmd_plan(a: PlanArgs) -> Result<ExitCode> {
         }
     }
     let window_ns = (a.window * 1e9).round() as u64;
+    // Summaries are small reads that mostly wait on the store: many logs are read at once
+    // (the order of the manifest stays the order of the inputs).
+    let bar = log_bar(logs.len());
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads((a.readers as usize).min(logs.len()).max(1))
+        .build()
+        .context("starting the summary readers")?;
+    let cuts: Vec<Result<Vec<pipeline::TimeRange>>> = pool.install(|| {
+        use rayon::prelude::*;
+        logs.par_iter()
+            .map(|(loc, _, _)| {
+                let t = Instant::now();
+                let reader = LogReader::open_at(loc)?;
+                let ranges = fleet::cut(&reader, window_ns).unwrap_or_else(|| {
+                    tracing::warn!(
+                        "{loc}: no summary or chunk index; planned as one whole-log unit"
+                    );
+                    vec![fleet::WHOLE_LOG]
+                });
+                tracing::debug!(
+                    "{loc}: {} units in {:.3} s",
+                    ranges.len(),
+                    t.elapsed().as_secs_f64()
+                );
+                bar.inc(1);
+                Ok(ranges)
+            })
+            .collect()
+    });
+    bar.finish_and_clear();
     let mut lines = String::new();
     let mut n = 0usize;
-    for (loc, meta, name) in &logs {
-        let t = Instant::now();
-        let reader = LogReader::open_at(loc)?;
-        let ranges = fleet::cut(&reader, window_ns).unwrap_or_else(|| {
-            tracing::warn!("{loc}: no summary or chunk index; planned as one whole-log unit");
-            vec![fleet::WHOLE_LOG]
-        });
-        tracing::debug!(
-            "{loc}: {} units in {:.3} s",
-            ranges.len(),
-            t.elapsed().as_secs_f64()
-        );
-        for r in ranges {
+    for ((loc, meta, name), ranges) in logs.iter().zip(cuts) {
+        for r in ranges? {
             let dir = fleet::unit_dir(&prefix, name, r);
             let unit = Unit {
                 index: n,
