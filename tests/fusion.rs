@@ -239,6 +239,57 @@ fn a_time_jump_or_frames_out_of_order_break_the_chain_with_a_warning() {
     );
 }
 
+#[test]
+fn an_icp_step_no_vehicle_could_make_breaks_the_chain_with_a_warning() {
+    // The frames 1 ms apart: ICP finds the real step of about 0.8 m, hundreds of m/s.
+    let seq = sequence(Motion::Varied, 8.0, 5, 3);
+    let mut fr = frames(&seq);
+    let t0 = fr[0].stamp;
+    for (i, f) in fr.iter_mut().enumerate() {
+        f.stamp = t0 + i as u64 * 1_000_000;
+    }
+    let r = faulty(fr, PoseSource::Icp);
+    assert_eq!((r.steps_icp, r.steps_none), (0, 4), "{:?}", r.warnings);
+    assert!(
+        r.warnings
+            .iter()
+            .all(|w| w.contains("not a vehicle's motion") && w.contains("stamp")),
+        "{:?}",
+        r.warnings
+    );
+}
+
+#[test]
+fn icp_from_rest_does_not_lock_onto_repeated_structure() {
+    // Found on a val scene: from a 3 m start ICP settled on 2.97 m (truth 0.90 m) with 14 %
+    // fewer matched points and a lower mean cost, and the chain ran away from there.
+    use depthfill::fusion::icp;
+    let seq = Sequence::new(SynthConfig {
+        width: 1242,
+        height: 375,
+        frames: 2,
+        seed: Split::Val.seed_offset() + 1,
+        motion: Motion::Varied,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let cfg = icp::IcpConfig::default();
+    let surf = |i: usize| {
+        let f = seq.frame(i);
+        let m = depthfill::disparity::dilate(&f.mask, 3);
+        icp::surface(&f.disparity, Some(&m), &f.camera, cfg.max_depth)
+    };
+    let truth = seq.camera_in_map(0).inverse() * seq.camera_in_map(1);
+    let fit = icp::align_from_rest(&surf(1), &surf(0), &cfg).unwrap();
+    let err = (truth.inverse() * fit.transform).translation.vector.norm();
+    assert!(
+        err < 0.03 * truth.translation.vector.norm(),
+        "step {:?}, truth {:?}",
+        fit.transform.translation.vector,
+        truth.translation.vector
+    );
+}
+
 /// The pipeline on a synth log with its /tf: points and pixels carry their provenance, the
 /// poses used go out on /tf, the summary counts each source, and an independent reader
 /// decodes all of it.

@@ -287,7 +287,10 @@ const STARTS: [f64; 7] = [0.0, 0.5, 1.0, 1.5, 2.0, 3.0, -1.0];
 /// [`align`] without an initial guess: down a street, forward translation is weakly
 /// constrained (road and façades are parallel to it), and from rest ICP can settle short of
 /// the true step. It starts from several forward motions and keeps the fit that matches
-/// nearly as many points as the best and has the lowest cost.
+/// nearly as many points as the best (within 5 %) and has the lowest cost. The band is narrow
+/// because a fit that overshoots onto repeated structure (façade bays, poles) loses the near
+/// road from view and with it its hardest points, so its mean cost drops while it matches
+/// fewer points (14 % fewer, in one val scene).
 pub fn align_from_rest(src: &Surface, dst: &Surface, cfg: &IcpConfig) -> Option<IcpResult> {
     let fits: Vec<IcpResult> = STARTS
         .iter()
@@ -295,6 +298,6 @@ pub fn align_from_rest(src: &Surface, dst: &Surface, cfg: &IcpConfig) -> Option<
         .collect();
     let most = fits.iter().map(|f| f.inliers).max()?;
     fits.into_iter()
-        .filter(|f| f.inliers * 5 >= most * 4)
+        .filter(|f| f.inliers * 20 >= most * 19)
         .min_by(|a, b| a.cost.total_cmp(&b.cost))
 }

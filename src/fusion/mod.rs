@@ -28,6 +28,9 @@ pub struct FusionConfig {
     pub min_views: usize,
     /// A stamp gap longer than this between consecutive frames is a time jump, ns.
     pub max_gap_ns: u64,
+    /// An ICP step faster than this (m/s) is taken as ICP locked onto repeated structure, not
+    /// motion: the frame is not fused with the ones before, and the next step starts afresh.
+    pub max_speed: f64,
     /// Obstacle masks of the neighbours are grown by this many pixels first (a matcher
     /// fattens objects' outlines).
     pub mask_dilate: usize,
@@ -47,6 +50,8 @@ impl Default for FusionConfig {
             tolerance_rel: 0.03,
             min_views: 2,
             max_gap_ns: 1_000_000_000,
+            // Above any road vehicle's speed.
+            max_speed: 70.0,
             mask_dilate: 3,
             fill_invalid: false,
             max_disagreement: (0.1, 0.5),
@@ -270,6 +275,7 @@ impl Fusion {
         }
         let (prev, cur) = (&self.buf[i - 1].frame, &self.buf[i].frame);
         let what = cur.describe();
+        let (prev_stamp, cur_stamp) = (prev.stamp, cur.stamp);
         if prev.disparity.width != cur.disparity.width
             || prev.disparity.height != cur.disparity.height
             || prev.frame_id != cur.frame_id
@@ -366,6 +372,18 @@ impl Fusion {
                 Some(log)
             }
             (None, Some(icp)) => {
+                let dt = (cur_stamp - prev_stamp) as f64 * 1e-9;
+                let speed = icp.transform.translation.vector.norm() / dt;
+                if speed > self.cfg.max_speed {
+                    self.report.steps_none += 1;
+                    self.warn(format!(
+                        "{what}: ICP's step is {:.2} m in {:.0} ms ({speed:.0} m/s), not a \
+                         vehicle's motion; not fused with the frames before",
+                        icp.transform.translation.vector.norm(),
+                        dt * 1e3
+                    ));
+                    return None;
+                }
                 self.report.steps_icp += 1;
                 Some(icp.transform)
             }
