@@ -350,7 +350,6 @@ fn run_unit(a: &RunArgs, unit: &Unit, summary_at: &Location, started: Instant) -
     let rrd_local = staging.path().join("depthfill.rrd");
     let mut args = run_args;
     args.out = Some(mcap_local.clone());
-    args.no_progress = true;
     if unit.outputs.rrd.is_some() {
         args.rrd = rrd_local.clone();
     } else {
