@@ -53,8 +53,19 @@ pub(crate) struct ReportArgs {
     /// Write the Markdown table here (it is printed either way).
     #[arg(long)]
     markdown: Option<PathBuf>,
+    /// Summaries read at once.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..=256))]
+    readers: u16,
     #[command(flatten)]
     store: StoreArgs,
+}
+
+/// Threads that read summaries at once (`--readers`), at most one an item.
+fn readers(n: u16, items: usize) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads((n as usize).min(items).max(1))
+        .build()
+        .context("starting the summary readers")
 }
 
 /// A progress bar over logs on stderr when it is a terminal.
@@ -166,10 +177,7 @@ pub(super) fn cmd_plan(a: PlanArgs) -> Result<ExitCode> {
     // Summaries are small reads that mostly wait on the store: many logs are read at once
     // (the order of the manifest stays the order of the inputs).
     let bar = log_bar(logs.len());
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads((a.readers as usize).min(logs.len()).max(1))
-        .build()
-        .context("starting the summary readers")?;
+    let pool = readers(a.readers, logs.len())?;
     let cuts: Vec<Result<Vec<pipeline::TimeRange>>> = pool.install(|| {
         use rayon::prelude::*;
         logs.par_iter()
@@ -423,12 +431,17 @@ pub(super) fn cmd_report(a: ReportArgs) -> Result<ExitCode> {
     if uris.is_empty() {
         bail!("no summaries: give SUMMARY.json files or --manifest");
     }
+    // Summaries are small reads that mostly wait on the store: many are read at once.
+    let pool = readers(a.readers, uris.len())?;
+    let fetched: Vec<Result<Vec<u8>>> = pool.install(|| {
+        use rayon::prelude::*;
+        uris.par_iter()
+            .map(|uri| Ok(Location::parse(uri, &store)?.read_all()?))
+            .collect()
+    });
     let mut summaries = Vec::new();
     let mut unreadable = Vec::new();
-    for uri in &uris {
-        let got = Location::parse(uri, &store)
-            .map_err(anyhow::Error::from)
-            .and_then(|l| Ok(l.read_all()?));
+    for (uri, got) in uris.iter().zip(fetched) {
         match got {
             Ok(bytes) => match serde_json::from_slice::<UnitSummary>(&bytes) {
                 Ok(s) => summaries.push(s),
