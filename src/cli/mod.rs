@@ -170,7 +170,9 @@ depthfill run kitti.mcap --calib calib/kitti_calib_cam_to_cam.txt --mesh grid --
 depthfill run drive.mcap --spawn --inpainter classical:row\n  \
 depthfill run cameras.mcap --left-topic /stereo/left/image_rect --right-topic /stereo/right/image_rect\n  \
 depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap\n  \
-depthfill run drive.mcap --fusion-window 5 --pose-source icp --out filled.mcap")]
+depthfill run drive.mcap --fusion-window 5 --pose-source icp --out filled.mcap\n  \
+depthfill run s3://fleet/logs/drive.mcap --start 30s --end 90s --out part.mcap --no-rerun\n  \
+depthfill run --manifest units.jsonl --index 3    # one unit of `depthfill plan`")]
     Run(Box<RunArgs>),
     /// Cut logs into work units for a batch engine (one JSON line each), from their
     /// summaries alone.
@@ -651,7 +653,7 @@ pub(crate) struct StoreArgs {
     /// Retries of a failed object-storage request (server errors, dropped connections).
     #[arg(long, default_value_t = 5, env = "DEPTHFILL_STORE_RETRIES")]
     pub(crate) store_retries: usize,
-    /// Give up retrying a request after this long (e.g. 2min, 30s).
+    /// Give up retrying a request after this long (e.g. 300s, 30s).
     #[arg(long, default_value = "120s", value_parser = parse_duration_ns, env = "DEPTHFILL_STORE_RETRY_TIMEOUT")]
     pub(crate) store_retry_timeout: u64,
 }
