@@ -59,6 +59,14 @@ impl StereoCamera {
         (d > 0.0 && den > 0.0).then(|| (self.fx * self.baseline / den) as f32)
     }
 
+    /// (u − cx) / fx per pixel column: x = slope · z for a point at depth z, a table built
+    /// once a frame so the per-pixel loops multiply instead of divide.
+    pub fn column_slopes(&self, width: usize) -> Vec<f32> {
+        (0..width)
+            .map(|u| ((u as f64 - self.cx) / self.fx) as f32)
+            .collect()
+    }
+
     /// Disparity for a depth in metres (inverse of [`Self::depth`]).
     #[inline]
     pub fn disparity(&self, z: f64) -> f64 {

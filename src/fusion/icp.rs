@@ -72,9 +72,7 @@ pub fn surface(
     let (w, h) = (d.width, d.height);
     let fb = (cam.fx * cam.baseline) as f32;
     let doffs = cam.doffs as f32;
-    let ax: Vec<f32> = (0..w)
-        .map(|u| ((u as f64 - cam.cx) / cam.fx) as f32)
-        .collect();
+    let ax = cam.column_slopes(w);
     let mut points = vec![[0.0f32; 3]; w * h];
     points.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let by = ((v as f64 - cam.cy) / cam.fy) as f32;

@@ -50,9 +50,7 @@ pub fn reproject(
     let (w, h) = (d.width, d.height);
     let fb = (cam.fx * cam.baseline) as f32;
     let doffs = cam.doffs as f32;
-    let ax: Vec<f32> = (0..w)
-        .map(|u| ((u as f64 - cam.cx) / cam.fx) as f32)
-        .collect();
+    let ax = cam.column_slopes(w);
     let mut cloud = Cloud::default();
     let n = d.valid_count();
     cloud.points.reserve(n);

@@ -344,9 +344,7 @@ pub fn render(
     let mut depth = vec![f32::INFINITY; width * height];
     let mut depth_static = vec![f32::INFINITY; width * height];
     let mut obstacle = vec![0u32; width * height];
-    let ax: Vec<f32> = (0..width)
-        .map(|u| ((u as f64 - cam.cx) / cam.fx) as f32)
-        .collect();
+    let ax = cam.column_slopes(width);
     depth
         .par_chunks_mut(width)
         .zip(depth_static.par_chunks_mut(width))
