@@ -57,18 +57,7 @@ pub struct RunOptions {
     pub stop: Arc<AtomicBool>,
 }
 
-/// A half-open range of log time, ns.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct TimeRange {
-    pub start: u64,
-    pub end: u64,
-}
-
-impl TimeRange {
-    pub fn contains(&self, t: u64) -> bool {
-        t >= self.start && t < self.end
-    }
-}
+pub use crate::log::reader::TimeRange;
 
 /// What a ranged run reads: its own frames, the frames fusion needs around them
 /// (`context`, inclusive), and the messages to read for both (masks may come up to the
@@ -113,8 +102,10 @@ fn window(
         own,
         context,
         read: crate::log::reader::ReadRange {
-            start: context.0.saturating_sub(pair_window_ns),
-            end: context.1.saturating_add(1).saturating_add(pair_window_ns),
+            time: TimeRange {
+                start: context.0.saturating_sub(pair_window_ns),
+                end: context.1.saturating_add(1).saturating_add(pair_window_ns),
+            },
             latched,
         },
     })

@@ -390,11 +390,20 @@ impl Location {
                 let meta = self
                     .head()?
                     .ok_or_else(|| StorageError::NotFound { uri: r.uri.clone() })?;
-                Ok(Arc::new(RemoteSource {
-                    remote: r.clone(),
-                    len: meta.size,
-                }))
+                self.open_sized(meta.size)
             }
+        }
+    }
+
+    /// As [`Self::open`] for an object whose size is already known (from a listing or a
+    /// HEAD): no request of its own.
+    pub fn open_sized(&self, size: u64) -> Result<Arc<dyn ByteSource>> {
+        match self {
+            Location::Local(_) => self.open(),
+            Location::Remote(r) => Ok(Arc::new(RemoteSource {
+                remote: r.clone(),
+                len: size,
+            })),
         }
     }
 

@@ -181,9 +181,9 @@ pub(super) fn cmd_plan(a: PlanArgs) -> Result<ExitCode> {
     let cuts: Vec<Result<Vec<pipeline::TimeRange>>> = pool.install(|| {
         use rayon::prelude::*;
         logs.par_iter()
-            .map(|(loc, _, _)| {
+            .map(|(loc, meta, _)| {
                 let t = Instant::now();
-                let reader = LogReader::open_at(loc)?;
+                let reader = LogReader::open_at_size(loc, meta.size)?;
                 let ranges = fleet::cut(&reader, window_ns).unwrap_or_else(|| {
                     tracing::warn!(
                         "{loc}: no summary or chunk index; planned as one whole-log unit"

@@ -45,19 +45,25 @@ pub fn is_latched(channel: &mcap::Channel) -> bool {
         || qos.contains("durability: transient_local")
 }
 
-/// Which messages of a log to read: those with log time in `[start, end)`, after the last
-/// messages of each `latched` channel before `start`.
-#[derive(Clone, Debug)]
-pub struct ReadRange {
+/// A half-open range of log time, ns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct TimeRange {
     pub start: u64,
     pub end: u64,
-    pub latched: Vec<u16>,
 }
 
-impl ReadRange {
-    fn contains(&self, t: u64) -> bool {
+impl TimeRange {
+    pub fn contains(&self, t: u64) -> bool {
         t >= self.start && t < self.end
     }
+}
+
+/// Which messages of a log to read: those with log time in `time`, after the last messages
+/// of each `latched` channel before it.
+#[derive(Clone, Debug)]
+pub struct ReadRange {
+    pub time: TimeRange,
+    pub latched: Vec<u16>,
 }
 
 pub struct LogReader {
@@ -127,7 +133,15 @@ impl LogReader {
 
     /// Opens a log in a local file or an object store (range requests).
     pub fn open_at(at: &Location) -> Result<Self> {
-        let source = at.open()?;
+        Self::from_source(at, at.open()?)
+    }
+
+    /// As [`Self::open_at`] for a log whose size is known: only the summary is requested.
+    pub fn open_at_size(at: &Location, size: u64) -> Result<Self> {
+        Self::from_source(at, at.open_sized(size)?)
+    }
+
+    fn from_source(at: &Location, source: Arc<dyn ByteSource>) -> Result<Self> {
         let path = PathBuf::from(at.to_string());
         let len = source.len();
         let mut cursor = Cursor::new(source.clone(), SUMMARY_BLOCK);
@@ -171,13 +185,6 @@ impl LogReader {
         Ok(self.messages()?.flatten().next().map(|m| m.log_time))
     }
 
-    /// The log's size in bytes.
-    pub fn len(&self) -> u64 {
-        self.source.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.source.is_empty()
-    }
 
     /// Channels from the summary, or None when the log has no summary.
     pub fn channels(&self) -> Option<Vec<ChannelInfo>> {
@@ -231,7 +238,9 @@ impl LogReader {
             };
             if let Some(r) = range {
                 stream.preload_latched(&chunks, r);
-                chunks.retain(|c| c.message_end_time >= r.start && c.message_start_time < r.end);
+                chunks.retain(|c| {
+                    c.message_end_time >= r.time.start && c.message_start_time < r.time.end
+                });
             }
             stream.chunks = chunks.into();
             return Ok(Box::new(stream));
@@ -256,8 +265,8 @@ impl LogReader {
             // is then known when it starts.
             Some(r) => Box::new(mapped.filter(move |m| match m {
                 Ok(m) => {
-                    r.contains(m.log_time)
-                        || (m.log_time < r.start && r.latched.contains(&m.channel.id))
+                    r.time.contains(m.log_time)
+                        || (m.log_time < r.time.start && r.latched.contains(&m.channel.id))
                 }
                 Err(_) => true,
             })),
@@ -503,7 +512,7 @@ impl ChunkedMessages {
         });
     }
 
-    /// Queues, for each latched channel, its messages before `r.start` in the newest chunk
+    /// Queues, for each latched channel, its messages before `r.time.start` in the newest chunk
     /// that holds any (read once, however many channels it serves).
     fn preload_latched(&mut self, chunks: &[mcap::records::ChunkIndex], r: &ReadRange) {
         let mut read: BTreeMap<u64, Vec<mcap::Message<'static>>> = BTreeMap::new();
@@ -511,7 +520,7 @@ impl ChunkedMessages {
             let candidates = chunks
                 .iter()
                 .rev()
-                .filter(|c| c.message_start_time < r.start)
+                .filter(|c| c.message_start_time < r.time.start)
                 .filter(|c| {
                     c.message_index_offsets.is_empty() || c.message_index_offsets.contains_key(&ch)
                 })
@@ -538,7 +547,7 @@ impl ChunkedMessages {
                 }
                 let found: Vec<mcap::Message<'static>> = read[&c.chunk_start_offset]
                     .iter()
-                    .filter(|m| m.channel.id == ch && m.log_time < r.start)
+                    .filter(|m| m.channel.id == ch && m.log_time < r.time.start)
                     .cloned()
                     .collect();
                 if !found.is_empty() {
@@ -587,7 +596,11 @@ impl Iterator for ChunkedMessages {
                 }
                 Ok(msgs) => {
                     for msg in msgs {
-                        if self.range.as_ref().is_none_or(|r| r.contains(msg.log_time)) {
+                        if self
+                            .range
+                            .as_ref()
+                            .is_none_or(|r| r.time.contains(msg.log_time))
+                        {
                             self.push(msg);
                         }
                     }
