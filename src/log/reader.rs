@@ -185,7 +185,6 @@ impl LogReader {
         Ok(self.messages()?.flatten().next().map(|m| m.log_time))
     }
 
-
     /// Channels from the summary, or None when the log has no summary.
     pub fn channels(&self) -> Option<Vec<ChannelInfo>> {
         let s = self.summary.as_ref()?;
