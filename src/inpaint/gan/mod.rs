@@ -314,6 +314,40 @@ pub fn seam_correction(mismatch: &Disparity, hole: &Mask) -> Result<Vec<f32>> {
     Ok(out)
 }
 
+/// Makes a fill meet every measured pixel on the hole's edge: each fill pixel next to measured
+/// pixels takes their value continued by the fill's own step inward (the mean over them),
+/// where the blending above met only the pixels it trusted. A matcher's fattened outline of
+/// an obstacle is met too, on this one ring; continuing it further into the hole cost more
+/// error than it bought on the synth val split (RESULTS.md).
+pub fn continue_edge(out: &mut Disparity, d: &Disparity, hole: &Mask) {
+    let (w, h) = (d.width, d.height);
+    let inside = |p: isize| p >= 0 && (p as usize) < w * h && hole.data[p as usize] != 0;
+    let values: Vec<(usize, f32)> = (0..w * h)
+        .into_par_iter()
+        .filter(|&p| hole.data[p] != 0)
+        .filter_map(|p| {
+            let (mut sum, mut k) = (0f32, 0u32);
+            for q in neighbours4(p, w, h).filter(|&q| hole.data[q] == 0 && d.data[q] > 0.0) {
+                // The pixel one step further inward, on the line from q through p (a row step
+                // must stay on p's row).
+                let inward = 2 * p as isize - q as isize;
+                let same_line = q % w == p % w || inward.div_euclid(w as isize) == (p / w) as isize;
+                let step = if same_line && inside(inward) {
+                    out.data[p] - out.data[inward as usize]
+                } else {
+                    0.0
+                };
+                sum += d.data[q] - step;
+                k += 1;
+            }
+            (k > 0).then(|| (p, (sum / k as f32).max(0.0)))
+        })
+        .collect();
+    for (p, v) in values {
+        out.data[p] = v;
+    }
+}
+
 /// [`seam_correction`] of one crop.
 fn solve_seam(mismatch: &Disparity, hole: &Mask) -> Result<Vec<f32>> {
     let edge: Vec<f32> = (0..mismatch.data.len())
@@ -624,6 +658,7 @@ impl Inpainter for GanInpainter {
                     out.data[i] = (out.data[i] + c[i]).max(0.0);
                 }
             }
+            continue_edge(&mut out, d, &network_filled);
         }
         if fallback.count() > 0 {
             let filled = super::classical::Harmonic::default().inpaint(&out, &fallback)?;
@@ -883,8 +918,9 @@ mod tests {
             }
         }
         let left_mean = |out: &Disparity| {
+            // Inside the edge ring, which meets every measured pixel (the next test).
             let v: Vec<f32> = (25..55)
-                .flat_map(|y| (40..43).map(move |x| (x, y)))
+                .flat_map(|y| (41..44).map(move |x| (x, y)))
                 .map(|(x, y)| out.get(x, y))
                 .collect();
             v.iter().sum::<f32>() / v.len() as f32
@@ -897,6 +933,70 @@ mod tests {
             guarded < unguarded - 5.0,
             "left edge of the fill: {guarded} px with the obstacle measured, {unguarded} px without"
         );
+    }
+
+    #[test]
+    fn the_edge_ring_continues_every_measured_neighbour_by_the_fills_own_step() {
+        let (w, h) = (40usize, 30usize);
+        // Measured: a ramp along x, a fattened outline (a column 9 px above the ramp) left of
+        // the hole and a row 2 px above it over the hole. The fill is the ramp 3 px too high.
+        let ramp = |x: usize| 10.0 + 0.5 * x as f32;
+        let mut hole = Mask::new(w, h);
+        let mut d = Disparity::new(w, h);
+        let mut fill = Disparity::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let inside = (10..30).contains(&x) && (8..22).contains(&y);
+                if inside {
+                    hole.set(x, y, 255);
+                }
+                let outline = x == 9 && (8..22).contains(&y);
+                let top = y == 7 && (10..30).contains(&x);
+                d.set(
+                    x,
+                    y,
+                    ramp(x)
+                        + if outline {
+                            9.0
+                        } else if top {
+                            2.0
+                        } else {
+                            0.0
+                        },
+                );
+                fill.set(x, y, if inside { ramp(x) + 3.0 } else { d.get(x, y) });
+            }
+        }
+        let mut out = fill.clone();
+        continue_edge(&mut out, &d, &hole);
+        for y in 9..21 {
+            // Right edge: the measurement continued one step by the fill's slope, the ramp.
+            assert!(
+                (out.get(29, y) - ramp(29)).abs() < 1e-4,
+                "{}",
+                out.get(29, y)
+            );
+            // Left edge: the outline is met too, continued by the same slope.
+            assert!((out.get(10, y) - (ramp(10) + 9.0)).abs() < 1e-4);
+            // Inside the ring the fill is its own.
+            for x in 11..29 {
+                assert_eq!(out.get(x, y), fill.get(x, y));
+            }
+        }
+        for x in 11..29 {
+            assert!((out.get(x, 8) - (ramp(x) + 2.0)).abs() < 1e-4);
+        }
+        // A corner: the mean over its two measured neighbours.
+        assert!(
+            (out.get(29, 8) - (ramp(29) + 1.0)).abs() < 1e-4,
+            "{}",
+            out.get(29, 8)
+        );
+        for p in 0..w * h {
+            if hole.data[p] == 0 {
+                assert_eq!(out.data[p], d.data[p], "measured pixels stay");
+            }
+        }
     }
 
     #[test]
