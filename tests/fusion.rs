@@ -426,3 +426,49 @@ fn peak_memory_with_fusion_does_not_grow_with_log_length() {
         peaks[1]
     );
 }
+
+#[test]
+fn symmetric_icp_is_its_own_inverse_and_cancels_one_directions_bias() {
+    // Val scene 1000001, steps 4 and 5, started from the true previous step: the fit one way
+    // is 0.4 % and 1.3 % off the step, both ways 0.4 % and 0.6 %.
+    use depthfill::fusion::icp;
+    let seq = Sequence::new(SynthConfig {
+        width: 1242,
+        height: 375,
+        frames: 6,
+        seed: Split::Val.seed_offset() + 1,
+        motion: Motion::Varied,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let cfg = icp::IcpConfig::default();
+    let surf = |i: usize| {
+        let f = seq.frame(i);
+        let m = depthfill::disparity::dilate(&f.mask, 3);
+        icp::surface(&f.disparity, Some(&m), &f.camera, cfg.max_depth)
+    };
+    let step = |i: usize| seq.camera_in_map(i - 1).inverse() * seq.camera_in_map(i);
+    let (mut one_way, mut both_ways) = (0.0, 0.0);
+    for i in [4, 5] {
+        let (src, dst) = (surf(i), surf(i - 1));
+        // Started from the previous step, as a chain of steps is.
+        let init = step(i - 1);
+        let truth = step(i);
+        let err = |t: &depthfill::pose::Iso| (truth.inverse() * t).translation.vector.norm();
+        let fwd = icp::align(&src, &dst, &init, &cfg).unwrap();
+        let sym = icp::align_symmetric(&src, &dst, &init, &cfg).unwrap();
+        let swapped = icp::align_symmetric(&dst, &src, &init.inverse(), &cfg).unwrap();
+        let round_trip = sym.transform * swapped.transform;
+        assert!(
+            round_trip.translation.vector.norm() < 1e-3,
+            "step {i}: the fit both ways and its swap are not inverses: {:?}",
+            round_trip.translation.vector
+        );
+        one_way += err(&fwd.transform) / truth.translation.vector.norm();
+        both_ways += err(&sym.transform) / truth.translation.vector.norm();
+    }
+    assert!(
+        both_ways < 0.7 * one_way,
+        "relative error summed over the steps: both ways {both_ways:.4}, one way {one_way:.4}"
+    );
+}

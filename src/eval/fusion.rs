@@ -242,6 +242,13 @@ impl PoseAcc {
         for i in 1..exact.len() {
             if let Some((et, tt, er)) = span(i - 1, i) {
                 self.steps += 1;
+                tracing::debug!(
+                    step = i,
+                    error_m = et,
+                    step_m = tt,
+                    error_deg = er,
+                    "ICP step"
+                );
                 self.t_pct.push(100.0 * et / tt.max(1e-9));
                 self.r_deg.push(er);
             }

@@ -26,7 +26,8 @@ pub struct IcpConfig {
     /// Disparity noise assumed for the weights, px.
     pub sigma_px: f32,
     /// Pixel strides of the coarse-to-fine levels, with iterations each (a level ends early
-    /// once a step moves less than 10 µm / 10 µrad).
+    /// once a step moves less than 10 µm / 10 µrad). The last level takes every pixel: on the
+    /// synth val split it cut the error per step from 0.85 % to 0.65 % (RESULTS.md).
     pub levels: Vec<(usize, usize)>,
 }
 
@@ -45,7 +46,7 @@ impl Default for IcpConfig {
         IcpConfig {
             max_depth: 40.0,
             sigma_px: 0.25,
-            levels: vec![(16, 6), (8, 8), (4, 8), (2, 12)],
+            levels: vec![(16, 6), (8, 8), (4, 8), (2, 12), (1, 8)],
         }
     }
 }
@@ -298,4 +299,32 @@ pub fn align_from_rest(src: &Surface, dst: &Surface, cfg: &IcpConfig) -> Option<
     fits.into_iter()
         .filter(|f| f.inliers * 20 >= most * 19)
         .min_by(|a, b| a.cost.total_cmp(&b.cost))
+}
+
+/// [`align`] both ways, `src` to `dst` and `dst` to `src`, and the mean of the two motions
+/// (translations averaged, rotations halfway). Projective association looks up each point at
+/// the pixel it lands on, so each direction has its own bias where surfaces run along the
+/// motion; on the synth val split the mean had 0.34 % error per step where one direction had
+/// 0.65 %. The result has the forward fit's inliers and cost.
+pub fn align_symmetric(
+    src: &Surface,
+    dst: &Surface,
+    init: &Iso,
+    cfg: &IcpConfig,
+) -> Option<IcpResult> {
+    let (fwd, back) = rayon::join(
+        || align(src, dst, init, cfg),
+        || align(dst, src, &init.inverse(), cfg),
+    );
+    let (fwd, back) = (fwd?, back);
+    let Some(back) = back else {
+        return Some(fwd);
+    };
+    let b = back.transform.inverse();
+    let t = (fwd.transform.translation.vector + b.translation.vector) * 0.5;
+    let r = fwd.transform.rotation.slerp(&b.rotation, 0.5);
+    Some(IcpResult {
+        transform: Iso::from_parts(t.into(), r),
+        ..fwd
+    })
 }

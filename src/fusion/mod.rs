@@ -330,7 +330,7 @@ impl Fusion {
             .as_ref()
             .and_then(|dst| match (&from_log, &self.last_motion) {
                 (Some((log, _, _)), _) => icp::align(surface, dst, log, &self.cfg.icp.check()),
-                (None, Some(prev)) => icp::align(surface, dst, prev, &self.cfg.icp),
+                (None, Some(prev)) => icp::align_symmetric(surface, dst, prev, &self.cfg.icp),
                 (None, None) => icp::align_from_rest(surface, dst, &self.cfg.icp),
             });
         match (from_log, icp) {
