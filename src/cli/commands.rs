@@ -882,6 +882,17 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             );
             rows.insert(m.name(), serde_json::to_value(f)?);
         }
+        // The measured background of the margin around the car: where the road nearer than
+        // the car is, a correct fill is "in front" too.
+        let f = o.figures(&o.case.truth.without(&o.cars));
+        md += &format!(
+            "| LiDAR truth in the margin (not a fill) | {} | {:.4} | {} |\n",
+            f.filled_pixels,
+            f.in_front,
+            f.road_deviation_px
+                .map_or("–".into(), |v| format!("{v:.2}"))
+        );
+        rows.insert("truth_in_margin".into(), serde_json::to_value(f)?);
         json.insert(name.clone(), serde_json::Value::Object(rows));
     }
     if a.fusion_scenes > 0 {
