@@ -259,26 +259,37 @@ fn an_icp_step_no_vehicle_could_make_breaks_the_chain_with_a_warning() {
     );
 }
 
+/// Val scene 1000001 at 1242×375 with varied motion: a street whose near side parked vans hide.
+fn val_street(frames: usize) -> Sequence {
+    Sequence::new(SynthConfig {
+        width: 1242,
+        height: 375,
+        frames,
+        seed: Split::Val.seed_offset() + 1,
+        motion: Motion::Varied,
+        ..SynthConfig::default()
+    })
+    .unwrap()
+}
+
+/// Frame `i`'s surface for ICP, its obstacles (dilated by 3 px) left out.
+fn obstacle_free_surface(
+    seq: &Sequence,
+    i: usize,
+    cfg: &depthfill::fusion::icp::IcpConfig,
+) -> depthfill::fusion::icp::Surface {
+    let f = seq.frame(i);
+    let m = depthfill::disparity::dilate(&f.mask, 3);
+    depthfill::fusion::icp::surface(&f.disparity, Some(&m), &f.camera, cfg.max_depth)
+}
+
 #[test]
 fn icp_from_rest_does_not_lock_onto_repeated_structure() {
     // Found on a val scene: from a 3 m start ICP settled on 2.97 m (truth 0.90 m) with 14 %
     // fewer matched points and a lower mean cost, and the chain ran away from there.
     use depthfill::fusion::icp;
-    let seq = Sequence::new(SynthConfig {
-        width: 1242,
-        height: 375,
-        frames: 2,
-        seed: Split::Val.seed_offset() + 1,
-        motion: Motion::Varied,
-        ..SynthConfig::default()
-    })
-    .unwrap();
-    let cfg = icp::IcpConfig::default();
-    let surf = |i: usize| {
-        let f = seq.frame(i);
-        let m = depthfill::disparity::dilate(&f.mask, 3);
-        icp::surface(&f.disparity, Some(&m), &f.camera, cfg.max_depth)
-    };
+    let (seq, cfg) = (val_street(2), icp::IcpConfig::default());
+    let surf = |i: usize| obstacle_free_surface(&seq, i, &cfg);
     let truth = seq.camera_in_map(0).inverse() * seq.camera_in_map(1);
     let fit = icp::align_from_rest(&surf(1), &surf(0), &cfg).unwrap();
     let err = (truth.inverse() * fit.transform).translation.vector.norm();
@@ -432,21 +443,8 @@ fn symmetric_icp_is_its_own_inverse_and_cancels_one_directions_bias() {
     // Val scene 1000001, steps 4 and 5, started from the true previous step: the fit one way
     // is 0.4 % and 1.3 % off the step, both ways 0.4 % and 0.6 %.
     use depthfill::fusion::icp;
-    let seq = Sequence::new(SynthConfig {
-        width: 1242,
-        height: 375,
-        frames: 6,
-        seed: Split::Val.seed_offset() + 1,
-        motion: Motion::Varied,
-        ..SynthConfig::default()
-    })
-    .unwrap();
-    let cfg = icp::IcpConfig::default();
-    let surf = |i: usize| {
-        let f = seq.frame(i);
-        let m = depthfill::disparity::dilate(&f.mask, 3);
-        icp::surface(&f.disparity, Some(&m), &f.camera, cfg.max_depth)
-    };
+    let (seq, cfg) = (val_street(6), icp::IcpConfig::default());
+    let surf = |i: usize| obstacle_free_surface(&seq, i, &cfg);
     let step = |i: usize| seq.camera_in_map(i - 1).inverse() * seq.camera_in_map(i);
     let (mut one_way, mut both_ways) = (0.0, 0.0);
     for i in [4, 5] {
