@@ -318,7 +318,7 @@ pub fn seam_correction(mismatch: &Disparity, hole: &Mask) -> Result<Vec<f32>> {
 /// pixels takes their value continued by the fill's own step inward (the mean over them),
 /// where the blending above met only the pixels it trusted. A matcher's fattened outline of
 /// an obstacle is met too, on this one ring; continuing it further into the hole cost more
-/// error than it bought on the synth val split (RESULTS.md).
+/// error than it bought on the synth val split (models/README.md, "How it is applied").
 pub fn continue_edge(out: &mut Disparity, d: &Disparity, hole: &Mask) {
     let (w, h) = (d.width, d.height);
     let inside = |p: isize| p >= 0 && (p as usize) < w * h && hole.data[p as usize] != 0;
