@@ -428,13 +428,23 @@ fn bad_manifests_indexes_credentials_and_changed_inputs_each_have_their_own_exit
 
 /// An object store under test, with a bucket (container) named `fleet`.
 trait Bucket {
-    /// The URI depthfill is given for `key`.
-    fn uri(&self, key: &str) -> String;
-    /// The test's own client (Python), independent of depthfill.
-    fn put(&self, key: &str, file: &Path);
-    fn get(&self, key: &str, file: &Path);
+    /// The URI scheme depthfill is given (`s3`, `az`); the bucket is `fleet`.
+    fn scheme(&self) -> &'static str;
+    /// The test's own client (Python), independent of depthfill: its stdout.
+    fn tool(&self, args: &[&str]) -> String;
     /// depthfill with this store's credentials.
     fn depthfill(&self) -> Command;
+
+    /// The URI depthfill is given for `key`.
+    fn uri(&self, key: &str) -> String {
+        format!("{}://fleet/{key}", self.scheme())
+    }
+    fn put(&self, key: &str, file: &Path) {
+        self.tool(&["put", "fleet", key, file.to_str().unwrap()]);
+    }
+    fn get(&self, key: &str, file: &Path) {
+        self.tool(&["get", "fleet", key, file.to_str().unwrap()]);
+    }
 }
 
 /// Plans the logs under `logs/` into `units.jsonl` in the bucket, runs every unit there, and
@@ -534,6 +544,16 @@ impl S3 {
         Some(s3)
     }
 
+    fn keys(&self, prefix: &str) -> Vec<String> {
+        serde_json::from_str(&self.tool(&["list", "fleet", prefix])).unwrap()
+    }
+}
+
+impl Bucket for S3 {
+    fn scheme(&self) -> &'static str {
+        "s3"
+    }
+
     fn tool(&self, args: &[&str]) -> String {
         let o = run_ok(
             Command::new(&self.py)
@@ -543,10 +563,6 @@ impl S3 {
                 .env("S3_PROXY", &self.endpoint),
         );
         String::from_utf8_lossy(&o.stdout).into_owned()
-    }
-
-    fn keys(&self, prefix: &str) -> Vec<String> {
-        serde_json::from_str(&self.tool(&["list", "fleet", prefix])).unwrap()
     }
 
     /// depthfill with credentials for the server, through the proxy, with quick retries.
@@ -559,21 +575,6 @@ impl S3 {
             .env("DEPTHFILL_STORE_RETRIES", "2")
             .env("DEPTHFILL_STORE_RETRY_TIMEOUT", "20s");
         c
-    }
-}
-
-impl Bucket for S3 {
-    fn uri(&self, key: &str) -> String {
-        format!("s3://fleet/{key}")
-    }
-    fn put(&self, key: &str, file: &Path) {
-        self.tool(&["put", "fleet", key, file.to_str().unwrap()]);
-    }
-    fn get(&self, key: &str, file: &Path) {
-        self.tool(&["get", "fleet", key, file.to_str().unwrap()]);
-    }
-    fn depthfill(&self) -> Command {
-        S3::depthfill(self)
     }
 }
 
@@ -903,6 +904,12 @@ impl Azurite {
         az.tool(&["mkcontainer", "fleet"]);
         Some(az)
     }
+}
+
+impl Bucket for Azurite {
+    fn scheme(&self) -> &'static str {
+        "az"
+    }
 
     fn tool(&self, args: &[&str]) -> String {
         let o = run_ok(
@@ -920,21 +927,6 @@ impl Azurite {
             .env("AZURITE_BLOB_STORAGE_URL", &self.url)
             .env("DEPTHFILL_STORE_RETRIES", "2");
         c
-    }
-}
-
-impl Bucket for Azurite {
-    fn uri(&self, key: &str) -> String {
-        format!("az://fleet/{key}")
-    }
-    fn put(&self, key: &str, file: &Path) {
-        self.tool(&["put", "fleet", key, file.to_str().unwrap()]);
-    }
-    fn get(&self, key: &str, file: &Path) {
-        self.tool(&["get", "fleet", key, file.to_str().unwrap()]);
-    }
-    fn depthfill(&self) -> Command {
-        Azurite::depthfill(self)
     }
 }
 
