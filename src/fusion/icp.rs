@@ -316,7 +316,7 @@ pub fn align_symmetric(
         || align(src, dst, init, cfg),
         || align(dst, src, &init.inverse(), cfg),
     );
-    let (fwd, back) = (fwd?, back);
+    let fwd = fwd?;
     let Some(back) = back else {
         return Some(fwd);
     };
