@@ -130,9 +130,10 @@ impl Harmonic {
             .enumerate()
             .map(|(k, &p)| (p, k as u32))
             .collect();
-        // Matrix-free system: diag[i]·x_i − Σ x_nb = b_i.
+        // Matrix-free system: diag[i]·x_i − Σ x_nb = b_i. A missing neighbour points at slot
+        // `n`, which the vectors multiplied keep at 0: the product's loop has no branch.
         let mut diag = vec![0f64; n];
-        let mut nbrs = vec![[NONE; 4]; n];
+        let mut nbrs = vec![[n as u32; 4]; n];
         let mut b = vec![0f64; n];
         for (k, &p) in pixels.iter().enumerate() {
             for (j, q) in neighbours4(p, w, h).enumerate() {
@@ -147,53 +148,75 @@ impl Harmonic {
                 }
             }
         }
+        let inv_diag: Vec<f64> = diag.iter().map(|v| 1.0 / v).collect();
         let apply = |x: &[f64], y: &mut [f64]| {
-            for k in 0..n {
-                let mut s = diag[k] * x[k];
-                for &j in &nbrs[k] {
-                    if j != NONE {
-                        s -= x[j as usize];
-                    }
-                }
-                y[k] = s;
+            for ((yk, nb), (dk, xk)) in y.iter_mut().zip(&nbrs).zip(diag.iter().zip(x)) {
+                let [a, b, c, e] = nb.map(|j| x[j as usize]);
+                *yk = dk * xk - ((a + b) + (c + e));
             }
         };
         let mut x: Vec<f64> = pixels.iter().map(|&p| start.data[p] as f64).collect();
+        x.push(0.0);
         let mut r = vec![0f64; n];
         apply(&x, &mut r);
-        for k in 0..n {
-            r[k] = b[k] - r[k];
+        for (rk, bk) in r.iter_mut().zip(&b) {
+            *rk = bk - *rk;
         }
-        let b_norm = b.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-        let mut z: Vec<f64> = (0..n).map(|k| r[k] / diag[k]).collect();
+        let b_norm = dot(&b, &b).sqrt().max(1e-12);
+        let mut z: Vec<f64> = r.iter().zip(&inv_diag).map(|(a, b)| a * b).collect();
         let mut p = z.clone();
-        let mut rz: f64 = r.iter().zip(&z).map(|(a, b)| a * b).sum();
+        p.push(0.0);
+        let mut rz = dot(&r, &z);
         let mut ap = vec![0f64; n];
         for _ in 0..self.max_iterations {
-            let r_norm = r.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if r_norm <= self.tolerance * b_norm {
+            if dot(&r, &r).sqrt() <= self.tolerance * b_norm {
                 break;
             }
             apply(&p, &mut ap);
-            let pap: f64 = p.iter().zip(&ap).map(|(a, b)| a * b).sum();
+            let pap = dot(&p[..n], &ap);
             if pap <= 0.0 {
                 break;
             }
             let alpha = rz / pap;
-            for k in 0..n {
-                x[k] += alpha * p[k];
-                r[k] -= alpha * ap[k];
-                z[k] = r[k] / diag[k];
+            for (((xk, rk), (pk, apk)), (zk, ik)) in x
+                .iter_mut()
+                .zip(r.iter_mut())
+                .zip(p.iter().zip(&ap))
+                .zip(z.iter_mut().zip(&inv_diag))
+            {
+                *xk += alpha * pk;
+                *rk -= alpha * apk;
+                *zk = *rk * ik;
             }
-            let rz_new: f64 = r.iter().zip(&z).map(|(a, b)| a * b).sum();
+            let rz_new = dot(&r, &z);
             let beta = rz_new / rz;
             rz = rz_new;
-            for k in 0..n {
-                p[k] = z[k] + beta * p[k];
+            for (pk, zk) in p.iter_mut().zip(&z) {
+                *pk = zk + beta * *pk;
             }
         }
+        x.truncate(n);
         x
     }
+}
+
+/// Σ a·b in four partial sums, which the compiler can keep in vector registers (one running
+/// sum would chain every addition on the one before).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut s = [0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for j in 0..4 {
+            s[j] += x[j] * y[j];
+        }
+    }
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
 }
 
 /// The unknown `pixels` (indexed by `index`) in 4-connected sets.
