@@ -360,8 +360,8 @@ fn ext(path: &Path) -> Option<String> {
         .map(|e| e.to_string_lossy().to_ascii_lowercase())
 }
 
-/// Square dilation by `r` pixels (every pixel with a set pixel within `r`, Chebyshev): a row pass then a column pass, each testing its window
-/// with a running count of set pixels.
+/// Square dilation by `r` pixels: every pixel with a set pixel within `r` (Chebyshev
+/// distance). A row pass with prefix sums, then a column pass.
 pub fn dilate(m: &Mask, r: usize) -> Mask {
     let (w, h) = (m.width, m.height);
     // One line of `n` pixels: `set(i)` reads a flag, `out(i)` marks a dilated one.
@@ -384,14 +384,30 @@ pub fn dilate(m: &Mask, r: usize) -> Mask {
         );
         pass(w, r, |x| src[x] != 0, |x| dst[x] = 255);
     }
+    // The column pass runs down the rows with a count per column of the marked rows within
+    // ±r, so it reads memory in order.
     let mut out = Mask::new(w, h);
-    for x in 0..w {
-        pass(
-            h,
-            r,
-            |y| rows.data[y * w + x] != 0,
-            |y| out.data[y * w + x] = 255,
-        );
+    let mut count = vec![0u32; w];
+    let add = |count: &mut [u32], y: usize, sign: i32| {
+        for (c, &v) in count.iter_mut().zip(&rows.data[y * w..(y + 1) * w]) {
+            *c = c.wrapping_add_signed(sign * (v != 0) as i32);
+        }
+    };
+    for y in 0..r.min(h) {
+        add(&mut count, y, 1);
+    }
+    for y in 0..h {
+        if y + r < h {
+            add(&mut count, y + r, 1);
+        }
+        for (o, &c) in out.data[y * w..(y + 1) * w].iter_mut().zip(&count) {
+            if c > 0 {
+                *o = 255;
+            }
+        }
+        if y >= r {
+            add(&mut count, y - r, -1);
+        }
     }
     out
 }
@@ -399,6 +415,29 @@ pub fn dilate(m: &Mask, r: usize) -> Mask {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dilation_marks_every_pixel_within_r_of_a_set_one_up_to_the_frame_edges() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for (w, h, r) in [(17, 9, 0), (17, 9, 1), (31, 12, 3), (8, 5, 6), (1, 7, 2)] {
+            let mut m = Mask::new(w, h);
+            for v in m.data.iter_mut() {
+                if rng.random_bool(0.04) {
+                    *v = 255;
+                }
+            }
+            let d = dilate(&m, r);
+            for y in 0..h {
+                for x in 0..w {
+                    let near = (y.saturating_sub(r)..(y + r + 1).min(h)).any(|yy| {
+                        (x.saturating_sub(r)..(x + r + 1).min(w)).any(|xx| m.get(xx, yy) != 0)
+                    });
+                    assert_eq!(d.get(x, y) != 0, near, "{w}×{h}, r {r}, pixel ({x}, {y})");
+                }
+            }
+        }
+    }
 
     #[test]
     fn png_scales_round_trip_to_1_256_px() {

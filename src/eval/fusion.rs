@@ -65,6 +65,9 @@ pub struct FusionEval {
     pub icp: PoseError,
     /// Fusion stage time per frame (ego-motion from the log's /tf, ICP check included).
     pub fusion_ms_per_frame: f64,
+    /// The same with ICP alone for ego-motion and a window of ±1 frame (the run that gives
+    /// the ICP figures).
+    pub icp_ms_per_frame: f64,
 }
 
 /// A synth frame as the pipeline's reader would hand it on, with its /tf samples.
@@ -146,6 +149,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         ..FusionEval::default()
     };
     let mut fusion_s = 0.0;
+    let mut icp_s = 0.0;
     let mut pose_err = PoseAcc::default();
     for k in 0..cfg.scenes {
         let seq = Sequence::new(SynthConfig {
@@ -169,7 +173,9 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             let f = seq.frame(i);
             truths.push(f.ground_truth.clone());
             let frame = frame_of(&seq, i, f);
+            let t = Instant::now();
             icp_frames.extend(icp.push(frame.clone()));
+            icp_s += t.elapsed().as_secs_f64();
             let t = Instant::now();
             let r = fusion.push(frame);
             fusion_s += t.elapsed().as_secs_f64();
@@ -178,7 +184,9 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         let t = Instant::now();
         fused_frames.extend(fusion.finish());
         fusion_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
         icp_frames.extend(icp.finish());
+        icp_s += t.elapsed().as_secs_f64();
         let exact: Vec<Iso> = (0..cfg.frames).map(|i| seq.camera_in_map(i)).collect();
         let est: Vec<Option<Iso>> = icp_frames
             .iter()
@@ -212,6 +220,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
     out.ratio = out.fusion_then_inpainter.mae_px / out.inpainter_alone.mae_px.max(1e-12);
     out.icp = pose_err.finish();
     out.fusion_ms_per_frame = fusion_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
+    out.icp_ms_per_frame = icp_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
     Ok(out)
 }
 
@@ -294,7 +303,8 @@ pub fn markdown(e: &FusionEval) -> String {
          | ICP translation error per step (mean / max) | {:.2} % / {:.2} % |\n\
          | ICP rotation error per step (mean / max) | {:.3}° / {:.3}° |\n\
          | ICP drift over 10 frames | {:.3} m ({:.2} %), {:.3}° |\n\
-         | fusion stage | {:.1} ms/frame |\n",
+         | fusion stage | {:.1} ms/frame |\n\
+         | fusion stage, ICP alone for ego-motion, window ±1 | {:.1} ms/frame |\n",
         e.sequences,
         e.window,
         e.pose_source,
@@ -313,6 +323,7 @@ pub fn markdown(e: &FusionEval) -> String {
         e.icp.drift10_m,
         e.icp.drift10_pct,
         e.icp.drift10_deg,
-        e.fusion_ms_per_frame
+        e.fusion_ms_per_frame,
+        e.icp_ms_per_frame
     )
 }

@@ -70,11 +70,27 @@ pub fn surface(
     cam: &StereoCamera,
     max_depth: f32,
 ) -> Surface {
+    surface_in(d, exclude, cam, max_depth, None)
+}
+
+/// [`surface`], written into the buffers of a surface no longer needed: a stream of frames
+/// then reuses two buffers instead of having the system zero fresh pages for every frame.
+pub fn surface_in(
+    d: &Disparity,
+    exclude: Option<&Mask>,
+    cam: &StereoCamera,
+    max_depth: f32,
+    spare: Option<Surface>,
+) -> Surface {
     let (w, h) = (d.width, d.height);
     let fb = (cam.fx * cam.baseline) as f32;
     let doffs = cam.doffs as f32;
     let ax = cam.column_slopes(w);
-    let mut points = vec![[0.0f32; 3]; w * h];
+    let (mut points, mut normals) = spare.map_or_else(Default::default, |s| (s.points, s.normals));
+    for buf in [&mut points, &mut normals] {
+        buf.clear();
+        buf.resize(w * h, [0.0; 3]);
+    }
     points.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let by = ((v as f64 - cam.cy) / cam.fy) as f32;
         for (u, p) in row.iter_mut().enumerate() {
@@ -89,7 +105,6 @@ pub fn surface(
             }
         }
     });
-    let mut normals = vec![[0.0f32; 3]; w * h];
     const S: usize = 2;
     normals.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         if v < S || v + S >= h {
@@ -170,9 +185,9 @@ fn accumulate(
                 if q.z <= 0.1 {
                     continue;
                 }
-                let pu = (cam.fx * q.x / q.z + cam.cx).round();
-                let pv = (cam.fy * q.y / q.z + cam.cy).round();
-                if pu < 0.0 || pv < 0.0 || pu >= w as f64 || pv >= h as f64 {
+                let pu = nearest(cam.fx * q.x / q.z + cam.cx);
+                let pv = nearest(cam.fy * q.y / q.z + cam.cy);
+                if pu < 0 || pv < 0 || pu >= w as i64 || pv >= h as i64 {
                     continue;
                 }
                 let j = pv as usize * w + pu as usize;
@@ -222,6 +237,15 @@ fn accumulate(
         tot.4 += s.4;
     }
     tot
+}
+
+/// `x` rounded to the nearest integer (halves up). `f64::round` is a call into libm on the
+/// baseline x86-64 target (no SSE4.1), and the warp and ICP loops round every point.
+#[inline(always)]
+pub fn nearest(x: f64) -> i64 {
+    let t = x + 0.5;
+    let i = t as i64;
+    i - (t < i as f64) as i64
 }
 
 /// How well `t` (src camera → dst camera) fits: the points matched at the finest level of

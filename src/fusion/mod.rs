@@ -103,6 +103,8 @@ pub struct Fusion {
     center: usize,
     /// The surface of the newest resolved entry (ICP's target for the next).
     prev_surface: Option<icp::Surface>,
+    /// The surface before it, whose buffers the next surface is written into.
+    spare_surface: Option<icp::Surface>,
     /// The previous step: where ICP starts when the log has no pose.
     last_motion: Option<Iso>,
     /// Chained pose for the output `/tf`.
@@ -123,6 +125,7 @@ impl Fusion {
             buf: VecDeque::new(),
             center: 0,
             prev_surface: None,
+            spare_surface: None,
             last_motion: None,
             odom: Iso::identity(),
             anchor: None,
@@ -217,11 +220,12 @@ impl Fusion {
             return;
         }
         let cur = &self.buf[n - 1];
-        let surface = icp::surface(
+        let surface = icp::surface_in(
             &cur.frame.disparity,
             cur.exclude.as_ref(),
             &cur.frame.camera,
             self.cfg.icp.max_depth,
+            self.spare_surface.take(),
         );
         self.anchor = None;
         let step = self.motion(n - 1, &surface);
@@ -245,7 +249,7 @@ impl Fusion {
             root: ODOM_FRAME.into(),
             transform: odom,
         }));
-        self.prev_surface = Some(surface);
+        self.spare_surface = self.prev_surface.replace(surface);
     }
 
     /// Whether steps are to come from the log's poses.
@@ -682,9 +686,12 @@ fn warp_into(
                     continue;
                 }
                 // Closer than it was, a pixel covers more of this frame: splat it.
-                let s = (z * inv).round().clamp(1.0, 3.0) as i64;
+                let s = icp::nearest((z * inv) as f64).clamp(1, 3);
                 let half = (s - 1) as f32 / 2.0;
-                let (su, sv) = ((pu - half).round() as i64, (pv - half).round() as i64);
+                let (su, sv) = (
+                    icp::nearest((pu - half) as f64),
+                    icp::nearest((pv - half) as f64),
+                );
                 for y in sv..sv + s {
                     for x in su..su + s {
                         if x < u0 as i64 || y < v0 as i64 {
