@@ -50,7 +50,7 @@ impl Inpainter for RowBackground {
 
 /// Harmonic (Laplace) fill: the hole takes the smoothest surface that meets the known
 /// boundary, Δd = 0 inside with Dirichlet data from known neighbours and no flux across
-/// invalid pixels. Solved with Jacobi-preconditioned conjugate gradients, started from the
+/// invalid pixels. Solved with SSOR-preconditioned conjugate gradients, started from the
 /// same problem solved at half the resolution (recursively, down to small holes, which start
 /// from the row-wise fill): CG removes the smooth part of the error slowest, and the coarse
 /// solution has it already.
@@ -104,11 +104,17 @@ impl Inpainter for Harmonic {
         if n >= COARSE_MIN_UNKNOWNS && w >= 16 && h >= 16 {
             coarse_start(self, d, hole, &pixels, &mut start)?;
         }
-        // Separate hole regions are separate systems: solved side by side.
+        // Separate hole regions are separate systems: solved side by side. From here on
+        // `index` numbers each pixel within its own region.
         let parts = components(&pixels, &index, hole, w, h);
+        for part in &parts {
+            for (k, &p) in part.iter().enumerate() {
+                index[p] = k as u32;
+            }
+        }
         let solved: Vec<Vec<f64>> = parts
             .par_iter()
-            .map(|part| self.solve(d, hole, part, &start))
+            .map(|part| self.solve(d, hole, part, &index, &start))
             .collect();
         for (part, x) in parts.iter().zip(&solved) {
             for (&px, v) in part.iter().zip(x) {
@@ -119,28 +125,47 @@ impl Inpainter for Harmonic {
     }
 }
 
+/// Relaxation factor of the SSOR preconditioner. On the GAN's seam problems (holes of about
+/// 15 000 pixels) CG needs about 25 iterations with it against about 200 with Jacobi's.
+const SSOR_OMEGA: f64 = 1.8;
+
 impl Harmonic {
-    /// Preconditioned CG on one connected set of unknown `pixels` (the Laplace equation with
-    /// the measured neighbours as boundary values), from `start`.
-    fn solve(&self, d: &Disparity, hole: &Mask, pixels: &[usize], start: &Disparity) -> Vec<f64> {
+    /// Conjugate gradients, preconditioned by symmetric successive over-relaxation, on one
+    /// 4-connected set of unknown `pixels` (sorted; the Laplace equation with the measured
+    /// neighbours as boundary values), from `start`. `local[p]` is p's position in `pixels`.
+    fn solve(
+        &self,
+        d: &Disparity,
+        hole: &Mask,
+        pixels: &[usize],
+        local: &[u32],
+        start: &Disparity,
+    ) -> Vec<f64> {
         let (w, h) = (d.width, d.height);
         let n = pixels.len();
-        let local: rustc_hash::FxHashMap<usize, u32> = pixels
-            .iter()
-            .enumerate()
-            .map(|(k, &p)| (p, k as u32))
-            .collect();
-        // Matrix-free system: diag[i]·x_i − Σ x_nb = b_i. A missing neighbour points at slot
-        // `n`, which the vectors multiplied keep at 0: the product's loop has no branch.
+        // Matrix-free system: diag[i]·x_i − Σ x_nb = b_i. The neighbours before a pixel (in
+        // row order) are the lower triangle, those after it the upper one. A missing neighbour
+        // points at slot `n`, which every vector read through them keeps at 0, so the loops
+        // have no branch.
+        let none = n as u32;
         let mut diag = vec![0f64; n];
-        let mut nbrs = vec![[n as u32; 4]; n];
+        let mut lower = vec![[none; 2]; n];
+        let mut upper = vec![[none; 2]; n];
         let mut b = vec![0f64; n];
         for (k, &p) in pixels.iter().enumerate() {
-            for (j, q) in neighbours4(p, w, h).enumerate() {
+            let (mut nl, mut nu) = (0, 0);
+            for q in neighbours4(p, w, h) {
                 if hole.data[q] != 0 {
-                    if let Some(&iq) = local.get(&q) {
+                    let j = local[q];
+                    if j != NONE {
                         diag[k] += 1.0;
-                        nbrs[k][j] = iq;
+                        if (j as usize) < k {
+                            lower[k][nl] = j;
+                            nl += 1;
+                        } else {
+                            upper[k][nu] = j;
+                            nu += 1;
+                        }
                     }
                 } else if d.data[q] > 0.0 {
                     diag[k] += 1.0;
@@ -148,11 +173,26 @@ impl Harmonic {
                 }
             }
         }
-        let inv_diag: Vec<f64> = diag.iter().map(|v| 1.0 / v).collect();
         let apply = |x: &[f64], y: &mut [f64]| {
-            for ((yk, nb), (dk, xk)) in y.iter_mut().zip(&nbrs).zip(diag.iter().zip(x)) {
-                let [a, b, c, e] = nb.map(|j| x[j as usize]);
-                *yk = dk * xk - ((a + b) + (c + e));
+            for (k, yk) in y.iter_mut().enumerate() {
+                let ([a, b], [c, e]) = (lower[k], upper[k]);
+                let s = (x[a as usize] + x[b as usize]) + (x[c as usize] + x[e as usize]);
+                *yk = diag[k] * x[k] - s;
+            }
+        };
+        // z = M⁻¹ r with M = (D/ω − L)(D/ω)⁻¹(D/ω − U), L and U the couplings to the
+        // neighbours before and after: a forward sweep, then a backward one (M's constant
+        // factor is left out; it does not change CG's iterates).
+        let relax: Vec<f64> = diag.iter().map(|v| SSOR_OMEGA / v).collect();
+        let mut sweep = vec![0f64; n + 1];
+        let mut precondition = |r: &[f64], z: &mut [f64]| {
+            for k in 0..n {
+                let [a, b] = lower[k];
+                sweep[k] = relax[k] * (r[k] + sweep[a as usize] + sweep[b as usize]);
+            }
+            for k in (0..n).rev() {
+                let [a, b] = upper[k];
+                z[k] = sweep[k] + relax[k] * (z[a as usize] + z[b as usize]);
             }
         };
         let mut x: Vec<f64> = pixels.iter().map(|&p| start.data[p] as f64).collect();
@@ -163,10 +203,10 @@ impl Harmonic {
             *rk = bk - *rk;
         }
         let b_norm = dot(&b, &b).sqrt().max(1e-12);
-        let mut z: Vec<f64> = r.iter().zip(&inv_diag).map(|(a, b)| a * b).collect();
+        let mut z = vec![0f64; n + 1];
+        precondition(&r, &mut z);
         let mut p = z.clone();
-        p.push(0.0);
-        let mut rz = dot(&r, &z);
+        let mut rz = dot(&r, &z[..n]);
         let mut ap = vec![0f64; n];
         for _ in 0..self.max_iterations {
             if dot(&r, &r).sqrt() <= self.tolerance * b_norm {
@@ -178,20 +218,15 @@ impl Harmonic {
                 break;
             }
             let alpha = rz / pap;
-            for (((xk, rk), (pk, apk)), (zk, ik)) in x
-                .iter_mut()
-                .zip(r.iter_mut())
-                .zip(p.iter().zip(&ap))
-                .zip(z.iter_mut().zip(&inv_diag))
-            {
+            for ((xk, rk), (pk, apk)) in x.iter_mut().zip(r.iter_mut()).zip(p.iter().zip(&ap)) {
                 *xk += alpha * pk;
                 *rk -= alpha * apk;
-                *zk = *rk * ik;
             }
-            let rz_new = dot(&r, &z);
+            precondition(&r, &mut z);
+            let rz_new = dot(&r, &z[..n]);
             let beta = rz_new / rz;
             rz = rz_new;
-            for (pk, zk) in p.iter_mut().zip(&z) {
+            for (pk, zk) in p.iter_mut().zip(&z[..n]) {
                 *pk = zk + beta * *pk;
             }
         }
@@ -583,6 +618,61 @@ mod tests {
         for y in 20..60 {
             for x in 30..90 {
                 assert!((out.get(x, y) - plane(x, y)).abs() < 1e-3, "({x},{y})");
+            }
+        }
+    }
+
+    #[test]
+    fn harmonic_fill_is_the_mean_of_its_neighbours_in_every_region_with_invalid_pixels_as_walls() {
+        // Two hole regions, one L-shaped and large enough for the coarse start, one small,
+        // on a curved field with a column of invalid pixels running past both.
+        let (w, h) = (96, 64);
+        let field = |x: usize, y: usize| 30.0 + 6.0 * (x as f32 / 9.0).sin() + 0.2 * y as f32;
+        let mut d =
+            Grid::from_vec(w, h, (0..w * h).map(|i| field(i % w, i / w)).collect()).unwrap();
+        let mut hole = Mask::new(w, h);
+        for y in 6..58 {
+            for x in 8..40 {
+                if x < 20 || y > 40 {
+                    hole.set(x, y, 255);
+                }
+            }
+        }
+        for y in 10..22 {
+            for x in 60..75 {
+                hole.set(x, y, 255);
+            }
+        }
+        for y in 0..h {
+            if hole.get(30, y) == 0 {
+                d.set(30, y, 0.0);
+            }
+            if hole.get(66, y) == 0 {
+                d.set(66, y, 0.0);
+            }
+        }
+        let out = Harmonic {
+            tolerance: 1e-10,
+            ..Default::default()
+        }
+        .inpaint(&d.without(&hole), &hole)
+        .unwrap();
+        for y in 0..h {
+            for x in 0..w {
+                let p = y * w + x;
+                if hole.data[p] == 0 {
+                    continue;
+                }
+                let known: Vec<f32> = neighbours4(p, w, h)
+                    .filter(|&q| hole.data[q] != 0 || d.data[q] > 0.0)
+                    .map(|q| out.data[q])
+                    .collect();
+                let mean = known.iter().sum::<f32>() / known.len() as f32;
+                assert!(
+                    (out.data[p] - mean).abs() < 1e-3,
+                    "({x},{y}): {} against {mean}",
+                    out.data[p]
+                );
             }
         }
     }
