@@ -125,8 +125,8 @@ impl Inpainter for Harmonic {
     }
 }
 
-/// Relaxation factor of the SSOR preconditioner. On the GAN's seam problems (holes of about
-/// 15 000 pixels) CG needs about 25 iterations with it against about 200 with Jacobi's.
+/// Relaxation factor of the SSOR preconditioner: near the best for car-sized holes, where it
+/// takes CG a small fraction of the iterations Jacobi's needed (RESULTS.md).
 const SSOR_OMEGA: f64 = 1.8;
 
 impl Harmonic {
