@@ -868,31 +868,29 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             }
         );
         let mut rows = serde_json::Map::new();
-        for m in &methods {
-            let filled = m.inpaint(&o.case.input, &o.case.hole)?;
-            m.take_report();
-            let f = o.figures(&filled);
+        let mut row = |label: &str, key: String, f: depthfill::eval::kitti::RemovalFigures| {
             md += &format!(
-                "| {} | {} | {:.4} | {} |\n",
-                m.name(),
+                "| {label} | {} | {:.4} | {} |\n",
                 f.filled_pixels,
                 f.in_front,
                 f.road_deviation_px
                     .map_or("–".into(), |v| format!("{v:.2}"))
             );
-            rows.insert(m.name(), serde_json::to_value(f)?);
+            rows.insert(key, serde_json::to_value(f)?);
+            anyhow::Ok(())
+        };
+        for m in &methods {
+            let filled = m.inpaint(&o.case.input, &o.case.hole)?;
+            m.take_report();
+            row(&m.name(), m.name(), o.figures(&filled))?;
         }
         // The measured background of the margin around the car: where the road nearer than
         // the car is, a correct fill is "in front" too.
-        let f = o.figures(&o.case.truth.without(&o.cars));
-        md += &format!(
-            "| LiDAR truth in the margin (not a fill) | {} | {:.4} | {} |\n",
-            f.filled_pixels,
-            f.in_front,
-            f.road_deviation_px
-                .map_or("–".into(), |v| format!("{v:.2}"))
-        );
-        rows.insert("truth_in_margin".into(), serde_json::to_value(f)?);
+        row(
+            "LiDAR truth in the margin (not a fill)",
+            "truth_in_margin".into(),
+            o.figures(&o.case.truth.without(&o.cars)),
+        )?;
         json.insert(name.clone(), serde_json::Value::Object(rows));
     }
     if a.fusion_scenes > 0 {

@@ -26,8 +26,8 @@ pub struct IcpConfig {
     /// Disparity noise assumed for the weights, px.
     pub sigma_px: f32,
     /// Pixel strides of the coarse-to-fine levels, with iterations each (a level ends early
-    /// once a step moves less than 10 µm / 10 µrad). The last level takes every pixel: on the
-    /// synth val split it cut the error per step from 0.85 % to 0.65 % (RESULTS.md).
+    /// once a step moves less than 10 µm / 10 µrad). The last level takes every pixel, which
+    /// the synth val split showed to pay (RESULTS.md).
     pub levels: Vec<(usize, usize)>,
 }
 
@@ -328,8 +328,8 @@ pub fn align_from_rest(src: &Surface, dst: &Surface, cfg: &IcpConfig) -> Option<
 /// [`align`] both ways, `src` to `dst` and `dst` to `src`, and the mean of the two motions
 /// (translations averaged, rotations halfway). Projective association looks up each point at
 /// the pixel it lands on, so each direction has its own bias where surfaces run along the
-/// motion; on the synth val split the mean had 0.34 % error per step where one direction had
-/// 0.65 %. The result has the forward fit's inliers and cost.
+/// motion, and the mean of the two cancels much of it (RESULTS.md has the val figures). The
+/// result has the forward fit's inliers and cost.
 pub fn align_symmetric(
     src: &Surface,
     dst: &Surface,

@@ -147,10 +147,10 @@ impl Harmonic {
         // row order) are the lower triangle, those after it the upper one. A missing neighbour
         // points at slot `n`, which every vector read through them keeps at 0, so the loops
         // have no branch.
-        let none = n as u32;
+        let zero_slot = n as u32;
         let mut diag = vec![0f64; n];
-        let mut lower = vec![[none; 2]; n];
-        let mut upper = vec![[none; 2]; n];
+        let mut lower = vec![[zero_slot; 2]; n];
+        let mut upper = vec![[zero_slot; 2]; n];
         let mut b = vec![0f64; n];
         for (k, &p) in pixels.iter().enumerate() {
             let (mut nl, mut nu) = (0, 0);
