@@ -253,6 +253,8 @@ fn the_kitti_protocol_fills_boxes_of_static_background_from_both_matchers_inputs
         let f = &removal["classical:harmonic"];
         assert!(f["filled_pixels"].as_u64().unwrap() > 1000, "{name}: {f}");
         assert!(f["in_front"].as_f64().unwrap() < 0.5, "{name}: {f}");
+        assert!(f["filled_on_car"].as_u64().unwrap() > 0, "{name}: {f}");
+        assert!(f["in_front_with_margin"].as_f64().is_some(), "{name}: {f}");
         assert!(
             f["road_deviation_px"].as_f64().is_some(),
             "{name}: the road is fitted"

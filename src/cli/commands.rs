@@ -856,10 +856,15 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
     for (name, o) in &removals {
         md += &format!(
             "\n### {name}\n\nThe CAD-model cars (dense truth patches) dilated by {} px are \
-             the hole. In front: filled pixels more than 1 px above the car's own disparity (an \
-             impossible background). Road deviation: mean |fill − the v-disparity line fitted to \
-             the road truth around the cars| over the hole's lower quarter{}.\n\n\
-             | method | filled px | in front of the car | road deviation px |\n|---|---|---|---|\n",
+             the hole. In front of the car: the share of the fill over the car's silhouette \
+             that is more than 1 px above the car's own disparity (an impossible background: the \
+             car hid it). The same over the whole hole compares each margin pixel with the \
+             nearest car column's largest disparity; the road below a car is nearer than the car, \
+             so there a correct fill counts too (see the truth's row). Road deviation: mean \
+             |fill − the v-disparity line fitted to the road truth around the cars| over the \
+             hole's lower quarter{}.\n\n\
+             | method | filled px | in front of the car | the same, margin included | road \
+             deviation px |\n|---|---|---|---|---|\n",
             depthfill::eval::kitti::CAR_MARGIN,
             if o.road.is_none() {
                 " (no road fit: too little truth around)"
@@ -870,9 +875,14 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         let mut rows = serde_json::Map::new();
         let mut row = |label: &str, key: String, f: depthfill::eval::kitti::RemovalFigures| {
             md += &format!(
-                "| {label} | {} | {:.4} | {} |\n",
+                "| {label} | {} | {} | {:.4} | {} |\n",
                 f.filled_pixels,
-                f.in_front,
+                if f.filled_on_car > 0 {
+                    format!("{:.4}", f.in_front)
+                } else {
+                    "–".into()
+                },
+                f.in_front_with_margin,
                 f.road_deviation_px
                     .map_or("–".into(), |v| format!("{v:.2}"))
             );

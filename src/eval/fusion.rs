@@ -61,6 +61,13 @@ pub struct FusionEval {
     pub fusion_then_inpainter: HoleError,
     pub inpainter_alone: HoleError,
     pub ratio: f64,
+    /// Hole pixels that at least one neighbour saw (a static surface on the pixel's ray, not
+    /// in front of this frame's measurement): what fusion could fill at most, with the vote
+    /// asking for one view instead of `min_views`.
+    pub seen_share: f64,
+    /// The ratio if every seen pixel were filled exactly and the rest kept the errors of
+    /// fusion then the inpainter: how far fusion alone can move it on these sequences.
+    pub ratio_if_seen_exact: f64,
     /// ICP ego-motion against the exact poses.
     pub icp: PoseError,
     /// Fusion stage time per frame (ego-motion from the log's /tf, ICP check included).
@@ -151,6 +158,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
     let mut fusion_s = 0.0;
     let mut icp_s = 0.0;
     let mut pose_err = PoseAcc::default();
+    let (mut seen_px, mut unseen_err) = (0u64, HoleError::default());
     for k in 0..cfg.scenes {
         let seq = Sequence::new(SynthConfig {
             width: cfg.width,
@@ -167,8 +175,13 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             pose_source: PoseSource::Icp,
             ..cfg.fusion.clone()
         });
+        let mut seen = Fusion::new(FusionConfig {
+            min_views: 1,
+            ..cfg.fusion.clone()
+        });
         let mut fused_frames = Vec::new();
         let mut icp_frames = Vec::new();
+        let mut seen_frames = Vec::new();
         for i in 0..cfg.frames {
             let f = seq.frame(i);
             truths.push(f.ground_truth.clone());
@@ -176,6 +189,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             let t = Instant::now();
             icp_frames.extend(icp.push(frame.clone()));
             icp_s += t.elapsed().as_secs_f64();
+            seen_frames.extend(seen.push(frame.clone()));
             let t = Instant::now();
             let r = fusion.push(frame);
             fusion_s += t.elapsed().as_secs_f64();
@@ -187,6 +201,13 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         let t = Instant::now();
         icp_frames.extend(icp.finish());
         icp_s += t.elapsed().as_secs_f64();
+        seen_frames.extend(seen.finish());
+        let mut seen_at: Vec<Option<Box<crate::disparity::Grid<f32>>>> = vec![None; cfg.frames];
+        for f in seen_frames {
+            if let Some(s) = seen_at.get_mut(f.index as usize) {
+                *s = f.fused;
+            }
+        }
         let exact: Vec<Iso> = (0..cfg.frames).map(|i| seq.camera_in_map(i)).collect();
         let est: Vec<Option<Iso>> = icp_frames
             .iter()
@@ -209,6 +230,15 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             alone.fused = None;
             let with = crate::pipeline::fill_frame(inpainter, frame, false)?;
             add_error(&mut out.fusion_then_inpainter, &with.filled, truth, &px);
+            let unseen: Vec<usize> = match seen_at.get(i).and_then(|s| s.as_ref()) {
+                Some(s) => {
+                    let u: Vec<usize> = px.iter().copied().filter(|&p| s.data[p] <= 0.0).collect();
+                    seen_px += (px.len() - u.len()) as u64;
+                    u
+                }
+                None => px.clone(),
+            };
+            add_error(&mut unseen_err, &with.filled, truth, &unseen);
             let without = crate::pipeline::fill_frame(inpainter, alone, false)?;
             add_error(&mut out.inpainter_alone, &without.filled, truth, &px);
         }
@@ -218,6 +248,10 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
     finish(&mut out.fusion_then_inpainter);
     finish(&mut out.inpainter_alone);
     out.ratio = out.fusion_then_inpainter.mae_px / out.inpainter_alone.mae_px.max(1e-12);
+    out.seen_share = seen_px as f64 / out.hole_px.max(1) as f64;
+    // Summed errors, both over all hole pixels: unseen_err.mae_px is not yet divided.
+    out.ratio_if_seen_exact =
+        unseen_err.mae_px / (out.inpainter_alone.mae_px * out.hole_px.max(1) as f64).max(1e-12);
     out.icp = pose_err.finish();
     out.fusion_ms_per_frame = fusion_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
     out.icp_ms_per_frame = icp_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
@@ -300,6 +334,8 @@ pub fn markdown(e: &FusionEval) -> String {
          | hole MAE, fusion then inpainter | {:.3} px |\n\
          | hole MAE, inpainter alone | {:.3} px |\n\
          | ratio | {:.2}× |\n\
+         | hole pixels some neighbour saw (what fusion could fill at most) | {:.1} % |\n\
+         | ratio if every seen pixel were exact | {:.2}× |\n\
          | ICP translation error per step (mean / max) | {:.2} % / {:.2} % |\n\
          | ICP rotation error per step (mean / max) | {:.3}° / {:.3}° |\n\
          | ICP drift over 10 frames | {:.3} m ({:.2} %), {:.3}° |\n\
@@ -316,6 +352,8 @@ pub fn markdown(e: &FusionEval) -> String {
         e.fusion_then_inpainter.mae_px,
         e.inpainter_alone.mae_px,
         e.ratio,
+        100.0 * e.seen_share,
+        e.ratio_if_seen_exact,
         e.icp.translation_pct_mean,
         e.icp.translation_pct_max,
         e.icp.rotation_deg_mean,

@@ -103,9 +103,16 @@ pub struct ObjectRemoval {
 /// How a fill of [`ObjectRemoval`] behaves.
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct RemovalFigures {
-    /// Share of filled hole pixels more than 1 px in front of the car (above its disparity):
-    /// impossible backgrounds.
+    /// Share of the fill over the car's own silhouette that lies more than 1 px in front of
+    /// the car's CAD-model disparity there: impossible backgrounds, since the car hid them.
     pub in_front: f64,
+    /// The same over the whole hole, margin included, where each margin pixel is compared
+    /// with the nearest car column's largest disparity. The road below a car is nearer than
+    /// the car and counts as "in front" there, so a perfect fill scores above 0 (the truth
+    /// row of the report shows how much).
+    pub in_front_with_margin: f64,
+    /// Filled pixels over the car's silhouette (the denominator of `in_front`).
+    pub filled_on_car: usize,
     /// Mean |fill − road line| over the hole's lower quarter (where the road continues).
     pub road_deviation_px: Option<f64>,
     pub filled_pixels: usize,
@@ -185,6 +192,7 @@ impl ObjectRemoval {
             }
         }
         let (mut filled_px, mut front) = (0usize, 0usize);
+        let (mut on_car, mut front_on_car) = (0usize, 0usize);
         let (mut dev, mut dn) = (0.0, 0usize);
         let rows: Vec<usize> = (0..h)
             .filter(|&y| (0..w).any(|x| self.case.hole.get(x, y) != 0))
@@ -195,13 +203,17 @@ impl ObjectRemoval {
                 continue;
             }
             filled_px += 1;
-            let car = if self.cars.data[i] != 0 {
+            let silhouette = self.cars.data[i] != 0;
+            let car = if silhouette {
                 t.data[i]
             } else {
                 col_max[i % w]
             };
-            if car > 0.0 && filled.data[i] > car + 1.0 {
-                front += 1;
+            let ahead = car > 0.0 && filled.data[i] > car + 1.0;
+            front += ahead as usize;
+            if silhouette {
+                on_car += 1;
+                front_on_car += ahead as usize;
             }
             if let (Some((a, b)), Some(l)) = (self.road, lower) {
                 let y = i / w;
@@ -212,7 +224,9 @@ impl ObjectRemoval {
             }
         }
         RemovalFigures {
-            in_front: front as f64 / filled_px.max(1) as f64,
+            in_front: front_on_car as f64 / on_car.max(1) as f64,
+            in_front_with_margin: front as f64 / filled_px.max(1) as f64,
+            filled_on_car: on_car,
             road_deviation_px: (dn > 0).then(|| dev / dn as f64),
             filled_pixels: filled_px,
         }
@@ -318,7 +332,20 @@ mod tests {
         }
         let f = o.figures(&road);
         assert_eq!(f.in_front, 0.0);
+        assert_eq!(f.in_front_with_margin, 0.0);
+        assert_eq!(f.filled_on_car, 40 * 30);
         assert!(f.road_deviation_px.unwrap() < 1e-4);
+        // Nearer ground in the margin below the car (as the road in front of a car is) counts
+        // only in the margin figure: nothing there was hidden by the car.
+        let mut near_ground = road.clone();
+        for y in 130..142 {
+            for x in 300..340 {
+                near_ground.set(x, y, 35.0);
+            }
+        }
+        let f = o.figures(&near_ground);
+        assert_eq!(f.in_front, 0.0);
+        assert!(f.in_front_with_margin > 0.0);
         // A fill that paints the car back in (+5 px) is in front of it.
         let mut blob = t.clone();
         for i in 0..w * h {
@@ -328,6 +355,7 @@ mod tests {
         }
         let f = o.figures(&blob);
         assert_eq!(f.in_front, 1.0);
+        assert_eq!(f.in_front_with_margin, 1.0);
         assert!(f.road_deviation_px.unwrap() > 20.0);
     }
 

@@ -86,16 +86,21 @@ pub fn surface_in(
     let fb = (cam.fx * cam.baseline) as f32;
     let doffs = cam.doffs as f32;
     let ax = cam.column_slopes(w);
+    // Every element is written below, so buffers of the right size are reused as they are
+    // (zeroing 11 MB first would be a serial pass of its own).
     let (mut points, mut normals) = spare.map_or_else(Default::default, |s| (s.points, s.normals));
     for buf in [&mut points, &mut normals] {
-        buf.clear();
-        buf.resize(w * h, [0.0; 3]);
+        if buf.len() != w * h {
+            buf.clear();
+            buf.resize(w * h, [0.0; 3]);
+        }
     }
     points.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let by = ((v as f64 - cam.cy) / cam.fy) as f32;
         for (u, p) in row.iter_mut().enumerate() {
             let i = v * w + u;
             let disp = d.data[i];
+            *p = [0.0; 3];
             if disp <= 0.0 || exclude.is_some_and(|m| m.data[i] != 0) {
                 continue;
             }
@@ -107,6 +112,7 @@ pub fn surface_in(
     });
     const S: usize = 2;
     normals.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+        row.fill([0.0; 3]);
         if v < S || v + S >= h {
             return;
         }

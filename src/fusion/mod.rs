@@ -81,8 +81,12 @@ pub struct FusionReport {
     pub warnings: Vec<String>,
 }
 
-/// Tiles of a frame's measured, obstacle-free disparity, for culling the warp.
-const TILE: usize = 16;
+/// Tiles of a frame's measured, obstacle-free disparity, for culling the warp (8 px culls
+/// more than 16 at little cost; at 4 the corner projections cost more than they cull).
+const TILE: usize = 8;
+
+/// Hole pixels per chunk of the parallel merge.
+const MERGE_CHUNK: usize = 4096;
 
 struct Entry {
     frame: Frame,
@@ -424,18 +428,18 @@ impl Fusion {
         let hole =
             crate::pipeline::hole_mask(&cur.disparity, cur.mask.as_ref(), self.cfg.fill_invalid)?;
         let (w, h) = (hole.width, hole.height);
-        let (mut u0, mut u1, mut v0, mut v1) = (w, 0, h, 0);
+        // Hole pixels are numbered in raster order: the z-buffers and the candidates are
+        // indexed by that number, so their size and every pass over them follow the hole,
+        // not the frame.
         let mut slot = vec![u32::MAX; w * h];
-        let mut n_hole = 0u32;
-        for v in 0..h {
-            for u in 0..w {
-                if hole.data[v * w + u] != 0 {
-                    (u0, u1, v0, v1) = (u0.min(u), u1.max(u + 1), v0.min(v), v1.max(v + 1));
-                    slot[v * w + u] = n_hole;
-                    n_hole += 1;
-                }
+        let mut pix = Vec::new();
+        for (i, &m) in hole.data.iter().enumerate() {
+            if m != 0 {
+                slot[i] = pix.len() as u32;
+                pix.push(i as u32);
             }
         }
+        let n_hole = pix.len();
         if n_hole == 0 {
             return None;
         }
@@ -443,10 +447,9 @@ impl Fusion {
         let lo = c.saturating_sub(self.cfg.window);
         let hi = (c + self.cfg.window).min(self.buf.len() - 1);
         let views = hi - lo;
-        let mut cands = vec![0.0f32; n_hole as usize * views.max(1)];
-        let mut count = vec![0u8; n_hole as usize];
+        let mut cands = vec![0.0f32; n_hole * views.max(1)];
+        let mut count = vec![0u8; n_hole];
         let cam = cur.camera;
-        let (bw, bh) = (u1 - u0, v1 - v0);
         let occ = HoleTiles::new(&hole);
         // Neighbours into their own z-buffers, as many side by side as there are workers
         // (so memory holds that many buffers, not the window's). The vote sorts its
@@ -456,7 +459,7 @@ impl Fusion {
             .filter_map(|j| Some((j, self.relative(c, j)?)))
             .collect();
         let workers = rayon::current_num_threads().max(1);
-        let mut zbufs = vec![vec![0.0f32; bw * bh]; workers.min(jobs.len())];
+        let mut zbufs = vec![vec![0.0f32; n_hole]; workers.min(jobs.len())];
         for group in jobs.chunks(workers) {
             use rayon::prelude::*;
             let buf = &self.buf;
@@ -465,76 +468,84 @@ impl Fusion {
                 .zip(group.par_iter())
                 .for_each(|(zbuf, (j, t))| {
                     zbuf.fill(0.0);
-                    warp_into(&buf[*j], t, &cam, (u0, v0, bw, bh), &hole, &occ, zbuf);
+                    warp_into(&buf[*j], t, &cam, &slot, &occ, zbuf);
                 });
-            for zbuf in zbufs.iter().take(group.len()) {
-                for v in v0..v1 {
-                    for u in u0..u1 {
-                        let s = slot[v * w + u];
-                        let z = zbuf[(v - v0) * bw + (u - u0)];
-                        if s == u32::MAX || z <= 0.0 {
-                            continue;
+            // Merged into the candidates in chunks of hole pixels side by side; each pixel
+            // takes the group's views in order, so the result does not depend on the split.
+            let zbufs = &zbufs[..group.len()];
+            let (tol_px, tol_rel) = (self.cfg.tolerance_px, self.cfg.tolerance_rel);
+            count
+                .par_chunks_mut(MERGE_CHUNK)
+                .zip(cands.par_chunks_mut(MERGE_CHUNK * views.max(1)))
+                .zip(pix.par_chunks(MERGE_CHUNK))
+                .enumerate()
+                .for_each(|(ci, ((count, cands), pix))| {
+                    let base = ci * MERGE_CHUNK;
+                    for zbuf in zbufs {
+                        let zs = &zbuf[base..base + pix.len()];
+                        for (s, (&z, &i)) in zs.iter().zip(pix).enumerate() {
+                            if z <= 0.0 {
+                                continue;
+                            }
+                            // A background point in front of what this frame measured there
+                            // is impossible.
+                            let d_cur = cur.disparity.data[i as usize];
+                            if d_cur > 0.0 && z > d_cur + tol_px + tol_rel * d_cur {
+                                continue;
+                            }
+                            let k = count[s] as usize;
+                            cands[s * views + k] = z;
+                            count[s] += 1;
                         }
-                        // A background point in front of what this frame measured there is
-                        // impossible.
-                        let d_cur = cur.disparity.data[v * w + u];
-                        if d_cur > 0.0 && z > d_cur + self.tol(d_cur) {
-                            continue;
-                        }
-                        let k = count[s as usize] as usize;
-                        cands[s as usize * views + k] = z;
-                        count[s as usize] += 1;
                     }
-                }
-            }
+                });
         }
         let mut out = Grid {
             width: w,
             height: h,
             data: vec![0.0f32; w * h],
         };
+        // The vote, hole pixels side by side; each sorts its own candidates in place.
+        let values: Vec<f32> = {
+            use rayon::prelude::*;
+            let cfg = &self.cfg;
+            count
+                .par_iter()
+                .zip(cands.par_chunks_mut(views.max(1)))
+                .map(|(&n, c)| {
+                    let n = n as usize;
+                    if n < cfg.min_views {
+                        return 0.0;
+                    }
+                    vote(cfg, &mut c[..n]).unwrap_or(0.0)
+                })
+                .collect()
+        };
         let mut fused = 0u64;
-        let mut buf = Vec::with_capacity(views);
-        for v in v0..v1 {
-            for u in u0..u1 {
-                let s = slot[v * w + u];
-                if s == u32::MAX {
-                    continue;
-                }
-                let n = count[s as usize] as usize;
-                if n < self.cfg.min_views {
-                    continue;
-                }
-                buf.clear();
-                buf.extend_from_slice(&cands[s as usize * views..s as usize * views + n]);
-                if let Some(d) = self.vote(&mut buf) {
-                    out.data[v * w + u] = d;
-                    fused += 1;
-                }
+        for (&i, &d) in pix.iter().zip(&values) {
+            if d > 0.0 {
+                out.data[i as usize] = d;
+                fused += 1;
             }
         }
         self.report.fused_px += fused;
         Some(out)
     }
+}
 
-    fn tol(&self, d: f32) -> f32 {
-        self.cfg.tolerance_px + self.cfg.tolerance_rel * d
-    }
-
-    /// The value the views agree on: the nearest group of at least `min_views` views within
-    /// the tolerance. In a static world a surface that two views saw on this pixel's ray
-    /// hides whatever lies behind it, however many views saw past it from elsewhere.
-    fn vote(&self, c: &mut [f32]) -> Option<f32> {
-        c.sort_by(|a, b| b.total_cmp(a));
-        for i in 0..c.len() {
-            let tol = self.tol(c[i]);
-            let n = c[i..].iter().take_while(|&&x| c[i] - x <= tol).count();
-            if n >= self.cfg.min_views {
-                return Some(c[i + n / 2]);
-            }
+/// The value the views agree on: the nearest group of at least `min_views` views within the
+/// tolerance. In a static world a surface that two views saw on this pixel's ray hides
+/// whatever lies behind it, however many views saw past it from elsewhere.
+fn vote(cfg: &FusionConfig, c: &mut [f32]) -> Option<f32> {
+    c.sort_by(|a, b| b.total_cmp(a));
+    for i in 0..c.len() {
+        let tol = cfg.tolerance_px + cfg.tolerance_rel * c[i];
+        let n = c[i..].iter().take_while(|&&x| c[i] - x <= tol).count();
+        if n >= cfg.min_views {
+            return Some(c[i + n / 2]);
         }
-        None
     }
+    None
 }
 
 impl Entry {
@@ -551,17 +562,20 @@ fn tiles(frame: &Frame, exclude: Option<&Mask>) -> Vec<(f32, f32)> {
     let Some(ex) = exclude else {
         return t;
     };
-    for v in 0..d.height {
-        for u in 0..d.width {
-            let i = v * d.width + u;
-            let x = d.data[i];
-            if x > 0.0 && ex.data[i] == 0 {
-                let e = &mut t[(v / TILE) * tw + u / TILE];
-                e.0 = e.0.min(x);
-                e.1 = e.1.max(x);
+    use rayon::prelude::*;
+    let w = d.width;
+    t.par_chunks_mut(tw).enumerate().for_each(|(ty, trow)| {
+        for v in ty * TILE..((ty + 1) * TILE).min(d.height) {
+            let (row, ex) = (&d.data[v * w..(v + 1) * w], &ex.data[v * w..(v + 1) * w]);
+            for (u, (&x, &m)) in row.iter().zip(ex).enumerate() {
+                if x > 0.0 && m == 0 {
+                    let e = &mut trow[u / TILE];
+                    e.0 = e.0.min(x);
+                    e.1 = e.1.max(x);
+                }
             }
         }
-    }
+    });
     t
 }
 
@@ -576,9 +590,12 @@ impl HoleTiles {
     fn new(hole: &Mask) -> Self {
         let (tw, th) = (hole.width.div_ceil(TILE), hole.height.div_ceil(TILE));
         let mut occ = vec![0u32; tw * th];
-        for (i, &m) in hole.data.iter().enumerate() {
-            if m != 0 {
-                occ[(i / hole.width / TILE) * tw + (i % hole.width) / TILE] = 1;
+        for (v, row) in hole.data.chunks_exact(hole.width).enumerate() {
+            let o = &mut occ[(v / TILE) * tw..(v / TILE + 1) * tw];
+            for (u, &m) in row.iter().enumerate() {
+                if m != 0 {
+                    o[u / TILE] = 1;
+                }
             }
         }
         let mut sum = vec![0u32; (tw + 1) * (th + 1)];
@@ -605,16 +622,15 @@ impl HoleTiles {
     }
 }
 
-/// Forward-warps neighbour `nb`'s usable pixels into the box `(u0, v0, bw, bh)` of the
-/// current frame, keeping the nearest disparity per hole pixel. Tiles whose 8 corners (in
+/// Forward-warps neighbour `nb`'s usable pixels into the current frame, keeping the nearest
+/// disparity per hole pixel in `zbuf[slot[pixel]]` (`u32::MAX`: not a hole pixel). Tiles whose 8 corners (in
 /// pixel and disparity range) project onto no tile holding a hole pixel are skipped: the
 /// projection of that convex frustum piece lies within the corners' hull.
 fn warp_into(
     nb: &Entry,
     t: &Iso,
     cam: &crate::calib::StereoCamera,
-    (u0, v0, bw, bh): (usize, usize, usize, usize),
-    hole: &Mask,
+    slot: &[u32],
     occ: &HoleTiles,
     zbuf: &mut [f32],
 ) {
@@ -694,17 +710,14 @@ fn warp_into(
                 );
                 for y in sv..sv + s {
                     for x in su..su + s {
-                        if x < u0 as i64 || y < v0 as i64 {
+                        if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
                             continue;
                         }
-                        let (bx, by) = (x as usize - u0, y as usize - v0);
-                        if bx >= bw
-                            || by >= bh
-                            || hole.data[y as usize * hole.width + x as usize] == 0
-                        {
+                        let k = slot[y as usize * w + x as usize];
+                        if k == u32::MAX {
                             continue;
                         }
-                        let zb = &mut zbuf[by * bw + bx];
+                        let zb = &mut zbuf[k as usize];
                         if dt > *zb {
                             *zb = dt;
                         }
