@@ -180,12 +180,17 @@ pub struct GanInpainter {
     /// Non-residual models: blend each region's fill into the measurement (Poisson blending,
     /// see [`seam_correction`]), so the fill keeps its shape and meets the measured pixels.
     pub seam_blend: bool,
+    /// Regions whose crop would be smaller than this (px) go to harmonic fill: training
+    /// draws crops of half to twice the network size, so the network never saw a smaller
+    /// one, and each would cost a whole forward pass (fusion leaves many such specks).
+    pub min_crop: usize,
 }
 
 impl GanInpainter {
     pub fn load(path: &Path) -> Result<Self> {
         let device = device();
         let (generator, _) = load_generator(path, &device)?;
+        let min_crop = generator.config().size / 2;
         Ok(GanInpainter {
             path: path.to_path_buf(),
             generator,
@@ -197,6 +202,7 @@ impl GanInpainter {
             // more CPU with batches of up to 8).
             batch: 1,
             seam_blend: true,
+            min_crop,
         })
     }
 
@@ -481,8 +487,8 @@ impl Region {
 }
 
 impl GanInpainter {
-    /// Cuts out the crop of one grown-hole component; None when it has too little valid
-    /// context for the network.
+    /// Cuts out the crop of one grown-hole component; None when it is smaller than
+    /// `min_crop` or has too little valid context for the network.
     fn region(
         &self,
         known: &Disparity,
@@ -492,7 +498,11 @@ impl GanInpainter {
     ) -> Option<Region> {
         let (w, h) = (known.width, known.height);
         let n = self.config().size;
-        let side = (((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize).max(48);
+        let side = ((bb[2] - bb[0]).max(bb[3] - bb[1]) as f32 * self.context) as usize;
+        if side < self.min_crop {
+            return None;
+        }
+        let side = side.max(48);
         let (cw, ch) = (side.min(w), side.min(h));
         let cx = (bb[0] + bb[2]) / 2;
         let cy = (bb[1] + bb[3]) / 2;
@@ -735,6 +745,47 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn regions_smaller_than_any_training_crop_are_left_to_harmonic_fill() {
+        let dir = tempfile::tempdir().unwrap();
+        let g = GanInpainter::load(&untrained(dir.path())).unwrap();
+        assert_eq!(g.min_crop, 16, "half the network size");
+        let (w, h) = (64, 48);
+        let mut d = Disparity::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                d.set(
+                    x,
+                    y,
+                    10.0 + 0.1 * x as f32 + 0.05 * y as f32 + ((x * 7 + y * 3) % 5) as f32 * 0.2,
+                );
+            }
+        }
+        // A one-pixel speck (grown by 3 px, its crop would be 14 px) and a region the network
+        // fills.
+        let mut hole = Mask::new(w, h);
+        hole.set(12, 20, 255);
+        for y in 10..30 {
+            for x in 36..56 {
+                hole.set(x, y, 255);
+            }
+        }
+        let out = g.inpaint(&d, &hole).unwrap();
+        // Harmonic fill of a lone pixel is the mean of its four neighbours.
+        let mean = (d.get(11, 20) + d.get(13, 20) + d.get(12, 19) + d.get(12, 21)) / 4.0;
+        assert!(
+            (out.get(12, 20) - mean).abs() < 1e-4,
+            "{} {mean}",
+            out.get(12, 20)
+        );
+        let harmonic = crate::inpaint::classical::Harmonic::default()
+            .inpaint(&d, &hole)
+            .unwrap();
+        let differs =
+            (10..30).any(|y| (36..56).any(|x| (out.get(x, y) - harmonic.get(x, y)).abs() > 1e-3));
+        assert!(differs, "the larger region is the network's");
     }
 
     /// A slanted plane with a step (a kerb), for residual-model tests.
