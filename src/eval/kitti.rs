@@ -333,7 +333,7 @@ mod tests {
         let f = o.figures(&road);
         assert_eq!(f.in_front, 0.0);
         assert_eq!(f.in_front_with_margin, 0.0);
-        assert_eq!(f.filled_on_car, 40 * 30);
+        assert_eq!(f.filled_on_car, o.cars.count(), "every car pixel is filled");
         assert!(f.road_deviation_px.unwrap() < 1e-4);
         // Nearer ground in the margin below the car (as the road in front of a car is) counts
         // only in the margin figure: nothing there was hidden by the car.
