@@ -64,6 +64,11 @@ impl FusionConfig {
     pub fn enabled(&self) -> bool {
         self.window > 0 && self.pose_source != PoseSource::None
     }
+
+    /// How far two views at disparity `d` may differ and still agree.
+    fn tolerance(&self, d: f32) -> f32 {
+        self.tolerance_px + self.tolerance_rel * d
+    }
 }
 
 /// What the stage did over a run.
@@ -473,7 +478,7 @@ impl Fusion {
             // Merged into the candidates in chunks of hole pixels side by side; each pixel
             // takes the group's views in order, so the result does not depend on the split.
             let zbufs = &zbufs[..group.len()];
-            let (tol_px, tol_rel) = (self.cfg.tolerance_px, self.cfg.tolerance_rel);
+            let cfg = &self.cfg;
             count
                 .par_chunks_mut(MERGE_CHUNK)
                 .zip(cands.par_chunks_mut(MERGE_CHUNK * views.max(1)))
@@ -490,7 +495,7 @@ impl Fusion {
                             // A background point in front of what this frame measured there
                             // is impossible.
                             let d_cur = cur.disparity.data[i as usize];
-                            if d_cur > 0.0 && z > d_cur + tol_px + tol_rel * d_cur {
+                            if d_cur > 0.0 && z > d_cur + cfg.tolerance(d_cur) {
                                 continue;
                             }
                             let k = count[s] as usize;
@@ -539,7 +544,7 @@ impl Fusion {
 fn vote(cfg: &FusionConfig, c: &mut [f32]) -> Option<f32> {
     c.sort_by(|a, b| b.total_cmp(a));
     for i in 0..c.len() {
-        let tol = cfg.tolerance_px + cfg.tolerance_rel * c[i];
+        let tol = cfg.tolerance(c[i]);
         let n = c[i..].iter().take_while(|&&x| c[i] - x <= tol).count();
         if n >= cfg.min_views {
             return Some(c[i + n / 2]);
@@ -623,9 +628,9 @@ impl HoleTiles {
 }
 
 /// Forward-warps neighbour `nb`'s usable pixels into the current frame, keeping the nearest
-/// disparity per hole pixel in `zbuf[slot[pixel]]` (`u32::MAX`: not a hole pixel). Tiles whose 8 corners (in
-/// pixel and disparity range) project onto no tile holding a hole pixel are skipped: the
-/// projection of that convex frustum piece lies within the corners' hull.
+/// disparity per hole pixel in `zbuf[slot[pixel]]` (`u32::MAX`: not a hole pixel). Tiles
+/// whose 8 corners (in pixel and disparity range) project onto no tile holding a hole pixel
+/// are skipped: the projection of that convex frustum piece lies within the corners' hull.
 fn warp_into(
     nb: &Entry,
     t: &Iso,
