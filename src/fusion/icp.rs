@@ -27,7 +27,10 @@ pub struct IcpConfig {
     pub sigma_px: f32,
     /// Pixel strides of the coarse-to-fine levels, with iterations each (a level ends early
     /// once a step moves less than 10 µm / 10 µrad). The last level takes every pixel, which
-    /// the synth val split showed to pay (RESULTS.md).
+    /// the synth val split showed to pay. Past a few iterations a level's steps are the
+    /// association's millimetre jitter, not convergence: the synth val split's error moved little
+    /// from 12 and 8 iterations at the two finest levels to 4 and 2, at 0.3x the time
+    /// (RESULTS.md).
     pub levels: Vec<(usize, usize)>,
 }
 
@@ -46,7 +49,7 @@ impl Default for IcpConfig {
         IcpConfig {
             max_depth: 40.0,
             sigma_px: 0.25,
-            levels: vec![(16, 6), (8, 8), (4, 8), (2, 12), (1, 8)],
+            levels: vec![(16, 4), (8, 4), (4, 4), (2, 4), (1, 2)],
         }
     }
 }
@@ -110,7 +113,7 @@ pub fn surface_in(
             }
         }
     });
-    const S: usize = 2;
+    const S: usize = NORMAL_SPAN;
     normals.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         row.fill([0.0; 3]);
         if v < S || v + S >= h {
@@ -150,6 +153,13 @@ pub fn surface_in(
         camera: *cam,
     }
 }
+
+/// Pixels on each side of a point that its normal is taken across. A disparity's depth noise
+/// grows with z², and a few pixels apart it is larger than the points' spacing, so normals
+/// taken across 2 px were mostly noise a few metres out; across 5-7 px the synth val split's
+/// ICP error per step was 0.39-0.51 % against 0.64 % (RESULTS.md). Wider, the depth-edge test
+/// loses the thin structures (poles, recesses) that pin the forward motion.
+const NORMAL_SPAN: usize = 6;
 
 /// Fewest matched points a fit is made from.
 const MIN_POINTS: usize = 150;
@@ -357,4 +367,57 @@ pub fn align_symmetric(
         transform: Iso::from_parts(t.into(), r),
         ..fwd
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    #[test]
+    fn normals_of_a_noisy_road_point_up_within_8_degrees() {
+        // A KITTI-like camera 1.6 m over a flat road, the disparity with 0.25 px of noise (a
+        // good matcher's): a few metres out that noise moves points further than their
+        // spacing, and the normals ICP weighs its residuals with must still be the road's
+        // (taken across 2 px they were 14° off on average, across 6 px 4.7°).
+        let (w, h) = (1242, 375);
+        let cam = StereoCamera {
+            fx: 721.5,
+            fy: 721.5,
+            cx: 609.6,
+            cy: 172.9,
+            baseline: 0.54,
+            doffs: 0.0,
+        };
+        let fb = (cam.fx * cam.baseline) as f32;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let noise = Normal::new(0.0f32, 0.25).unwrap();
+        let mut d = Disparity::new(w, h);
+        for v in 0..h {
+            let below = (v as f64 - cam.cy) / cam.fy;
+            if below <= 0.0 {
+                continue;
+            }
+            for u in 0..w {
+                let z = (1.6 / below) as f32;
+                d.data[v * w + u] = fb / z + noise.sample(&mut rng);
+            }
+        }
+        let s = surface(&d, None, &cam, 40.0);
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for (p, q) in s.points.iter().zip(&s.normals) {
+            if (5.0..=15.0).contains(&p[2]) && *q != [0.0; 3] {
+                // The road's normal, towards the camera, is −y.
+                sum += (-q[1] as f64).clamp(-1.0, 1.0).acos().to_degrees();
+                n += 1;
+            }
+        }
+        let mean = sum / n as f64;
+        assert!(
+            n > 20_000,
+            "{n} road points with a normal between 5 and 15 m"
+        );
+        assert!(mean < 8.0, "mean angle to the road's normal {mean:.1}°");
+    }
 }
