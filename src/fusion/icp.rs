@@ -29,7 +29,7 @@ pub struct IcpConfig {
     /// once a step moves less than 10 µm / 10 µrad). The last level takes every pixel, which
     /// the synth val split showed to pay. Past a few iterations a level's steps are the
     /// association's millimetre jitter, not convergence: the synth val split's error moved little
-    /// from 12 and 8 iterations at the two finest levels to 4 and 2, at 0.3x the time
+    /// from 8, 12 and 8 iterations at the three finest levels to 3, 3 and 2, at 0.3x the time
     /// (RESULTS.md).
     pub levels: Vec<(usize, usize)>,
 }
@@ -49,7 +49,7 @@ impl Default for IcpConfig {
         IcpConfig {
             max_depth: 40.0,
             sigma_px: 0.25,
-            levels: vec![(16, 4), (8, 4), (4, 4), (2, 4), (1, 2)],
+            levels: vec![(16, 4), (8, 4), (4, 3), (2, 3), (1, 2)],
         }
     }
 }
