@@ -36,7 +36,8 @@ pub struct FusionConfig {
     pub mask_dilate: usize,
     /// Fill invalid pixels too (as `--fill-invalid` does for the inpainter).
     pub fill_invalid: bool,
-    /// A log pose whose step differs from ICP's by more than this (m, degrees) is not used.
+    /// A log pose whose step differs from ICP's by more than this (m, degrees; plus 10 % of
+    /// the step across it and 50 % along it) is not used where the data fit it worse.
     pub max_disagreement: (f64, f64),
     pub icp: icp::IcpConfig,
 }
@@ -359,9 +360,18 @@ impl Fusion {
                     let (n_icp, c_icp) = icp::fit_at(surface, dst, &icp.transform, &self.cfg.icp);
                     n_log * 20 < n_icp * 19 || c_log > 1.25 * c_icp
                 };
-                if (dt > max_t + 0.1 * icp.transform.translation.vector.norm() || da > max_a)
-                    && fits_worse()
-                {
+                // Along the step ICP itself errs by up to about a tenth of it on streets that
+                // pin the forward motion only by a few poles and edges (RESULTS.md), so there
+                // the two may differ by half a step before the log pose is questioned; across
+                // it, and in rotation, ICP is tight.
+                let step = log.translation.vector;
+                let dir = step.try_normalize(1e-9).unwrap_or_else(nalgebra::Vector3::z);
+                let along = d.translation.vector.dot(&dir);
+                let across = (d.translation.vector - dir * along).norm();
+                let off = across > max_t + 0.1 * step.norm()
+                    || along.abs() > max_t + 0.5 * step.norm()
+                    || da > max_a;
+                if off && fits_worse() {
                     self.report.fallbacks += 1;
                     self.warn(format!(
                         "{what}: the step from {source} differs from ICP's by {dt:.3} m and \

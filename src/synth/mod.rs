@@ -59,7 +59,7 @@ pub enum Motion {
     /// Straight down the lane at constant speed, level (the datasets' motion).
     #[default]
     Straight,
-    /// The ego path weaves across its lane as through curves (heading within about ±5°), the
+    /// The ego path weaves within its lane as through curves (heading within about ±3.4°), the
     /// camera pitches and rolls as over grade changes (about ±1°) and bobs, and the speed
     /// varies by ±25 %: non-trivial 6-DoF ego-motion, for pose estimation and fusion.
     Varied,
@@ -162,12 +162,46 @@ impl Sequence {
         let scene = scene::generate(cfg.seed, length);
         let camera = StereoCamera::cityscapes_like(cfg.width, cfg.height);
         let style = texture::Style::of(cfg.look, &mut render::frame_rng(cfg.seed, u64::MAX));
-        Ok(Sequence {
+        let mut seq = Sequence {
             cfg,
             scene,
             camera,
             style,
-        })
+        };
+        seq.clear_ego_path();
+        Ok(seq)
+    }
+
+    /// Removes every object the ego vehicle would drive into: a slower car or cyclist ahead
+    /// in its lane, a parked car where the weaving path grazes it. The generator places
+    /// objects without knowing the path, and a recorded log never holds a frame taken from
+    /// inside another car. The vehicle is the camera's line ±`EGO_HALF` across and
+    /// `EGO_BACK`..`EGO_FRONT` along it; the check runs over the sequence and one second
+    /// beyond, so the last frames do not end at a bumper.
+    pub fn clear_ego_path(&mut self) {
+        const EGO_HALF: f32 = 1.0; // 0.9 m half-width and 0.1 m clearance
+        const EGO_BACK: f32 = 3.0;
+        const EGO_FRONT: f32 = 2.0;
+        const EGO_ROOF: f32 = 2.2; // above the road: tree crowns and signs pass over
+        let steps = self.cfg.frames + self.cfg.fps.ceil() as usize;
+        let path: Vec<(f32, [f32; 3])> = (0..steps)
+            .map(|i| (i as f32 / self.cfg.fps, self.pose(i).origin))
+            .collect();
+        let lift = self.scene.camera_height;
+        self.scene.objects.retain(|obj| {
+            !path.iter().any(|&(t, o)| {
+                let road = o[1] - lift;
+                let v = obj.velocity;
+                obj.parts.iter().any(|p| {
+                    let (lo, hi) = p.bounds();
+                    lo[0] + v[0] * t < o[0] + EGO_HALF
+                        && hi[0] + v[0] * t > o[0] - EGO_HALF
+                        && lo[2] + v[2] * t < o[2] + EGO_FRONT
+                        && hi[2] + v[2] * t > o[2] - EGO_BACK
+                        && lo[1] + v[1] * t < road + EGO_ROOF
+                })
+            })
+        });
     }
 
     pub fn pose(&self, i: usize) -> render::Pose {
@@ -193,9 +227,12 @@ impl Sequence {
         // Speed v(t) = v0·(1 + 0.25·sin(ωt + φ)); distance is its integral.
         let (w_v, v0) = (TAU / 7.0, self.cfg.speed);
         let dist = v0 * (t - 0.25 / w_v * ((w_v * t + ph[0]).cos() - ph[0].cos()));
-        // Lane weave: x = x0 + A·sin(k·s + φ), heading atan(dx/ds).
-        let (a, k) = (0.8f32, TAU / 60.0);
-        let x = s.camera_x + a * ((k * dist + ph[1]).sin() - ph[1].sin());
+        // Lane weave about the lane's centre, x = x0 + A·sin(k·s + φ), heading atan(dx/ds)
+        // within ±3.4°. The amplitude keeps a 1.8 m wide vehicle 0.1 m inside a 3 m lane, clear
+        // of the cars parked beside it; the wavelength gives curves of 110 m radius at the
+        // tightest (A·k² = 0.009/m).
+        let (a, k) = (0.4f32, TAU / 42.0);
+        let x = s.camera_x + a * (k * dist + ph[1]).sin();
         let yaw = (a * k * (k * dist + ph[1]).cos()).atan();
         let g = TAU / 45.0;
         let pitch = s.camera_pitch + 0.02 * (g * dist + ph[2]).sin();
@@ -647,6 +684,107 @@ mod tests {
         );
         assert_eq!(a.mask, b.mask);
         assert_ne!(a.disparity, c.disparity);
+    }
+
+    /// Obstacle points a frame sees within the ego vehicle's width, under its roof and
+    /// closer than `ahead` metres: what the camera would see just before driving into them.
+    fn obstacle_points_in_the_way(seq: &Sequence, i: usize, ahead: f64) -> usize {
+        let f = seq.frame(i);
+        let (c, h) = (seq.camera, seq.scene.camera_height as f64);
+        let fb = c.fx * c.baseline;
+        let mut n = 0;
+        for v in 0..f.mask.height {
+            for u in 0..f.mask.width {
+                let d = f.visible.get(u, v) as f64;
+                if f.mask.get(u, v) == 0 || d <= 0.0 {
+                    continue;
+                }
+                let z = fb / d;
+                let x = (u as f64 - c.cx) * z / c.fx;
+                let up = h - (v as f64 - c.cy) * z / c.fy;
+                n += (z < ahead && x.abs() < 0.9 && up < 2.0) as usize;
+            }
+        }
+        n
+    }
+
+    #[test]
+    fn the_camera_never_drives_into_an_obstacle() {
+        // The generated streets put parked cars, slower cars and cyclists in the ego lane of
+        // most of these seeds before their paths were cleared.
+        for (seeds, motion) in [
+            (1_000_000..1_000_012u64, Motion::Varied),
+            (2_000_000..2_000_008, Motion::Varied),
+            (2_000_000..2_000_008, Motion::Straight),
+        ] {
+            for seed in seeds {
+                let seq = Sequence::new(SynthConfig {
+                    width: 160,
+                    height: 80,
+                    frames: 30,
+                    seed,
+                    motion,
+                    ..SynthConfig::default()
+                })
+                .unwrap();
+                for i in 0..30 {
+                    let n = obstacle_points_in_the_way(&seq, i, 4.0);
+                    assert_eq!(n, 0, "seed {seed} {motion:?} frame {i}: {n} points ahead");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn parked_cars_stand_in_a_parking_strip_beside_the_lanes() {
+        let (mut streets, mut with_parking) = (0, 0);
+        for seed in 0..200u64 {
+            let scene = scene::generate(seed, 100.0);
+            let lanes = scene.ground.half - scene.parking_strip;
+            let parked = scene
+                .objects
+                .iter()
+                .filter(|o| o.class == scene::CAR && o.velocity == [0.0; 3]);
+            let mut any = false;
+            for car in parked {
+                any = true;
+                let (lo, hi) = car.parts[0].bounds();
+                let inner = lo[0].abs().min(hi[0].abs());
+                let outer = lo[0].abs().max(hi[0].abs());
+                assert!(outer <= scene.ground.half, "seed {seed}: over the curb");
+                assert!(inner >= lanes - 0.15, "seed {seed}: {inner} m, lanes end at {lanes}");
+            }
+            streets += 1;
+            with_parking += any as usize;
+        }
+        // Most streets still have parked cars, whose background is what the GAN must fill.
+        assert!(with_parking * 2 > streets, "{with_parking} of {streets}");
+    }
+
+    #[test]
+    fn the_weaving_path_keeps_the_vehicle_inside_its_lane() {
+        for seed in 1_000_000..1_000_040u64 {
+            let seq = Sequence::new(SynthConfig {
+                frames: 300,
+                seed,
+                motion: Motion::Varied,
+                ..small(seed)
+            })
+            .unwrap();
+            let (lane, x0) = (seq.scene.lane_width, seq.scene.camera_x);
+            let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+            for i in 0..300 {
+                let x = seq.pose(i).origin[0];
+                (lo, hi) = (lo.min(x), hi.max(x));
+            }
+            // The lane is x0 ± lane/2; a 1.8 m wide vehicle keeps 0.1 m from its lines.
+            let room = 0.5 * lane - 1.0 + 1e-4;
+            assert!(
+                lo >= x0 - room && hi <= x0 + room,
+                "seed {seed}: camera x in {lo}..{hi}, lane centre {x0}, room {room}"
+            );
+            assert!(hi - lo > 0.5, "seed {seed}: the path still weaves ({lo}..{hi})");
+        }
     }
 
     #[test]

@@ -85,6 +85,8 @@ impl Ground {
 pub struct Scene {
     pub ground: Ground,
     pub objects: Vec<Object>,
+    /// Width between the outer lane's line and the curb (0 where nobody parks).
+    pub parking_strip: f32,
     pub lane_width: f32,
     pub camera_height: f32,
     pub camera_pitch: f32,
@@ -171,12 +173,23 @@ fn person(rng: &mut ChaCha8Rng, x: f32, z: f32, ground_y: f32) -> Vec<Shape> {
     ]
 }
 
+/// Narrowest strip cars park in: a car is 1.65–1.9 m wide and stands 0.15 m from the curb.
+const PARKING_STRIP_MIN: f32 = 1.9;
+
 /// Builds the scene of one seed, covering `length` metres of street ahead of the start.
 pub fn generate(seed: u64, length: f32) -> Scene {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005e_ed0f_d3b7);
     let lane_width = rng.random_range(3.0..3.75f32);
     let lanes_per_side = if rng.random_bool(0.3) { 2 } else { 1 };
-    let half = lane_width * lanes_per_side as f32 + rng.random_range(0.0..2.2f32); // parking strip
+    // A parking strip as wide as a parked car, or none: a car parked in a narrower one would
+    // stand in the lane.
+    let r = rng.random_range(0.0..2.2f32);
+    let parking_strip = if r < 0.6 {
+        0.5 * r
+    } else {
+        1.9 + 0.375 * (r - 0.6)
+    };
+    let half = lane_width * lanes_per_side as f32 + parking_strip;
     let ground = Ground {
         half,
         camber: rng.random_range(0.0..0.08f32) / (half * half),
@@ -344,12 +357,14 @@ pub fn generate(seed: u64, length: f32) -> Scene {
             if rng.random_bool(0.6) {
                 let x = side * (half - 1.1);
                 let parts = car(&mut rng, x, z, ground.road_y(x));
-                objects.push(Object {
-                    parts,
-                    class: CAR,
-                    instance: next(),
-                    velocity: [0.0; 3],
-                });
+                if parking_strip >= PARKING_STRIP_MIN {
+                    objects.push(Object {
+                        parts,
+                        class: CAR,
+                        instance: next(),
+                        velocity: [0.0; 3],
+                    });
+                }
             }
             z += rng.random_range(5.5..12.0f32);
         }
@@ -422,6 +437,7 @@ pub fn generate(seed: u64, length: f32) -> Scene {
     Scene {
         ground,
         objects,
+        parking_strip,
         lane_width,
         camera_height,
         camera_pitch,
