@@ -365,7 +365,9 @@ impl Fusion {
                 // the two may differ by half a step before the log pose is questioned; across
                 // it, and in rotation, ICP is tight.
                 let step = log.translation.vector;
-                let dir = step.try_normalize(1e-9).unwrap_or_else(nalgebra::Vector3::z);
+                let dir = step
+                    .try_normalize(1e-9)
+                    .unwrap_or_else(nalgebra::Vector3::z);
                 let along = d.translation.vector.dot(&dir);
                 let across = (d.translation.vector - dir * along).norm();
                 let off = across > max_t + 0.1 * step.norm()

@@ -752,7 +752,10 @@ mod tests {
                 let inner = lo[0].abs().min(hi[0].abs());
                 let outer = lo[0].abs().max(hi[0].abs());
                 assert!(outer <= scene.ground.half, "seed {seed}: over the curb");
-                assert!(inner >= lanes - 0.15, "seed {seed}: {inner} m, lanes end at {lanes}");
+                assert!(
+                    inner >= lanes - 0.15,
+                    "seed {seed}: {inner} m, lanes end at {lanes}"
+                );
             }
             streets += 1;
             with_parking += any as usize;
@@ -783,7 +786,10 @@ mod tests {
                 lo >= x0 - room && hi <= x0 + room,
                 "seed {seed}: camera x in {lo}..{hi}, lane centre {x0}, room {room}"
             );
-            assert!(hi - lo > 0.5, "seed {seed}: the path still weaves ({lo}..{hi})");
+            assert!(
+                hi - lo > 0.5,
+                "seed {seed}: the path still weaves ({lo}..{hi})"
+            );
         }
     }
 
