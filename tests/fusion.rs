@@ -73,7 +73,7 @@ fn a_camera_moving_past_a_static_scene_fuses_the_truth_within_the_matchers_noise
     for o in seq.scene.objects.iter_mut() {
         o.velocity = [0.0; 3];
     }
-    // A car that drove ahead of the camera now stands in its lane.
+    // Cars that drove ahead of the camera would now stand in its lane.
     seq.clear_ego_path();
     let truth: Vec<_> = (0..16).map(|i| seq.frame(i).ground_truth).collect();
     for source in [PoseSource::Auto, PoseSource::Icp] {

@@ -710,8 +710,8 @@ mod tests {
 
     #[test]
     fn the_camera_never_drives_into_an_obstacle() {
-        // The generated streets put parked cars, slower cars and cyclists in the ego lane of
-        // most of these seeds before their paths were cleared.
+        // Before cars were confined to a parking strip, they stood in the ego lane of most of
+        // these seeds; the clearing catches what the weave still grazes and slower traffic.
         for (seeds, motion) in [
             (1_000_000..1_000_012u64, Motion::Varied),
             (2_000_000..2_000_008, Motion::Varied),
