@@ -45,6 +45,13 @@ pub struct PoseError {
     pub drift10_deg: f64,
 }
 
+/// ICP's error on one sequence: where a split's mean comes from.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct SequencePoseError {
+    pub seed: u64,
+    pub error: PoseError,
+}
+
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct FusionEval {
     pub sequences: String,
@@ -68,8 +75,9 @@ pub struct FusionEval {
     /// The ratio if every seen pixel were filled exactly and the rest kept the errors of
     /// fusion then the inpainter: how far fusion alone can move it on these sequences.
     pub ratio_if_seen_exact: f64,
-    /// ICP ego-motion against the exact poses.
+    /// ICP ego-motion against the exact poses, over all sequences and per sequence.
     pub icp: PoseError,
+    pub icp_per_sequence: Vec<SequencePoseError>,
     /// Fusion stage time per frame (ego-motion from the log's /tf, ICP check included).
     pub fusion_ms_per_frame: f64,
     /// The same with ICP alone for ego-motion and a window of ±1 frame (the run that gives
@@ -214,6 +222,12 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             .map(|f| f.pose.as_ref().map(|p| p.transform))
             .collect();
         pose_err.add(&exact, &est);
+        let mut one = PoseAcc::default();
+        one.add(&exact, &est);
+        out.icp_per_sequence.push(SequencePoseError {
+            seed: seq.cfg.seed,
+            error: one.finish(),
+        });
         for frame in fused_frames {
             let i = frame.index as usize;
             let truth = &truths[i];
@@ -323,7 +337,21 @@ impl PoseAcc {
 
 /// The report as a Markdown table.
 pub fn markdown(e: &FusionEval) -> String {
-    format!(
+    let mut per_seq = String::from(
+        "\n| sequence (seed) | ICP translation error per step, mean / max | rotation, mean / max |\n\
+         |---|---|---|\n",
+    );
+    for q in &e.icp_per_sequence {
+        per_seq += &format!(
+            "| {} | {:.2} % / {:.2} % | {:.3}° / {:.3}° |\n",
+            q.seed,
+            q.error.translation_pct_mean,
+            q.error.translation_pct_max,
+            q.error.rotation_deg_mean,
+            q.error.rotation_deg_max
+        );
+    }
+    let table = format!(
         "## Temporal fusion ({})\n\n\
          Window ±{}, poses: {:?}, inpainter: {}.\n\n\
          | figure | value |\n|---|---|\n\
@@ -363,5 +391,6 @@ pub fn markdown(e: &FusionEval) -> String {
         e.icp.drift10_deg,
         e.fusion_ms_per_frame,
         e.icp_ms_per_frame
-    )
+    );
+    table + &per_seq
 }
