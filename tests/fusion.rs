@@ -472,3 +472,36 @@ fn symmetric_icp_is_its_own_inverse_and_cancels_one_directions_bias() {
         "relative error summed over the steps: both ways {both_ways:.4}, one way {one_way:.4}"
     );
 }
+
+#[test]
+fn the_fusion_report_gives_icps_error_per_sequence_and_they_make_up_the_split() {
+    use depthfill::eval::fusion::{evaluate, FusionEvalConfig};
+    let cfg = FusionEvalConfig {
+        split: Split::Val,
+        scenes: 2,
+        frames: 5,
+        width: 320,
+        height: 160,
+        fusion: FusionConfig::default(),
+    };
+    let e = evaluate(&cfg, &depthfill::inpaint::classical::RowBackground).unwrap();
+    let seeds: Vec<u64> = e.icp_per_sequence.iter().map(|q| q.seed).collect();
+    assert_eq!(seeds, [1_000_000, 1_000_001]);
+    let steps: u64 = e.icp_per_sequence.iter().map(|q| q.error.steps).sum();
+    assert_eq!(steps, e.icp.steps);
+    assert!(steps > 0, "ICP fitted the steps");
+    let weighted: f64 = e
+        .icp_per_sequence
+        .iter()
+        .map(|q| q.error.translation_pct_mean * q.error.steps as f64)
+        .sum::<f64>()
+        / steps as f64;
+    assert!((weighted - e.icp.translation_pct_mean).abs() < 1e-9);
+    let worst = e
+        .icp_per_sequence
+        .iter()
+        .map(|q| q.error.translation_pct_max)
+        .fold(0.0, f64::max);
+    assert_eq!(worst, e.icp.translation_pct_max);
+    assert!(depthfill::eval::fusion::markdown(&e).contains("| 1000001 |"));
+}
