@@ -221,13 +221,13 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             .iter()
             .map(|f| f.pose.as_ref().map(|p| p.transform))
             .collect();
-        pose_err.add(&exact, &est);
         let mut one = PoseAcc::default();
         one.add(&exact, &est);
         out.icp_per_sequence.push(SequencePoseError {
             seed: seq.cfg.seed,
-            error: one.finish(),
+            error: one.summary(),
         });
+        pose_err.append(one);
         for frame in fused_frames {
             let i = frame.index as usize;
             let truth = &truths[i];
@@ -266,7 +266,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
     // Summed errors, both over all hole pixels: unseen_err.mae_px is not yet divided.
     out.ratio_if_seen_exact =
         unseen_err.mae_px / (out.inpainter_alone.mae_px * out.hole_px.max(1) as f64).max(1e-12);
-    out.icp = pose_err.finish();
+    out.icp = pose_err.summary();
     out.fusion_ms_per_frame = fusion_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
     out.icp_ms_per_frame = icp_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
     Ok(out)
@@ -319,7 +319,17 @@ impl PoseAcc {
         }
     }
 
-    fn finish(self) -> PoseError {
+    /// One sequence's steps and spans joined to the split's.
+    fn append(&mut self, mut other: PoseAcc) {
+        self.steps += other.steps;
+        self.t_pct.append(&mut other.t_pct);
+        self.r_deg.append(&mut other.r_deg);
+        self.d_m.append(&mut other.d_m);
+        self.d_pct.append(&mut other.d_pct);
+        self.d_deg.append(&mut other.d_deg);
+    }
+
+    fn summary(&self) -> PoseError {
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
         PoseError {

@@ -691,15 +691,13 @@ mod tests {
     fn obstacle_points_in_the_way(seq: &Sequence, i: usize, ahead: f64) -> usize {
         let f = seq.frame(i);
         let (c, h) = (seq.camera, seq.scene.camera_height as f64);
-        let fb = c.fx * c.baseline;
         let mut n = 0;
         for v in 0..f.mask.height {
             for u in 0..f.mask.width {
-                let d = f.visible.get(u, v) as f64;
-                if f.mask.get(u, v) == 0 || d <= 0.0 {
-                    continue;
-                }
-                let z = fb / d;
+                let z = match c.depth(f.visible.get(u, v)) {
+                    Some(z) if f.mask.get(u, v) != 0 => z as f64,
+                    _ => continue,
+                };
                 let x = (u as f64 - c.cx) * z / c.fx;
                 let up = h - (v as f64 - c.cy) * z / c.fy;
                 n += (z < ahead && x.abs() < 0.9 && up < 2.0) as usize;

@@ -85,7 +85,8 @@ impl Ground {
 pub struct Scene {
     pub ground: Ground,
     pub objects: Vec<Object>,
-    /// Width between the outer lane's line and the curb (0 where nobody parks).
+    /// Width between the outer lane's line and the curb (under `PARKING_STRIP_MIN`, 0–0.3 m,
+    /// where nobody parks).
     pub parking_strip: f32,
     pub lane_width: f32,
     pub camera_height: f32,
@@ -187,7 +188,7 @@ pub fn generate(seed: u64, length: f32) -> Scene {
     let parking_strip = if r < 0.6 {
         0.5 * r
     } else {
-        1.9 + 0.375 * (r - 0.6)
+        PARKING_STRIP_MIN + 0.375 * (r - 0.6)
     };
     let half = lane_width * lanes_per_side as f32 + parking_strip;
     let ground = Ground {
