@@ -743,6 +743,36 @@ fn processes_with(needle: &str) -> Vec<(u32, u32)> {
     out
 }
 
+/// Whether a process has stopped (state `T`), waiting up to a second for a signal to land;
+/// false if it has exited.
+fn stopped(pid: u32) -> bool {
+    for _ in 0..200 {
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            return false;
+        };
+        match stat
+            .rsplit_once(')')
+            .and_then(|(_, r)| r.split_whitespace().next())
+        {
+            Some("T") | Some("t") => return true,
+            Some("Z") | Some("X") | None => return false,
+            _ => std::thread::sleep(Duration::from_millis(5)),
+        }
+    }
+    false
+}
+
+/// The `--index` of a `depthfill run --manifest` process.
+fn unit_index(pid: u32) -> u64 {
+    let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap();
+    let args: Vec<String> = cmd
+        .split(|&b| b == 0)
+        .map(|a| String::from_utf8_lossy(a).into_owned())
+        .collect();
+    let i = args.iter().position(|a| a == "--index").expect("--index");
+    args[i + 1].parse().unwrap()
+}
+
 #[test]
 fn ray_runs_a_fleet_and_a_killed_worker_s_unit_is_retried_to_the_same_outputs() {
     let Some(py) = python() else { return };
@@ -770,7 +800,7 @@ fn ray_runs_a_fleet_and_a_killed_worker_s_unit_is_retried_to_the_same_outputs() 
     let us = units(&m);
     assert!(us.len() >= 4, "{} units", us.len());
     let report = dir.path().join("ray.json");
-    let driver = Command::new(&py)
+    let mut driver = Command::new(&py)
         .arg(root().join("examples/fleet/ray_driver.py"))
         .args([
             "--manifest",
@@ -786,20 +816,32 @@ fn ray_runs_a_fleet_and_a_killed_worker_s_unit_is_retried_to_the_same_outputs() 
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Kill the Ray worker running the first unit seen, mid-unit (its depthfill child dies
-    // with it).
+    // Freeze the first unit seen (a unit lasts about 0.15 s, so a look-then-kill race would
+    // often find it gone), then kill the Ray worker waiting on it: the unit is certainly
+    // mid-run, and its depthfill child dies with the worker.
     let needle = format!("run --manifest {}", m.display());
     let t = Instant::now();
-    let killed = loop {
+    let (killed, killed_unit) = loop {
+        if let Some(status) = driver.try_wait().unwrap() {
+            let out = driver.wait_with_output().unwrap();
+            panic!(
+                "the driver ended ({status}) before a unit was seen:\n{}\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
         assert!(t.elapsed() < Duration::from_secs(180), "no unit started");
         if let Some(&(pid, worker)) = processes_with(&needle).iter().find(|(_, pp)| *pp > 1) {
-            std::thread::sleep(Duration::from_millis(300));
-            if Path::new(&format!("/proc/{pid}")).exists() {
-                unsafe { libc::kill(worker as i32, libc::SIGKILL) };
-                break worker;
+            if unsafe { libc::kill(pid as i32, libc::SIGSTOP) } == 0 {
+                if stopped(pid) {
+                    let index = unit_index(pid);
+                    unsafe { libc::kill(worker as i32, libc::SIGKILL) };
+                    break (worker, index);
+                }
+                unsafe { libc::kill(pid as i32, libc::SIGCONT) };
             }
         }
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(5));
     };
     let out = driver.wait_with_output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -810,14 +852,23 @@ fn ray_runs_a_fleet_and_a_killed_worker_s_unit_is_retried_to_the_same_outputs() 
     );
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert_eq!(r["ok"].as_u64(), Some(us.len() as u64), "{r}");
-    // No unit result came from the killed worker: its unit was retried elsewhere.
-    let pids: Vec<u64> = text
+    let results: Vec<serde_json::Value> = text
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["worker_pid"].as_u64())
+        .filter(|v| v["worker_pid"].is_u64())
         .collect();
-    assert_eq!(pids.len(), us.len(), "{text}");
-    assert!(!pids.contains(&(killed as u64)), "{text}");
+    assert_eq!(results.len(), us.len(), "{text}");
+    // The killed worker's unit was retried on another worker.
+    let retried: Vec<&serde_json::Value> = results
+        .iter()
+        .filter(|v| v["index"].as_u64() == Some(killed_unit))
+        .collect();
+    assert_eq!(retried.len(), 1, "unit {killed_unit}: {text}");
+    assert_ne!(
+        retried[0]["worker_pid"].as_u64(),
+        Some(killed as u64),
+        "unit {killed_unit} reported by the worker that was killed: {text}"
+    );
     // The units of each log, joined, are what one run over the log writes.
     for (i, l) in logs.iter().enumerate() {
         let parts: Vec<PathBuf> = us
