@@ -3,7 +3,7 @@
 //! measured pixels outside the obstacles. Sums are taken per row and added in row order, so
 //! the result does not depend on the thread count.
 
-use nalgebra::{Matrix6, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
 use rayon::prelude::*;
 
 use crate::calib::StereoCamera;
@@ -16,6 +16,11 @@ pub struct Surface {
     pub height: usize,
     pub points: Vec<[f32; 3]>,
     pub normals: Vec<[f32; 3]>,
+    /// Per pixel, 0 outside the obstacles, else the obstacle region (a 4-connected piece of
+    /// the excluded mask, numbered from 1) the point lies in. A fit uses a region's points
+    /// only once it has found the region static (see [`IcpConfig::static_obstacles`]).
+    pub regions: Vec<u32>,
+    pub n_regions: usize,
     pub camera: StereoCamera,
 }
 
@@ -32,6 +37,12 @@ pub struct IcpConfig {
     /// from 8, 12 and 8 iterations at the three finest levels to 3, 3 and 2, at 0.3x the time
     /// (RESULTS.md).
     pub levels: Vec<(usize, usize)>,
+    /// Whether obstacle regions that move with the background (parked cars, standing
+    /// people) join the fit once the coarse levels have settled. Down a street the forward
+    /// motion is pinned only by surfaces facing the camera, and the backs of parked cars are
+    /// most of those: with them the synth val split's error per step fell from 0.41 % to
+    /// 0.1 % (RESULTS.md).
+    pub static_obstacles: bool,
 }
 
 impl IcpConfig {
@@ -50,6 +61,7 @@ impl Default for IcpConfig {
             max_depth: 40.0,
             sigma_px: 0.25,
             levels: vec![(16, 4), (8, 4), (4, 3), (2, 3), (1, 2)],
+            static_obstacles: true,
         }
     }
 }
@@ -91,20 +103,22 @@ pub fn surface_in(
     let ax = cam.column_slopes(w);
     // Every element is written below, so buffers of the right size are reused as they are
     // (zeroing 11 MB first would be a serial pass of its own).
-    let (mut points, mut normals) = spare.map_or_else(Default::default, |s| (s.points, s.normals));
+    let (mut points, mut normals, mut regions) =
+        spare.map_or_else(Default::default, |s| (s.points, s.normals, s.regions));
     for buf in [&mut points, &mut normals] {
         if buf.len() != w * h {
             buf.clear();
             buf.resize(w * h, [0.0; 3]);
         }
     }
+    let n_regions = label_regions(exclude, w, h, &mut regions);
     points.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let by = ((v as f64 - cam.cy) / cam.fy) as f32;
         for (u, p) in row.iter_mut().enumerate() {
             let i = v * w + u;
             let disp = d.data[i];
             *p = [0.0; 3];
-            if disp <= 0.0 || exclude.is_some_and(|m| m.data[i] != 0) {
+            if disp <= 0.0 {
                 continue;
             }
             let z = fb / (disp + doffs);
@@ -150,8 +164,184 @@ pub fn surface_in(
         height: h,
         points,
         normals,
+        regions,
+        n_regions,
         camera: *cam,
     }
+}
+
+/// Numbers the 4-connected pieces of `mask` from 1 into `out` (0 outside it); returns how
+/// many there are.
+fn label_regions(mask: Option<&Mask>, w: usize, h: usize, out: &mut Vec<u32>) -> usize {
+    out.clear();
+    out.resize(w * h, 0);
+    let Some(m) = mask else {
+        return 0;
+    };
+    let mut n = 0u32;
+    let mut stack = Vec::new();
+    for start in 0..w * h {
+        if m.data[start] == 0 || out[start] != 0 {
+            continue;
+        }
+        n += 1;
+        out[start] = n;
+        stack.push(start);
+        while let Some(i) = stack.pop() {
+            let (u, v) = (i % w, i / w);
+            let mut visit = |j: usize| {
+                if m.data[j] != 0 && out[j] == 0 {
+                    out[j] = n;
+                    stack.push(j);
+                }
+            };
+            if u > 0 {
+                visit(i - 1);
+            }
+            if u + 1 < w {
+                visit(i + 1);
+            }
+            if v > 0 {
+                visit(i - w);
+            }
+            if v + 1 < h {
+                visit(i + w);
+            }
+        }
+    }
+    n as usize
+}
+
+/// Which regions of `s` a fit may use: the background only.
+fn background_only(s: &Surface) -> Vec<bool> {
+    let mut r = vec![false; s.n_regions + 1];
+    r[0] = true;
+    r
+}
+
+/// Obstacle regions of `src` that moved with the background between it and `dst`, given
+/// `t` (src camera → dst camera), a fit to the background that may still be a few
+/// centimetres off. Each region that lands on measured points of `dst` (at least 40 of its
+/// points, every other pixel, 70 % of them within the association gate) gets the translation
+/// that best explains its point-to-plane residuals, with that estimate's covariance from the
+/// depth noise. A static region's translation is `t`'s own error, the same for every static
+/// region; something that moves adds its own displacement. So the regions are judged
+/// together: the largest group whose translations agree (within 3 σ and 1 cm) is static when
+/// it has three regions or more, or when its translation is consistent with none; and its
+/// translation must stay under 5 cm plus a tenth of the step either way, so that traffic
+/// moving together is never taken for scenery. Cars parked along the street are the usual
+/// group; a lone walker can join only if it hardly moves.
+pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) -> Vec<bool> {
+    let mut out = background_only(src);
+    if src.n_regions == 0 {
+        return out;
+    }
+    let cam = dst.camera;
+    let fb = cam.fx * cam.baseline;
+    let (w, h) = (dst.width, dst.height);
+    let rot = t.rotation.to_rotation_matrix();
+    let (r, tr) = (rot.matrix(), t.translation.vector);
+    // Per region: points landing on a measured point, of them within the gate, Σ w·n·nᵀ,
+    // Σ w·n·res.
+    let mut acc = vec![
+        (
+            0usize,
+            0usize,
+            Matrix3::<f64>::zeros(),
+            Vector3::<f64>::zeros()
+        );
+        src.n_regions + 1
+    ];
+    for v in (0..src.height).step_by(2) {
+        for u in (0..src.width).step_by(2) {
+            let i = v * src.width + u;
+            let k = src.regions[i] as usize;
+            let p = src.points[i];
+            if k == 0 || p[2] == 0.0 {
+                continue;
+            }
+            let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let q = r * p + tr;
+            if q.z <= 0.1 {
+                continue;
+            }
+            let pu = nearest(cam.fx * q.x / q.z + cam.cx);
+            let pv = nearest(cam.fy * q.y / q.z + cam.cy);
+            if pu < 0 || pv < 0 || pu >= w as i64 || pv >= h as i64 {
+                continue;
+            }
+            let j = pv as usize * w + pu as usize;
+            let (m, n) = (dst.points[j], dst.normals[j]);
+            if m[2] == 0.0 || n == [0.0; 3] {
+                continue;
+            }
+            let a = &mut acc[k];
+            a.0 += 1;
+            let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
+            let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+            let diff = q - m;
+            if diff.norm() > f64::max(0.3, 0.05 * q.z) {
+                continue;
+            }
+            let sigma = 0.01 + q.z * q.z / fb * cfg.sigma_px as f64;
+            let wgt = 1.0 / (sigma * sigma);
+            a.1 += 1;
+            a.2 += wgt * n * n.transpose();
+            a.3 += wgt * n.dot(&diff) * n;
+        }
+    }
+    // Each judged region's translation and its information (inverse covariance). The prior
+    // of 1 m either way keeps directions the region does not constrain from mattering.
+    type Judged = (usize, Vector3<f64>, Matrix3<f64>);
+    let prior = Matrix3::identity();
+    let judged: Vec<Judged> = acc
+        .iter()
+        .enumerate()
+        .skip(1)
+        .filter(|(_, a)| a.0 >= 40 && a.1 * 10 >= a.0 * 7)
+        .filter_map(|(k, a)| {
+            let info = a.2 + prior;
+            let d = info.cholesky()?.solve(&(-a.3));
+            Some((k, d, info))
+        })
+        .collect();
+    let tau2 = Matrix3::identity() * (0.01f64 * 0.01);
+    let cov = |info: &Matrix3<f64>| info.try_inverse().unwrap_or_else(Matrix3::identity);
+    let agree = |(_, da, ia): &Judged, (_, db, ib): &Judged| -> bool {
+        let e = da - db;
+        (cov(ia) + cov(ib) + tau2)
+            .try_inverse()
+            .is_some_and(|m| (e.transpose() * m * e)[0] <= 9.0)
+    };
+    // Every region seeds a group of those agreeing with it; the largest group that passes
+    // (the most information among equals) is static.
+    let passes = |group: &[&Judged]| -> bool {
+        let info: Matrix3<f64> = group.iter().map(|x| x.2).sum();
+        let weighted: Vector3<f64> = group.iter().map(|x| x.2 * x.1).sum();
+        let Some(e) = info.cholesky().map(|c| c.solve(&weighted)) else {
+            return false;
+        };
+        let at_rest = (cov(&info) + tau2)
+            .try_inverse()
+            .is_some_and(|m| (e.transpose() * m * e)[0] <= 9.0);
+        (group.len() >= 3 || at_rest) && e.norm() <= 0.05 + 0.1 * tr.norm()
+    };
+    let info_of = |g: &[&Judged]| -> f64 { g.iter().map(|x| x.2.trace()).sum() };
+    let best = judged
+        .iter()
+        .map(|seed| judged.iter().filter(|o| agree(seed, o)).collect::<Vec<_>>())
+        .filter(|g| passes(g))
+        .max_by(|a, b| {
+            a.len()
+                .cmp(&b.len())
+                .then(info_of(a).total_cmp(&info_of(b)))
+        });
+    if let Some(group) = best {
+        for x in group {
+            out[x.0] = true;
+        }
+    }
+    out
 }
 
 /// Pixels on each side of a point that its normal is taken across. A disparity's depth noise
@@ -173,6 +363,7 @@ fn zero() -> Sums {
 
 /// The normal equations of `src` against `dst` at `t`, every `stride`-th pixel, pairs within
 /// `gate` metres (or 5 % of the depth).
+#[allow(clippy::too_many_arguments)]
 fn accumulate(
     src: &Surface,
     dst: &Surface,
@@ -180,6 +371,7 @@ fn accumulate(
     stride: usize,
     gate: f64,
     cfg: &IcpConfig,
+    (use_src, use_dst): (&[bool], &[bool]),
 ) -> Sums {
     let cam = dst.camera;
     let fb = cam.fx * cam.baseline;
@@ -192,8 +384,9 @@ fn accumulate(
         .map(|v| {
             let mut s = zero();
             for u in (0..src.width).step_by(stride) {
-                let p = src.points[v * src.width + u];
-                if p[2] == 0.0 {
+                let i = v * src.width + u;
+                let p = src.points[i];
+                if p[2] == 0.0 || !use_src[src.regions[i] as usize] {
                     continue;
                 }
                 let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
@@ -208,7 +401,7 @@ fn accumulate(
                 }
                 let j = pv as usize * w + pu as usize;
                 let (m, n) = (dst.points[j], dst.normals[j]);
-                if m[2] == 0.0 || n == [0.0; 3] {
+                if m[2] == 0.0 || n == [0.0; 3] || !use_dst[dst.regions[j] as usize] {
                     continue;
                 }
                 let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
@@ -268,7 +461,8 @@ pub fn nearest(x: f64) -> i64 {
 /// `cfg` and their mean weighted, robust squared residual.
 pub fn fit_at(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) -> (usize, f64) {
     let stride = cfg.levels.last().map_or(4, |l| l.0);
-    let tot = accumulate(src, dst, t, stride, 0.3, cfg);
+    let flags = (&background_only(src)[..], &background_only(dst)[..]);
+    let tot = accumulate(src, dst, t, stride, 0.3, cfg, flags);
     (tot.2, tot.3 / tot.2.max(1) as f64)
 }
 
@@ -277,11 +471,22 @@ pub fn fit_at(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) -> (usize,
 pub fn align(src: &Surface, dst: &Surface, init: &Iso, cfg: &IcpConfig) -> Option<IcpResult> {
     let mut t = *init;
     let mut last = (0usize, 0.0f64, 0.0f64);
+    let (mut use_src, mut use_dst) = (background_only(src), background_only(dst));
+    // Static obstacles are judged once the levels coarser than stride 4 have settled.
+    let judge_at = cfg
+        .levels
+        .iter()
+        .position(|l| l.0 <= 4)
+        .filter(|&k| k > 0 && cfg.static_obstacles);
     for (level, &(stride, iters)) in cfg.levels.iter().enumerate() {
+        if judge_at == Some(level) {
+            use_src = static_regions(src, dst, &t, cfg);
+            use_dst = static_regions(dst, src, &t.inverse(), cfg);
+        }
         for it in 0..iters {
             // Association gate, tightening as the estimate settles.
             let gate = if level == 0 && it < 3 { 1.0 } else { 0.3 };
-            let tot = accumulate(src, dst, &t, stride, gate, cfg);
+            let tot = accumulate(src, dst, &t, stride, gate, cfg, (&use_src, &use_dst));
             if tot.2 < MIN_POINTS {
                 // Too sparse at this stride: the finer levels have more points; the finest
                 // must have enough.
@@ -419,5 +624,88 @@ mod tests {
             "{n} road points with a normal between 5 and 15 m"
         );
         assert!(mean < 8.0, "mean angle to the road's normal {mean:.1}°");
+    }
+
+    /// A wall 20 m out and four boxes' faces in front of it, seen by a camera at `cam_z` on the
+    /// axis, each box's face at its own depth; with 0.1 px of disparity noise. The boxes are
+    /// the obstacle mask.
+    fn boxes_in_front_of_a_wall(faces: &[(f64, f64, f64)], cam_z: f64, seed: u64) -> Surface {
+        let (w, h) = (1242, 375);
+        let cam = StereoCamera {
+            fx: 721.5,
+            fy: 721.5,
+            cx: 609.6,
+            cy: 172.9,
+            baseline: 0.54,
+            doffs: 0.0,
+        };
+        let fb = (cam.fx * cam.baseline) as f32;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let noise = Normal::new(0.0f32, 0.1).unwrap();
+        let mut d = Disparity::new(w, h);
+        let mut mask = Mask::new(w, h);
+        for v in 0..h {
+            for u in 0..w {
+                let (rx, ry) = ((u as f64 - cam.cx) / cam.fx, (v as f64 - cam.cy) / cam.fy);
+                let mut z = 20.0 - cam_z;
+                for &(x0, x1, face_z) in faces {
+                    let zf = face_z - cam_z;
+                    let (x, y) = (rx * zf, ry * zf);
+                    if zf < z && (x0..x1).contains(&x) && (-1.0..1.0).contains(&y) {
+                        z = zf;
+                        mask.data[v * w + u] = 255;
+                    }
+                }
+                d.data[v * w + u] = fb / z as f32 + noise.sample(&mut rng);
+            }
+        }
+        surface(&d, Some(&mask), &cam, 40.0)
+    }
+
+    #[test]
+    fn obstacles_that_keep_still_join_the_fit_and_one_that_moves_does_not() {
+        // Three parked boxes and one moving 0.3 m away from the camera between the frames,
+        // the camera 1 m forward.
+        let before = [
+            (-4.0, -2.5, 8.0),
+            (-1.0, 0.5, 9.0),
+            (2.0, 3.5, 10.0),
+            (4.5, 6.0, 12.0),
+        ];
+        let mut after = before;
+        after[3].2 += 0.3;
+        let a = boxes_in_front_of_a_wall(&before, 0.0, 1);
+        let b = boxes_in_front_of_a_wall(&after, 1.0, 2);
+        assert_eq!(a.n_regions, 4);
+        // Region numbers follow the first pixel of each box in raster order: left to right.
+        let cfg = IcpConfig::default();
+        let exact = Iso::translation(0.0, 0.0, -1.0);
+        assert_eq!(
+            static_regions(&a, &b, &exact, &cfg),
+            [true, true, true, true, false]
+        );
+        // With the background fit still 4 cm short, the parked boxes all show the same
+        // error and are still the static group.
+        let short = Iso::translation(0.0, 0.0, -0.96);
+        assert_eq!(
+            static_regions(&a, &b, &short, &cfg),
+            [true, true, true, true, false]
+        );
+        // Two boxes, one parked, one moving: they disagree, and only the one that stands still
+        // under the fit is static.
+        let (two_a, two_b) = (
+            boxes_in_front_of_a_wall(&before[2..], 0.0, 3),
+            boxes_in_front_of_a_wall(&after[2..], 1.0, 4),
+        );
+        assert_eq!(
+            static_regions(&two_a, &two_b, &exact, &cfg),
+            [true, true, false]
+        );
+        // A lone box moving at 3 m/s is never static, whatever the fit.
+        let (one_a, one_b) = (
+            boxes_in_front_of_a_wall(&before[3..], 0.0, 5),
+            boxes_in_front_of_a_wall(&after[3..], 1.0, 6),
+        );
+        assert_eq!(static_regions(&one_a, &one_b, &exact, &cfg), [true, false]);
     }
 }
