@@ -360,6 +360,33 @@ fn ext(path: &Path) -> Option<String> {
         .map(|e| e.to_string_lossy().to_ascii_lowercase())
 }
 
+/// Labels the 4-connected regions of `mask` into `label`, resized to the mask (0 outside it,
+/// regions numbered from 1 in raster order of their first pixel); returns how many there are.
+pub fn label_regions(mask: &Mask, label: &mut Vec<u32>) -> u32 {
+    let (w, h) = (mask.width, mask.height);
+    label.clear();
+    label.resize(w * h, 0);
+    let mut n = 0;
+    let mut stack = Vec::new();
+    for start in 0..w * h {
+        if mask.data[start] == 0 || label[start] != 0 {
+            continue;
+        }
+        n += 1;
+        label[start] = n;
+        stack.push(start);
+        while let Some(p) = stack.pop() {
+            for q in neighbours4(p, w, h) {
+                if mask.data[q] != 0 && label[q] == 0 {
+                    label[q] = n;
+                    stack.push(q);
+                }
+            }
+        }
+    }
+    n
+}
+
 /// Square dilation by `r` pixels: every pixel with a set pixel within `r` (Chebyshev
 /// distance). A row pass with prefix sums, then a column pass.
 pub fn dilate(m: &Mask, r: usize) -> Mask {

@@ -111,7 +111,14 @@ pub fn surface_in(
             buf.resize(w * h, [0.0; 3]);
         }
     }
-    let n_regions = label_regions(exclude, w, h, &mut regions);
+    let n_regions = match exclude {
+        Some(m) => crate::disparity::label_regions(m, &mut regions) as usize,
+        None => {
+            regions.clear();
+            regions.resize(w * h, 0);
+            0
+        }
+    };
     points.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let by = ((v as f64 - cam.cy) / cam.fy) as f32;
         for (u, p) in row.iter_mut().enumerate() {
@@ -170,48 +177,6 @@ pub fn surface_in(
     }
 }
 
-/// Numbers the 4-connected pieces of `mask` from 1 into `out` (0 outside it); returns how
-/// many there are.
-fn label_regions(mask: Option<&Mask>, w: usize, h: usize, out: &mut Vec<u32>) -> usize {
-    out.clear();
-    out.resize(w * h, 0);
-    let Some(m) = mask else {
-        return 0;
-    };
-    let mut n = 0u32;
-    let mut stack = Vec::new();
-    for start in 0..w * h {
-        if m.data[start] == 0 || out[start] != 0 {
-            continue;
-        }
-        n += 1;
-        out[start] = n;
-        stack.push(start);
-        while let Some(i) = stack.pop() {
-            let (u, v) = (i % w, i / w);
-            let mut visit = |j: usize| {
-                if m.data[j] != 0 && out[j] == 0 {
-                    out[j] = n;
-                    stack.push(j);
-                }
-            };
-            if u > 0 {
-                visit(i - 1);
-            }
-            if u + 1 < w {
-                visit(i + 1);
-            }
-            if v > 0 {
-                visit(i - w);
-            }
-            if v + 1 < h {
-                visit(i + w);
-            }
-        }
-    }
-    n as usize
-}
-
 /// Which regions of `s` a fit may use: the background only.
 fn background_only(s: &Surface) -> Vec<bool> {
     let mut r = vec![false; s.n_regions + 1];
@@ -260,17 +225,9 @@ pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) ->
             if k == 0 || p[2] == 0.0 {
                 continue;
             }
-            let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            let q = r * p + tr;
-            if q.z <= 0.1 {
+            let Some((q, j)) = land(p, r, &tr, &cam, w, h) else {
                 continue;
-            }
-            let pu = nearest(cam.fx * q.x / q.z + cam.cx);
-            let pv = nearest(cam.fy * q.y / q.z + cam.cy);
-            if pu < 0 || pv < 0 || pu >= w as i64 || pv >= h as i64 {
-                continue;
-            }
-            let j = pv as usize * w + pu as usize;
+            };
             let (m, n) = (dst.points[j], dst.normals[j]);
             if m[2] == 0.0 || n == [0.0; 3] {
                 continue;
@@ -389,17 +346,9 @@ fn accumulate(
                 if p[2] == 0.0 || !use_src[src.regions[i] as usize] {
                     continue;
                 }
-                let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                let q = r * p + tr;
-                if q.z <= 0.1 {
+                let Some((q, j)) = land(p, r, &tr, &cam, w, h) else {
                     continue;
-                }
-                let pu = nearest(cam.fx * q.x / q.z + cam.cx);
-                let pv = nearest(cam.fy * q.y / q.z + cam.cy);
-                if pu < 0 || pv < 0 || pu >= w as i64 || pv >= h as i64 {
-                    continue;
-                }
-                let j = pv as usize * w + pu as usize;
+                };
                 let (m, n) = (dst.points[j], dst.normals[j]);
                 if m[2] == 0.0 || n == [0.0; 3] || !use_dst[dst.regions[j] as usize] {
                     continue;
@@ -446,6 +395,29 @@ fn accumulate(
         tot.4 += s.4;
     }
     tot
+}
+
+/// Where a point `p` of one camera lands in the other (`r`, `tr`: one camera → the other):
+/// the moved point and the pixel it projects to, or None off the image or behind it.
+#[inline(always)]
+fn land(
+    p: [f32; 3],
+    r: &nalgebra::Matrix3<f64>,
+    tr: &Vector3<f64>,
+    cam: &StereoCamera,
+    w: usize,
+    h: usize,
+) -> Option<(Vector3<f64>, usize)> {
+    let q = r * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + tr;
+    if q.z <= 0.1 {
+        return None;
+    }
+    let pu = nearest(cam.fx * q.x / q.z + cam.cx);
+    let pv = nearest(cam.fy * q.y / q.z + cam.cy);
+    if pu < 0 || pv < 0 || pu >= w as i64 || pv >= h as i64 {
+        return None;
+    }
+    Some((q, pv as usize * w + pu as usize))
 }
 
 /// `x` rounded to the nearest integer (halves up). `f64::round` is a call into libm on the
@@ -580,6 +552,18 @@ mod tests {
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
 
+    /// KITTI's left camera, 1242×375.
+    fn kitti_camera() -> StereoCamera {
+        StereoCamera {
+            fx: 721.5,
+            fy: 721.5,
+            cx: 609.6,
+            cy: 172.9,
+            baseline: 0.54,
+            doffs: 0.0,
+        }
+    }
+
     #[test]
     fn normals_of_a_noisy_road_point_up_within_8_degrees() {
         // A KITTI-like camera 1.6 m over a flat road, the disparity with 0.25 px of noise (a
@@ -587,14 +571,7 @@ mod tests {
         // spacing, and the normals ICP weighs its residuals with must still be the road's
         // (taken across 2 px they were 14° off on average, across 6 px 4.7°).
         let (w, h) = (1242, 375);
-        let cam = StereoCamera {
-            fx: 721.5,
-            fy: 721.5,
-            cx: 609.6,
-            cy: 172.9,
-            baseline: 0.54,
-            doffs: 0.0,
-        };
+        let cam = kitti_camera();
         let fb = (cam.fx * cam.baseline) as f32;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let noise = Normal::new(0.0f32, 0.25).unwrap();
@@ -631,14 +608,7 @@ mod tests {
     /// the obstacle mask.
     fn boxes_in_front_of_a_wall(faces: &[(f64, f64, f64)], cam_z: f64, seed: u64) -> Surface {
         let (w, h) = (1242, 375);
-        let cam = StereoCamera {
-            fx: 721.5,
-            fy: 721.5,
-            cx: 609.6,
-            cy: 172.9,
-            baseline: 0.54,
-            doffs: 0.0,
-        };
+        let cam = kitti_camera();
         let fb = (cam.fx * cam.baseline) as f32;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let noise = Normal::new(0.0f32, 0.1).unwrap();

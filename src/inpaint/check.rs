@@ -6,7 +6,7 @@
 use std::sync::{Arc, Mutex};
 
 use super::{check_inputs, Inpainter};
-use crate::disparity::{neighbours4, Disparity, Mask};
+use crate::disparity::{Disparity, Mask};
 use crate::error::Result;
 
 /// How often each inpainter won, over the regions seen so far.
@@ -47,26 +47,8 @@ impl RingCheck {
 
 /// 4-connected regions of the hole: a label per pixel (0 = not in the hole) and the count.
 fn regions(hole: &Mask) -> (Vec<u32>, u32) {
-    let (w, h) = (hole.width, hole.height);
-    let mut label = vec![0u32; w * h];
-    let mut n = 0;
-    let mut stack = Vec::new();
-    for start in 0..w * h {
-        if hole.data[start] == 0 || label[start] != 0 {
-            continue;
-        }
-        n += 1;
-        label[start] = n;
-        stack.push(start);
-        while let Some(p) = stack.pop() {
-            for q in neighbours4(p, w, h) {
-                if hole.data[q] != 0 && label[q] == 0 {
-                    label[q] = n;
-                    stack.push(q);
-                }
-            }
-        }
-    }
+    let mut label = Vec::new();
+    let n = crate::disparity::label_regions(hole, &mut label);
     (label, n)
 }
 
