@@ -41,7 +41,7 @@ pub struct IcpConfig {
     /// people) join the fit once the coarse levels have settled. Down a street the forward
     /// motion is pinned only by surfaces facing the camera, and the backs of parked cars are
     /// most of those: with them the synth val split's error per step fell from 0.41 % to
-    /// 0.1 % (RESULTS.md).
+    /// 0.30 % (RESULTS.md).
     pub static_obstacles: bool,
 }
 
@@ -191,11 +191,11 @@ fn background_only(s: &Surface) -> Vec<bool> {
 /// that best explains its point-to-plane residuals, with that estimate's covariance from the
 /// depth noise. A static region's translation is `t`'s own error, the same for every static
 /// region; something that moves adds its own displacement. So the regions are judged
-/// together: the largest group whose translations agree (within 3 σ and 1 cm) is static when
-/// it has three regions or more, or when its translation is consistent with none; and its
-/// translation must stay under 5 cm plus a tenth of the step either way, so that traffic
-/// moving together is never taken for scenery. Cars parked along the street are the usual
-/// group; a lone walker can join only if it hardly moves.
+/// together: the largest group whose translations agree with its mean (within 3 σ and 1 cm)
+/// is static when three of its regions pin some direction to 3 cm, or when its translation
+/// is consistent with none; and its translation must stay under 5 cm plus a tenth of the
+/// step either way, so that traffic moving together is never taken for scenery. Cars parked
+/// along the street are the usual group; a lone walker can join only if it hardly moves.
 pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) -> Vec<bool> {
     let mut out = background_only(src);
     if src.n_regions == 0 {
@@ -272,22 +272,47 @@ pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) ->
     };
     // Every region seeds a group of those agreeing with it; the largest group that passes
     // (the most information among equals) is static.
-    let passes = |group: &[&Judged]| -> bool {
+    // A group's translation: the information-weighted mean of its members'.
+    let mean = |group: &[&Judged]| -> Option<(Vector3<f64>, Matrix3<f64>)> {
         let info: Matrix3<f64> = group.iter().map(|x| x.2).sum();
         let weighted: Vector3<f64> = group.iter().map(|x| x.2 * x.1).sum();
-        let Some(e) = info.cholesky().map(|c| c.solve(&weighted)) else {
+        Some((info.cholesky()?.solve(&weighted), info))
+    };
+    let near = |d: &Vector3<f64>, c: &Matrix3<f64>, e: &Vector3<f64>| -> bool {
+        let x = d - e;
+        (c + tau2)
+            .try_inverse()
+            .is_some_and(|m| (x.transpose() * m * x)[0] <= 9.0)
+    };
+    // The regions agreeing with a seed, then only those agreeing with the group's mean: a
+    // seed that constrains little agrees with regions that disagree with each other.
+    let group_of = |seed: &Judged| -> Vec<&Judged> {
+        let mut g: Vec<&Judged> = judged.iter().filter(|o| agree(seed, o)).collect();
+        for _ in 0..2 {
+            let Some((e, _)) = mean(&g) else {
+                return Vec::new();
+            };
+            g.retain(|o| near(&o.1, &cov(&o.2), &e));
+        }
+        g
+    };
+    let passes = |group: &[&Judged]| -> bool {
+        let Some((e, info)) = mean(group) else {
             return false;
         };
-        let at_rest = (cov(&info) + tau2)
-            .try_inverse()
-            .is_some_and(|m| (e.transpose() * m * e)[0] <= 9.0);
-        (group.len() >= 3 || at_rest) && e.norm() <= 0.05 + 0.1 * tr.norm()
+        let at_rest = near(&Vector3::zeros(), &cov(&info), &e);
+        // Only regions that pin some direction to 3 cm count towards a group of three.
+        let pinning = group
+            .iter()
+            .filter(|x| cov(&x.2).diagonal().min() <= 0.03 * 0.03)
+            .count();
+        (pinning >= 3 || at_rest) && e.norm() <= 0.05 + 0.1 * tr.norm()
     };
     let info_of = |g: &[&Judged]| -> f64 { g.iter().map(|x| x.2.trace()).sum() };
     let best = judged
         .iter()
-        .map(|seed| judged.iter().filter(|o| agree(seed, o)).collect::<Vec<_>>())
-        .filter(|g| passes(g))
+        .map(group_of)
+        .filter(|g| !g.is_empty() && passes(g))
         .max_by(|a, b| {
             a.len()
                 .cmp(&b.len())
@@ -508,6 +533,12 @@ const STARTS: [f64; 7] = [0.0, 0.5, 1.0, 1.5, 2.0, 3.0, -1.0];
 /// road from view and with it its hardest points, so its mean cost drops while it matches
 /// fewer points (14 % fewer, in one val scene).
 pub fn align_from_rest(src: &Surface, dst: &Surface, cfg: &IcpConfig) -> Option<IcpResult> {
+    // Obstacles are judged against a fit that may have settled metres off here, and a
+    // group of them agreeing there can carry the fit further off: background only.
+    let cfg = &IcpConfig {
+        static_obstacles: false,
+        ..cfg.clone()
+    };
     let fits: Vec<IcpResult> = STARTS
         .iter()
         .filter_map(|&z| align(src, dst, &Iso::translation(0.0, 0.0, z), cfg))
