@@ -381,7 +381,8 @@ fn accumulate(
                 let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
                 let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
                 let diff = q - m;
-                if diff.norm() > f64::max(gate, 0.05 * q.z) {
+                let reach = f64::max(gate, 0.05 * q.z);
+                if diff.norm_squared() > reach * reach {
                     continue;
                 }
                 let res = n.dot(&diff);
