@@ -274,8 +274,9 @@ fn val_street(frames: usize) -> Sequence {
     .unwrap()
 }
 
-/// Frame `i`'s surface for ICP, its obstacles (dilated by 3 px) left out.
-fn obstacle_free_surface(
+/// Frame `i`'s surface for ICP, its obstacles (dilated by 3 px) as regions, which ICP uses
+/// only where it finds them static.
+fn icp_surface(
     seq: &Sequence,
     i: usize,
     cfg: &depthfill::fusion::icp::IcpConfig,
@@ -291,7 +292,7 @@ fn icp_from_rest_does_not_lock_onto_repeated_structure() {
     // fewer matched points and a lower mean cost, and the chain ran away from there.
     use depthfill::fusion::icp;
     let (seq, cfg) = (val_street(2), icp::IcpConfig::default());
-    let surf = |i: usize| obstacle_free_surface(&seq, i, &cfg);
+    let surf = |i: usize| icp_surface(&seq, i, &cfg);
     let truth = seq.camera_in_map(0).inverse() * seq.camera_in_map(1);
     let fit = icp::align_from_rest(&surf(1), &surf(0), &cfg).unwrap();
     let err = (truth.inverse() * fit.transform).translation.vector.norm();
@@ -441,12 +442,53 @@ fn peak_memory_with_fusion_does_not_grow_with_log_length() {
 }
 
 #[test]
-fn symmetric_icp_is_its_own_inverse_and_cancels_one_directions_bias() {
-    // Val scene 1000001, steps 4 and 5, started from the true previous step: the fit one way
-    // is 0.4 % and 1.3 % off the step, both ways 0.4 % and 0.6 %.
+fn parked_cars_that_stand_still_pin_the_forward_motion_the_background_leaves_loose() {
+    // Val scene 1000001 has a parking strip with cars along it. The steps are chained as the
+    // fusion stage chains them, each fitted both ways from the one before, once on the
+    // background alone and once with the obstacle regions ICP finds static.
     use depthfill::fusion::icp;
-    let (seq, cfg) = (val_street(6), icp::IcpConfig::default());
-    let surf = |i: usize| obstacle_free_surface(&seq, i, &cfg);
+    const N: usize = 16;
+    let seq = val_street(N);
+    let with = icp::IcpConfig::default();
+    let without = icp::IcpConfig {
+        static_obstacles: false,
+        ..with.clone()
+    };
+    let surfaces: Vec<_> = (0..N).map(|i| icp_surface(&seq, i, &with)).collect();
+    let step = |i: usize| seq.camera_in_map(i - 1).inverse() * seq.camera_in_map(i);
+    let mean_error = |cfg: &icp::IcpConfig| {
+        let (mut prev, mut sum) = (step(1), 0.0);
+        for i in 2..N {
+            let fit = icp::align_symmetric(&surfaces[i], &surfaces[i - 1], &prev, cfg).unwrap();
+            let truth = step(i);
+            sum += (truth.inverse() * fit.transform).translation.vector.norm()
+                / truth.translation.vector.norm();
+            prev = fit.transform;
+        }
+        sum / (N - 2) as f64
+    };
+    let (e_with, e_without) = (mean_error(&with), mean_error(&without));
+    // Measured: 0.20 % with, 0.39 % without.
+    assert!(
+        e_with < 0.7 * e_without,
+        "mean error per step: {:.3} % with static obstacles, {:.3} % without",
+        100.0 * e_with,
+        100.0 * e_without
+    );
+}
+
+#[test]
+fn symmetric_icp_is_its_own_inverse_and_cancels_one_directions_bias() {
+    // Val scene 1000001, steps 4 and 5, started from the true previous step, on the
+    // background alone: the fit one way is 0.4 % and 1.3 % off the step, both ways 0.4 % and
+    // 0.6 %.
+    use depthfill::fusion::icp;
+    let cfg = icp::IcpConfig {
+        static_obstacles: false,
+        ..icp::IcpConfig::default()
+    };
+    let seq = val_street(6);
+    let surf = |i: usize| icp_surface(&seq, i, &cfg);
     let step = |i: usize| seq.camera_in_map(i - 1).inverse() * seq.camera_in_map(i);
     let (mut one_way, mut both_ways) = (0.0, 0.0);
     for i in [4, 5] {
