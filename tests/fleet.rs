@@ -731,29 +731,26 @@ fn processes_with(needle: &str) -> Vec<(u32, u32)> {
         {
             continue;
         }
-        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
-        // pid (comm) state ppid ...
-        let ppid = stat
-            .rsplit_once(')')
-            .and_then(|(_, rest)| rest.split_whitespace().nth(1))
-            .and_then(|p| p.parse().ok())
-            .unwrap_or(0);
+        let ppid = stat_field(pid, 1).and_then(|p| p.parse().ok()).unwrap_or(0);
         out.push((pid, ppid));
     }
     out
+}
+
+/// Field `k` of `/proc/PID/stat` after the command name (0: state, 1: parent pid), None once
+/// the process is gone.
+fn stat_field(pid: u32, k: usize) -> Option<String> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // pid (comm) state ppid ...; comm may hold spaces and parentheses.
+    let (_, rest) = stat.rsplit_once(')')?;
+    rest.split_whitespace().nth(k).map(str::to_owned)
 }
 
 /// Whether a process has stopped (state `T`), waiting up to a second for a signal to land;
 /// false if it has exited.
 fn stopped(pid: u32) -> bool {
     for _ in 0..200 {
-        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
-            return false;
-        };
-        match stat
-            .rsplit_once(')')
-            .and_then(|(_, r)| r.split_whitespace().next())
-        {
+        match stat_field(pid, 0).as_deref() {
             Some("T") | Some("t") => return true,
             Some("Z") | Some("X") | None => return false,
             _ => std::thread::sleep(Duration::from_millis(5)),

@@ -1,7 +1,8 @@
 //! Ego-motion between two disparity frames: robust point-to-plane ICP with projective data
 //! association (each point is looked up at the pixel it projects to), coarse to fine, on
-//! measured pixels outside the obstacles. Sums are taken per row and added in row order, so
-//! the result does not depend on the thread count.
+//! measured pixels outside the obstacles and in the obstacle regions it finds static. Sums
+//! are taken per row and added in row order, so the result does not depend on the thread
+//! count.
 
 use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
 use rayon::prelude::*;
@@ -237,19 +238,21 @@ pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) ->
             let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
             let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
             let diff = q - m;
-            if diff.norm() > f64::max(0.3, 0.05 * q.z) {
+            if !paired(&diff, 0.3, q.z) {
                 continue;
             }
-            let sigma = 0.01 + q.z * q.z / fb * cfg.sigma_px as f64;
+            let sigma = depth_sigma(q.z, fb, cfg);
             let wgt = 1.0 / (sigma * sigma);
             a.1 += 1;
             a.2 += wgt * n * n.transpose();
             a.3 += wgt * n.dot(&diff) * n;
         }
     }
-    // Each judged region's translation and its information (inverse covariance). The prior
-    // of 1 m either way keeps directions the region does not constrain from mattering.
-    type Judged = (usize, Vector3<f64>, Matrix3<f64>);
+    // Each judged region's translation, its information (inverse covariance) and covariance.
+    // The prior of 1 m either way keeps directions the region does not constrain from
+    // mattering.
+    type Judged = (usize, Vector3<f64>, Matrix3<f64>, Matrix3<f64>);
+    let cov = |info: &Matrix3<f64>| info.try_inverse().unwrap_or_else(Matrix3::identity);
     let prior = Matrix3::identity();
     let judged: Vec<Judged> = acc
         .iter()
@@ -259,19 +262,16 @@ pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) ->
         .filter_map(|(k, a)| {
             let info = a.2 + prior;
             let d = info.cholesky()?.solve(&(-a.3));
-            Some((k, d, info))
+            Some((k, d, info, cov(&info)))
         })
         .collect();
     let tau2 = Matrix3::identity() * (0.01f64 * 0.01);
-    let cov = |info: &Matrix3<f64>| info.try_inverse().unwrap_or_else(Matrix3::identity);
-    let agree = |(_, da, ia): &Judged, (_, db, ib): &Judged| -> bool {
+    let agree = |(_, da, _, ca): &Judged, (_, db, _, cb): &Judged| -> bool {
         let e = da - db;
-        (cov(ia) + cov(ib) + tau2)
+        (ca + cb + tau2)
             .try_inverse()
             .is_some_and(|m| (e.transpose() * m * e)[0] <= 9.0)
     };
-    // Every region seeds a group of those agreeing with it; the largest group that passes
-    // (the most information among equals) is static.
     // A group's translation: the information-weighted mean of its members'.
     let mean = |group: &[&Judged]| -> Option<(Vector3<f64>, Matrix3<f64>)> {
         let info: Matrix3<f64> = group.iter().map(|x| x.2).sum();
@@ -292,7 +292,7 @@ pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) ->
             let Some((e, _)) = mean(&g) else {
                 return Vec::new();
             };
-            g.retain(|o| near(&o.1, &cov(&o.2), &e));
+            g.retain(|o| near(&o.1, &o.3, &e));
         }
         g
     };
@@ -304,11 +304,13 @@ pub fn static_regions(src: &Surface, dst: &Surface, t: &Iso, cfg: &IcpConfig) ->
         // Only regions that pin some direction to 3 cm count towards a group of three.
         let pinning = group
             .iter()
-            .filter(|x| cov(&x.2).diagonal().min() <= 0.03 * 0.03)
+            .filter(|x| x.3.diagonal().min() <= 0.03 * 0.03)
             .count();
         (pinning >= 3 || at_rest) && e.norm() <= 0.05 + 0.1 * tr.norm()
     };
     let info_of = |g: &[&Judged]| -> f64 { g.iter().map(|x| x.2.trace()).sum() };
+    // Every region seeds a group; the largest group that passes (the most information among
+    // equals) is static.
     let best = judged
         .iter()
         .map(group_of)
@@ -381,13 +383,11 @@ fn accumulate(
                 let m = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64);
                 let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
                 let diff = q - m;
-                let reach = f64::max(gate, 0.05 * q.z);
-                if diff.norm_squared() > reach * reach {
+                if !paired(&diff, gate, q.z) {
                     continue;
                 }
                 let res = n.dot(&diff);
-                // Depth noise of a disparity measurement grows with z².
-                let sigma = 0.01 + q.z * q.z / fb * cfg.sigma_px as f64;
+                let sigma = depth_sigma(q.z, fb, cfg);
                 let e = res / sigma;
                 let huber = if e.abs() <= 1.5 { 1.0 } else { 1.5 / e.abs() };
                 let wgt = huber / (sigma * sigma);
@@ -423,12 +423,27 @@ fn accumulate(
     tot
 }
 
+/// Whether a point and the one it was associated with, `diff` apart at depth `z`, are a
+/// pair: within `gate` metres or 5 % of the depth.
+#[inline(always)]
+fn paired(diff: &Vector3<f64>, gate: f64, z: f64) -> bool {
+    let reach = f64::max(gate, 0.05 * z);
+    diff.norm_squared() <= reach * reach
+}
+
+/// The depth noise of a point at `z` (`fb`: focal length × baseline), m: a disparity
+/// measurement's noise grows with z².
+#[inline(always)]
+fn depth_sigma(z: f64, fb: f64, cfg: &IcpConfig) -> f64 {
+    0.01 + z * z / fb * cfg.sigma_px as f64
+}
+
 /// Where a point `p` of one camera lands in the other (`r`, `tr`: one camera → the other):
 /// the moved point and the pixel it projects to, or None off the image or behind it.
 #[inline(always)]
 fn land(
     p: [f32; 3],
-    r: &nalgebra::Matrix3<f64>,
+    r: &Matrix3<f64>,
     tr: &Vector3<f64>,
     cam: &StereoCamera,
     w: usize,
@@ -679,7 +694,8 @@ mod tests {
         let a = boxes_in_front_of_a_wall(&before, 0.0, 1);
         let b = boxes_in_front_of_a_wall(&after, 1.0, 2);
         assert_eq!(a.n_regions, 4);
-        // Region numbers follow the first pixel of each box in raster order: left to right.
+        // Regions are numbered by their first pixel in raster order: the nearer a box, the
+        // higher its top edge in the image, so nearest (here also leftmost) first.
         let cfg = IcpConfig::default();
         let exact = Iso::translation(0.0, 0.0, -1.0);
         assert_eq!(
