@@ -546,4 +546,24 @@ fn the_fusion_report_gives_icps_error_per_sequence_and_they_make_up_the_split() 
         .fold(0.0, f64::max);
     assert_eq!(worst, e.icp.translation_pct_max);
     assert!(depthfill::eval::fusion::markdown(&e).contains("| 1000001 |"));
+
+    // The hole figures split by obstacle motion make up the whole.
+    let kinds: Vec<&str> = e.by_obstacle.iter().map(|k| k.kind.as_str()).collect();
+    assert_eq!(kinds, ["moving", "standing still"]);
+    let px: u64 = e.by_obstacle.iter().map(|k| k.hole_px).sum();
+    assert_eq!(px, e.hole_px);
+    assert!(
+        e.by_obstacle.iter().all(|k| k.hole_px > 0),
+        "these streets have both moving and parked obstacles: {:?}",
+        e.by_obstacle
+    );
+    let weighted = |f: &dyn Fn(&depthfill::eval::fusion::ObstacleKind) -> f64| {
+        e.by_obstacle.iter().map(|k| f(k) * k.hole_px as f64).sum::<f64>() / px as f64
+    };
+    let with = weighted(&|k| k.fusion_then_inpainter.mae_px);
+    let alone = weighted(&|k| k.inpainter_alone.mae_px);
+    assert!((with - e.fusion_then_inpainter.mae_px).abs() < 1e-9);
+    assert!((alone - e.inpainter_alone.mae_px).abs() < 1e-9);
+    assert!((weighted(&|k| k.fused_share) - e.fused_share).abs() < 1e-9);
+    assert!((weighted(&|k| k.seen_share) - e.seen_share).abs() < 1e-9);
 }

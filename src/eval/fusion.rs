@@ -45,6 +45,20 @@ pub struct PoseError {
     pub drift10_deg: f64,
 }
 
+/// The hole figures over one kind of obstacle's pixels: what fusion does behind traffic that
+/// moves, and behind obstacles that stand still (parked cars, waiting pedestrians), whose
+/// background a forward-moving camera sees little of.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ObstacleKind {
+    pub kind: String,
+    pub hole_px: u64,
+    pub fused_share: f64,
+    pub seen_share: f64,
+    pub fusion_then_inpainter: HoleError,
+    pub inpainter_alone: HoleError,
+    pub ratio: f64,
+}
+
 /// ICP's error on one sequence: where a split's mean comes from.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct SequencePoseError {
@@ -75,6 +89,8 @@ pub struct FusionEval {
     /// The ratio if every seen pixel were filled exactly and the rest kept the errors of
     /// fusion then the inpainter: how far fusion alone can move it on these sequences.
     pub ratio_if_seen_exact: f64,
+    /// The same figures split by whether the obstacle moves (moving, then standing still).
+    pub by_obstacle: Vec<ObstacleKind>,
     /// ICP ego-motion against the exact poses, over all sequences and per sequence.
     pub icp: PoseError,
     pub icp_per_sequence: Vec<SequencePoseError>,
@@ -131,6 +147,23 @@ pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
     }
 }
 
+/// Per pixel: whether it shows an obstacle that moves in the scene (the instance ids of a
+/// synth frame name each object by class and instance).
+fn moving_pixels(seq: &Sequence, instances: &crate::disparity::Grid<u16>) -> Vec<bool> {
+    let moving: std::collections::HashSet<u16> = seq
+        .scene
+        .objects
+        .iter()
+        .filter(|o| o.is_obstacle() && o.velocity.iter().any(|v| *v != 0.0))
+        .map(|o| o.class * 1000 + o.instance % 1000)
+        .collect();
+    instances
+        .data
+        .iter()
+        .map(|id| *id != 0 && moving.contains(id))
+        .collect()
+}
+
 fn add_error(e: &mut HoleError, filled: &crate::Disparity, truth: &crate::Disparity, px: &[usize]) {
     for &i in px {
         let t = truth.data[i];
@@ -167,6 +200,17 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
     let mut icp_s = 0.0;
     let mut pose_err = PoseAcc::default();
     let (mut seen_px, mut unseen_err) = (0u64, HoleError::default());
+    let mut kinds = [
+        ObstacleKind {
+            kind: "moving".into(),
+            ..ObstacleKind::default()
+        },
+        ObstacleKind {
+            kind: "standing still".into(),
+            ..ObstacleKind::default()
+        },
+    ];
+    let (mut kind_fused, mut kind_seen) = ([0u64; 2], [0u64; 2]);
     for k in 0..cfg.scenes {
         let seq = Sequence::new(SynthConfig {
             width: cfg.width,
@@ -177,6 +221,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             ..SynthConfig::default()
         })?;
         let mut truths = Vec::new();
+        let mut movers = Vec::new();
         let mut fusion = Fusion::new(cfg.fusion.clone());
         let mut icp = Fusion::new(FusionConfig {
             window: 1,
@@ -193,6 +238,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         for i in 0..cfg.frames {
             let f = seq.frame(i);
             truths.push(f.ground_truth.clone());
+            movers.push(moving_pixels(&seq, &f.instances));
             let frame = frame_of(&seq, i, f);
             let t = Instant::now();
             icp_frames.extend(icp.push(frame.clone()));
@@ -240,6 +286,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
                 let fpx: Vec<usize> = px.iter().copied().filter(|&p| fz.data[p] > 0.0).collect();
                 add_error(&mut out.fused, fz, truth, &fpx);
             }
+            let frame_fused = frame.fused.clone();
             let mut alone = frame.clone();
             alone.fused = None;
             let with = crate::pipeline::fill_frame(inpainter, frame, false)?;
@@ -255,6 +302,22 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             add_error(&mut unseen_err, &with.filled, truth, &unseen);
             let without = crate::pipeline::fill_frame(inpainter, alone, false)?;
             add_error(&mut out.inpainter_alone, &without.filled, truth, &px);
+            for (k, kind) in kinds.iter_mut().enumerate() {
+                let kpx: Vec<usize> = px
+                    .iter()
+                    .copied()
+                    .filter(|&p| movers[i][p] == (k == 0))
+                    .collect();
+                kind.hole_px += kpx.len() as u64;
+                add_error(&mut kind.fusion_then_inpainter, &with.filled, truth, &kpx);
+                add_error(&mut kind.inpainter_alone, &without.filled, truth, &kpx);
+                if let Some(fz) = &frame_fused {
+                    kind_fused[k] += kpx.iter().filter(|&&p| fz.data[p] > 0.0).count() as u64;
+                }
+                if let Some(s) = seen_at.get(i).and_then(|s| s.as_ref()) {
+                    kind_seen[k] += kpx.iter().filter(|&&p| s.data[p] > 0.0).count() as u64;
+                }
+            }
         }
     }
     out.fused_share = out.fused.pixels as f64 / out.hole_px.max(1) as f64;
@@ -266,6 +329,16 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
     // Summed errors, both over all hole pixels: unseen_err.mae_px is not yet divided.
     out.ratio_if_seen_exact =
         unseen_err.mae_px / (out.inpainter_alone.mae_px * out.hole_px.max(1) as f64).max(1e-12);
+    for (k, mut kind) in kinds.into_iter().enumerate() {
+        let n = kind.hole_px.max(1) as f64;
+        kind.fused_share = kind_fused[k] as f64 / n;
+        kind.seen_share = kind_seen[k] as f64 / n;
+        finish(&mut kind.fusion_then_inpainter);
+        finish(&mut kind.inpainter_alone);
+        kind.ratio =
+            kind.fusion_then_inpainter.mae_px / kind.inpainter_alone.mae_px.max(1e-12);
+        out.by_obstacle.push(kind);
+    }
     out.icp = pose_err.summary();
     out.fusion_ms_per_frame = fusion_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
     out.icp_ms_per_frame = icp_s * 1e3 / (cfg.scenes * cfg.frames).max(1) as f64;
@@ -402,5 +475,21 @@ pub fn markdown(e: &FusionEval) -> String {
         e.fusion_ms_per_frame,
         e.icp_ms_per_frame
     );
-    table + &per_seq
+    let mut kinds = String::from(
+        "\n| obstacles | hole pixels | filled from other frames | seen by a neighbour | hole MAE, fusion then inpainter | inpainter alone | ratio |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    for k in &e.by_obstacle {
+        kinds += &format!(
+            "| {} | {} | {:.1} % | {:.1} % | {:.3} px | {:.3} px | {:.2}× |\n",
+            k.kind,
+            k.hole_px,
+            100.0 * k.fused_share,
+            100.0 * k.seen_share,
+            k.fusion_then_inpainter.mae_px,
+            k.inpainter_alone.mae_px,
+            k.ratio
+        );
+    }
+    table + &kinds + &per_seq
 }
