@@ -136,6 +136,59 @@ fn a_car_moving_across_a_static_scene_uncovers_background_that_is_fused_and_is_n
 }
 
 #[test]
+fn a_pixel_one_neighbour_alone_saw_takes_its_view_unless_agreement_is_required() {
+    // A parked camera before static scenery; frame 1 has a box masked out. Frame 0 sees the
+    // box's background; frame 2 has the same box masked (lone), or sees it too (both).
+    let mut seq = sequence(Motion::Straight, 0.0, 3, 5);
+    seq.scene.objects.retain(|o| !o.is_obstacle());
+    let truth: Vec<_> = (0..3).map(|i| seq.frame(i).ground_truth).collect();
+    let boxed = |f: &mut Frame| {
+        let m = f.mask.as_mut().unwrap();
+        for v in 100..160 {
+            for u in 200..280 {
+                m.data[v * m.width + u] = 255;
+            }
+        }
+    };
+    // The box's pixels that frame 0 measured (sky and speckles excepted).
+    let f0 = seq.frame(0).disparity;
+    let hole = (100..160)
+        .flat_map(|v| (200..280).map(move |u| v * 480 + u))
+        .filter(|&i| f0.data[i] > 0.0)
+        .count();
+    assert!(hole > 2000, "the box is mostly measured background ({hole} px)");
+    for (lone, require_agreement, expect_fused) in [
+        (true, false, true),
+        (true, true, false),
+        (false, true, true),
+    ] {
+        let mut fr = frames(&seq);
+        boxed(&mut fr[1]);
+        if lone {
+            boxed(&mut fr[2]);
+        }
+        let cfg = FusionConfig {
+            lone_view: !require_agreement,
+            ..window(1, PoseSource::Auto)
+        };
+        let (out, report) = fuse_all(cfg, fr);
+        let n = out[1]
+            .fused
+            .as_ref()
+            .map_or(0, |fz| fz.data.iter().filter(|v| **v > 0.0).count());
+        let what = format!("one view: {lone}, agreement required: {require_agreement}");
+        if expect_fused {
+            assert!(n * 10 > hole * 9, "{what}: {n} of {hole} px fused");
+            let (_, mae, close) = fused_error(&out[1..2], &truth);
+            assert!(mae < 0.3 && close > 0.95, "{what}: MAE {mae:.3}, {close:.3} close");
+        } else {
+            assert_eq!(n, 0, "{what}: nothing fused");
+        }
+        assert!(report.warnings.is_empty(), "{what}: {:?}", report.warnings);
+    }
+}
+
+#[test]
 fn neighbours_without_a_mask_contribute_nothing() {
     let seq = sequence(Motion::Varied, 8.0, 7, 3);
     let mut fr = frames(&seq);

@@ -115,6 +115,7 @@ pub(super) fn run_options(
         fusion: depthfill::fusion::FusionConfig {
             window: a.fusion_window as usize,
             pose_source: a.pose_source,
+            lone_view: !a.fusion_require_agreement,
             ..Default::default()
         },
         mesh: a.mesh.into(),
@@ -914,6 +915,7 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             fusion: depthfill::fusion::FusionConfig {
                 window: a.fusion_window,
                 pose_source: a.pose_source,
+                lone_view: !a.fusion_require_agreement,
                 ..Default::default()
             },
         };

@@ -337,6 +337,9 @@ struct EvalArgs {
     fusion_height: usize,
     #[arg(long, default_value_t = 10)]
     fusion_window: usize,
+    /// As `run --fusion-require-agreement`.
+    #[arg(long)]
+    fusion_require_agreement: bool,
     /// Ego-motion of the fusion runs (as `run --pose-source`).
     #[arg(long, value_enum, default_value = "auto")]
     pose_source: depthfill::pose::PoseSource,
@@ -597,6 +600,10 @@ pub(crate) struct RunArgs {
     /// frames; 0 turns fusion off.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u16).range(0..=60))]
     fusion_window: u16,
+    /// Fuse only pixels that two neighbours saw alike. By default a pixel that one neighbour
+    /// alone saw takes that view (where several saw it, two must agree).
+    #[arg(long)]
+    fusion_require_agreement: bool,
     /// Where the ego-motion for fusion comes from: `auto` (the log's /tf, else odometry,
     /// else a PoseStamped topic, else ICP), `tf`, `odom`, `icp`, or `none` (no fusion). Log
     /// poses are checked against ICP and set aside, with a warning, when they disagree.

@@ -24,8 +24,13 @@ pub struct FusionConfig {
     /// Views agree when their disparities differ by at most `tolerance_px + tolerance_rel·d`.
     pub tolerance_px: f32,
     pub tolerance_rel: f32,
-    /// Agreeing views a pixel needs (the nearest such group wins).
+    /// Agreeing views a pixel needs where several neighbours saw it (the nearest such group
+    /// wins).
     pub min_views: usize,
+    /// A pixel that one neighbour alone saw takes that view: nothing contradicts it, and
+    /// behind a parked car the frames nearest to it are often the only ones that see past it.
+    /// Off (`--fusion-require-agreement`), such pixels are left to the inpainter.
+    pub lone_view: bool,
     /// A stamp gap longer than this between consecutive frames is a time jump, ns.
     pub max_gap_ns: u64,
     /// An ICP step faster than this (m/s) is taken as ICP locked onto repeated structure, not
@@ -50,6 +55,7 @@ impl Default for FusionConfig {
             tolerance_px: 0.5,
             tolerance_rel: 0.03,
             min_views: 2,
+            lone_view: true,
             max_gap_ns: 1_000_000_000,
             // Above any road vehicle's speed.
             max_speed: 70.0,
@@ -531,6 +537,9 @@ impl Fusion {
                 .zip(cands.par_chunks_mut(views.max(1)))
                 .map(|(&n, c)| {
                     let n = n as usize;
+                    if n == 1 && cfg.lone_view {
+                        return c[0];
+                    }
                     if n < cfg.min_views {
                         return 0.0;
                     }
