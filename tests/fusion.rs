@@ -156,7 +156,10 @@ fn a_pixel_one_neighbour_alone_saw_takes_its_view_unless_agreement_is_required()
         .flat_map(|v| (200..280).map(move |u| v * 480 + u))
         .filter(|&i| f0.data[i] > 0.0)
         .count();
-    assert!(hole > 2000, "the box is mostly measured background ({hole} px)");
+    assert!(
+        hole > 2000,
+        "the box is mostly measured background ({hole} px)"
+    );
     for (lone, require_agreement, expect_fused) in [
         (true, false, true),
         (true, true, false),
@@ -180,7 +183,10 @@ fn a_pixel_one_neighbour_alone_saw_takes_its_view_unless_agreement_is_required()
         if expect_fused {
             assert!(n * 10 > hole * 9, "{what}: {n} of {hole} px fused");
             let (_, mae, close) = fused_error(&out[1..2], &truth);
-            assert!(mae < 0.3 && close > 0.95, "{what}: MAE {mae:.3}, {close:.3} close");
+            assert!(
+                mae < 0.3 && close > 0.95,
+                "{what}: MAE {mae:.3}, {close:.3} close"
+            );
         } else {
             assert_eq!(n, 0, "{what}: nothing fused");
         }
@@ -611,7 +617,11 @@ fn the_fusion_report_gives_icps_error_per_sequence_and_they_make_up_the_split() 
         e.by_obstacle
     );
     let weighted = |f: &dyn Fn(&depthfill::eval::fusion::ObstacleKind) -> f64| {
-        e.by_obstacle.iter().map(|k| f(k) * k.hole_px as f64).sum::<f64>() / px as f64
+        e.by_obstacle
+            .iter()
+            .map(|k| f(k) * k.hole_px as f64)
+            .sum::<f64>()
+            / px as f64
     };
     let with = weighted(&|k| k.fusion_then_inpainter.mae_px);
     let alone = weighted(&|k| k.inpainter_alone.mae_px);

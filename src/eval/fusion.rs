@@ -335,8 +335,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         kind.seen_share = kind_seen[k] as f64 / n;
         finish(&mut kind.fusion_then_inpainter);
         finish(&mut kind.inpainter_alone);
-        kind.ratio =
-            kind.fusion_then_inpainter.mae_px / kind.inpainter_alone.mae_px.max(1e-12);
+        kind.ratio = kind.fusion_then_inpainter.mae_px / kind.inpainter_alone.mae_px.max(1e-12);
         out.by_obstacle.push(kind);
     }
     out.icp = pose_err.summary();
