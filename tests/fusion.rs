@@ -502,13 +502,18 @@ fn peak_memory_with_fusion_does_not_grow_with_log_length() {
 
 #[test]
 fn parked_cars_that_stand_still_pin_the_forward_motion_the_background_leaves_loose() {
-    // Val scene 1000001 has a parking strip with cars along it. The steps are chained as the
-    // fusion stage chains them, each fitted both ways from the one before, once on the
-    // background alone and once with the obstacle regions ICP finds static.
+    // Val scene 1000001 has a parking strip with cars along it. Within 40 m (a matcher that
+    // measures no farther, say) its background leaves the forward motion loose; the far
+    // end of the street would pin it too. The steps are chained as the fusion stage chains
+    // them, each fitted both ways from the one before, once on the background alone and once
+    // with the obstacle regions ICP finds static.
     use depthfill::fusion::icp;
     const N: usize = 16;
     let seq = val_street(N);
-    let with = icp::IcpConfig::default();
+    let with = icp::IcpConfig {
+        max_depth: 40.0,
+        ..icp::IcpConfig::default()
+    };
     let without = icp::IcpConfig {
         static_obstacles: false,
         ..with.clone()

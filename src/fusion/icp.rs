@@ -27,7 +27,10 @@ pub struct Surface {
 
 #[derive(Clone, Debug)]
 pub struct IcpConfig {
-    /// Points farther than this are left out (their disparity carries little depth).
+    /// Points farther than this are left out: at 150 m a 0.25 px disparity error is about
+    /// 15 m of depth (KITTI's rig), so they would carry no weight. Far points are what pins
+    /// the forward motion on a wide street; cut at 40 m instead, the synth val split's error
+    /// per step was 0.86 % against 0.75 %, and its worst rotation 0.18° against 0.095°.
     pub max_depth: f32,
     /// Disparity noise assumed for the weights, px.
     pub sigma_px: f32,
@@ -59,7 +62,7 @@ impl IcpConfig {
 impl Default for IcpConfig {
     fn default() -> Self {
         IcpConfig {
-            max_depth: 40.0,
+            max_depth: 150.0,
             sigma_px: 0.25,
             levels: vec![(16, 4), (8, 4), (4, 3), (2, 3), (1, 2)],
             static_obstacles: true,
