@@ -422,3 +422,42 @@ fn the_output_log_can_use_lz4_or_no_chunk_compression_and_stays_readable() {
         assert_eq!(clouds.len(), 3, "{flag}: one cloud per frame");
     }
 }
+
+/// `--mask-grow N` grows every obstacle mask by N px before anything is filled: the ring it
+/// adds was measured and is now generated, and the rest of the frame is as it was.
+#[test]
+fn mask_grow_turns_a_ring_of_measured_pixels_around_each_obstacle_into_filled_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = small_street(dir.path(), 3);
+    let sources = |grow: &str| -> (u64, u64) {
+        let summary = dir.path().join(format!("grow{grow}.json"));
+        run_ok(
+            row_fill_run(&log, &dir.path().join(format!("grow{grow}.mcap")))
+                .args(["--no-rerun", "--fusion-window", "0", "--mask-grow", grow])
+                .arg("--summary-json")
+                .arg(&summary),
+        );
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+        let n = |k: &str| s["sources"][k].as_u64().unwrap();
+        (n("measured"), n("generated"))
+    };
+    let (measured0, generated0) = sources("0");
+    let (measured2, generated2) = sources("2");
+    assert!(generated0 > 0, "the street has obstacles to fill");
+    assert!(
+        generated2 > generated0 && measured2 < measured0,
+        "grown by 2 px: {measured2} measured, {generated2} generated; \
+         as recorded: {measured0}, {generated0}"
+    );
+    // Every pixel that stops being measured is filled instead (plus unmeasured ones the ring
+    // takes in).
+    assert!(generated2 - generated0 >= measured0 - measured2);
+    let refused = bin()
+        .arg("run")
+        .arg(&log)
+        .args(["--mask-grow", "65", "--no-rerun"])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success(), "a grow beyond 64 px is refused");
+}

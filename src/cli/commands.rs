@@ -107,6 +107,7 @@ pub(super) fn run_options(
             calib: load_calib(&a.common.calib)?,
             png_scale: PngScale::from(a.common.png_scale),
             mask_labels: a.common.mask_labels.clone(),
+            mask_grow: a.common.mask_grow as usize,
             read_poses: a.pose_source != PoseSource::None && a.pose_source != PoseSource::Icp,
         },
         inpainter: a.common.inpainter.build()?,
@@ -488,7 +489,10 @@ pub(super) fn cmd_inpaint(a: InpaintArgs) -> Result<ExitCode> {
         &[("--out", Some(&a.out)), ("--ply", a.ply.as_deref())],
     )?;
     let d = disparity::read_disparity(&a.disparity, PngScale::from(a.common.png_scale))?;
-    let mask = disparity::read_mask(&a.mask, &a.common.mask_labels)?;
+    let mask = disparity::dilate(
+        &disparity::read_mask(&a.mask, &a.common.mask_labels)?,
+        a.common.mask_grow as usize,
+    );
     if !mask.same_size(&d) {
         bail!(
             "{}: mask is {}×{}, disparity {} is {}×{}",

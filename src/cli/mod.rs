@@ -526,6 +526,13 @@ struct CommonArgs {
     /// Label ids that form the mask in 16-bit instance/label images (default: any non-zero).
     #[arg(long, value_delimiter = ',')]
     mask_labels: Vec<u16>,
+    /// Grow each obstacle mask by this many pixels before it is filled. A mask that falls
+    /// short of its obstacle's outline leaves the obstacle's rim on the hole's edge, and every
+    /// fill meets the edge, so it takes on the obstacle: on synth streets masks 2 px short
+    /// raised the GAN's hole MAE 6-fold. Grow by what the masks fall short, plus what the
+    /// matcher fattens outlines by.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=64))]
+    mask_grow: u16,
     /// Calibration file (Cityscapes JSON, KITTI calib_cam_to_cam.txt, Middlebury calib.txt,
     /// ROS camera_info YAML); overrides calibration in the log.
     #[arg(long)]

@@ -42,6 +42,9 @@ pub struct AssemblerConfig {
     pub png_scale: PngScale,
     /// Instance/label ids that form the mask (empty = any non-zero).
     pub mask_labels: Vec<u16>,
+    /// Pixels each mask is grown by (`--mask-grow`): masks that fall short of their
+    /// obstacles' outlines leave the rim to be fused and blended onto.
+    pub mask_grow: usize,
     /// Match image pairs even when the log has a disparity topic.
     pub stereo: bool,
     /// Take the images as rectified whatever their CameraInfo's D and R say.
@@ -59,6 +62,7 @@ impl Default for AssemblerConfig {
             calib: None,
             png_scale: PngScale::Kitti,
             mask_labels: Vec::new(),
+            mask_grow: 0,
             stereo: false,
             assume_rectified: false,
             read_poses: true,
@@ -745,6 +749,10 @@ impl Assembler {
             SkipReason::UndecodableMask,
             |img| img.to_mask(labels),
         )?;
+        let mask = match self.cfg.mask_grow {
+            0 => mask,
+            r => crate::disparity::dilate(&mask, r),
+        };
         // The closest waiting disparity takes it, also from a farther mask it was given
         // earlier (which goes back to the buffer).
         let tol = self.cfg.stamp_tolerance_ns;
