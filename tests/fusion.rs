@@ -153,7 +153,7 @@ fn a_pixel_one_neighbour_alone_saw_takes_its_view_unless_agreement_is_required()
     // The box's pixels that frame 0 measured (sky and speckles excepted).
     let f0 = seq.frame(0).disparity;
     let hole = (100..160)
-        .flat_map(|v| (200..280).map(move |u| v * 480 + u))
+        .flat_map(|v| (200..280).map(move |u| v * f0.width + u))
         .filter(|&i| f0.data[i] > 0.0)
         .count();
     assert!(

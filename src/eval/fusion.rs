@@ -147,20 +147,14 @@ pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
     }
 }
 
-/// Per pixel: whether it shows an obstacle that moves in the scene (the instance ids of a
-/// synth frame name each object by class and instance).
-fn moving_pixels(seq: &Sequence, instances: &crate::disparity::Grid<u16>) -> Vec<bool> {
-    let moving: std::collections::HashSet<u16> = seq
-        .scene
+/// The instance ids (as a synth frame names each object: class·1000 + instance) of the
+/// scene's obstacles that move.
+fn moving_ids(seq: &Sequence) -> std::collections::HashSet<u16> {
+    seq.scene
         .objects
         .iter()
         .filter(|o| o.is_obstacle() && o.velocity.iter().any(|v| *v != 0.0))
         .map(|o| o.class * 1000 + o.instance % 1000)
-        .collect();
-    instances
-        .data
-        .iter()
-        .map(|id| *id != 0 && moving.contains(id))
         .collect()
 }
 
@@ -210,6 +204,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             ..ObstacleKind::default()
         },
     ];
+    // Pixels fused and pixels some neighbour saw, per kind.
     let (mut kind_fused, mut kind_seen) = ([0u64; 2], [0u64; 2]);
     for k in 0..cfg.scenes {
         let seq = Sequence::new(SynthConfig {
@@ -221,7 +216,8 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             ..SynthConfig::default()
         })?;
         let mut truths = Vec::new();
-        let mut movers = Vec::new();
+        let moving = moving_ids(&seq);
+        let mut movers: Vec<Vec<bool>> = Vec::new();
         let mut fusion = Fusion::new(cfg.fusion.clone());
         let mut icp = Fusion::new(FusionConfig {
             window: 1,
@@ -238,7 +234,13 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         for i in 0..cfg.frames {
             let f = seq.frame(i);
             truths.push(f.ground_truth.clone());
-            movers.push(moving_pixels(&seq, &f.instances));
+            movers.push(
+                f.instances
+                    .data
+                    .iter()
+                    .map(|id| *id != 0 && moving.contains(id))
+                    .collect(),
+            );
             let frame = frame_of(&seq, i, f);
             let t = Instant::now();
             icp_frames.extend(icp.push(frame.clone()));
@@ -286,12 +288,12 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
                 let fpx: Vec<usize> = px.iter().copied().filter(|&p| fz.data[p] > 0.0).collect();
                 add_error(&mut out.fused, fz, truth, &fpx);
             }
-            let frame_fused = frame.fused.clone();
             let mut alone = frame.clone();
             alone.fused = None;
             let with = crate::pipeline::fill_frame(inpainter, frame, false)?;
             add_error(&mut out.fusion_then_inpainter, &with.filled, truth, &px);
-            let unseen: Vec<usize> = match seen_at.get(i).and_then(|s| s.as_ref()) {
+            let seen = seen_at.get(i).and_then(|s| s.as_deref());
+            let unseen: Vec<usize> = match seen {
                 Some(s) => {
                     let u: Vec<usize> = px.iter().copied().filter(|&p| s.data[p] <= 0.0).collect();
                     seen_px += (px.len() - u.len()) as u64;
@@ -311,10 +313,8 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
                 kind.hole_px += kpx.len() as u64;
                 add_error(&mut kind.fusion_then_inpainter, &with.filled, truth, &kpx);
                 add_error(&mut kind.inpainter_alone, &without.filled, truth, &kpx);
-                if let Some(fz) = &frame_fused {
-                    kind_fused[k] += kpx.iter().filter(|&&p| fz.data[p] > 0.0).count() as u64;
-                }
-                if let Some(s) = seen_at.get(i).and_then(|s| s.as_ref()) {
+                kind_fused[k] += kpx.iter().filter(|&&p| with.fused_px.data[p] != 0).count() as u64;
+                if let Some(s) = seen {
                     kind_seen[k] += kpx.iter().filter(|&&p| s.data[p] > 0.0).count() as u64;
                 }
             }
