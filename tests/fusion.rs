@@ -195,6 +195,62 @@ fn a_pixel_one_neighbour_alone_saw_takes_its_view_unless_agreement_is_required()
 }
 
 #[test]
+fn an_outline_the_matcher_fattened_is_never_fused_and_background_beside_an_obstacle_is() {
+    // A parked camera before static scenery. In frame 0 a box (disparity 60) stands at
+    // columns 200..240 and is masked; the matcher fattened it 3 px onto the background to its
+    // right in the upper rows, not in the lower ones. In frame 1 the box has moved right to
+    // 220..260, so frame 0 saw the background of frame 1's columns 240..260.
+    let mut seq = sequence(Motion::Straight, 0.0, 2, 5);
+    seq.scene.objects.retain(|o| !o.is_obstacle());
+    let truth: Vec<_> = (0..2).map(|i| seq.frame(i).ground_truth).collect();
+    let mut fr = frames(&seq);
+    let measured0 = fr[0].disparity.clone();
+    let w = fr[0].disparity.width;
+    let (rows, upper) = (100..160, 100..130);
+    let place = |f: &mut Frame, cols: std::ops::Range<usize>, fattened: usize| {
+        for v in rows.clone() {
+            for u in cols.start..cols.end + fattened * upper.contains(&v) as usize {
+                f.disparity.data[v * w + u] = 60.0;
+                if u < cols.end {
+                    f.mask.as_mut().unwrap().data[v * w + u] = 255;
+                }
+            }
+        }
+    };
+    place(&mut fr[0], 200..240, 3);
+    place(&mut fr[1], 220..260, 0);
+    let (out, report) = fuse_all(window(1, PoseSource::Auto), fr);
+    assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+    let fz = out[1].fused.as_ref().expect("frame 1 has a hole");
+    let (mut beside, mut measured_beside) = (0, 0);
+    for v in rows.clone() {
+        for u in 220..260 {
+            let (i, d) = (v * w + u, fz.data[v * w + u]);
+            let t = truth[1].data[i];
+            if d > 0.0 {
+                assert!(
+                    (d - t).abs() <= 0.5 + 0.03 * t,
+                    "({u}, {v}) fused {d}, truth {t}: an obstacle's disparity was fused"
+                );
+            }
+            // The three columns next to frame 0's box, in the rows it was not fattened in.
+            if !upper.contains(&v) && (240..243).contains(&u) && measured0.data[i] > 0.0 {
+                measured_beside += 1;
+                beside += (d > 0.0) as usize;
+            }
+        }
+    }
+    assert!(
+        measured_beside > 50,
+        "{measured_beside} background pixels beside the box"
+    );
+    assert!(
+        beside * 10 >= measured_beside * 9,
+        "{beside} of the {measured_beside} background pixels beside frame 0's box fused"
+    );
+}
+
+#[test]
 fn neighbours_without_a_mask_contribute_nothing() {
     let seq = sequence(Motion::Varied, 8.0, 7, 3);
     let mut fr = frames(&seq);
@@ -588,6 +644,7 @@ fn the_fusion_report_gives_icps_error_per_sequence_and_they_make_up_the_split() 
         frames: 5,
         width: 320,
         height: 160,
+        input: depthfill::synth::SynthInput::Noise,
         fusion: FusionConfig::default(),
     };
     let e = evaluate(&cfg, &depthfill::inpaint::classical::RowBackground).unwrap();
@@ -633,5 +690,14 @@ fn the_fusion_report_gives_icps_error_per_sequence_and_they_make_up_the_split() 
     assert!((with - e.fusion_then_inpainter.mae_px).abs() < 1e-9);
     assert!((alone - e.inpainter_alone.mae_px).abs() < 1e-9);
     assert!((weighted(&|k| k.fused_share) - e.fused_share).abs() < 1e-9);
-    assert!((weighted(&|k| k.seen_share) - e.seen_share).abs() < 1e-9);
+    assert!((weighted(&|k| k.truly_seen_share) - e.truly_seen_share).abs() < 1e-9);
+    // The visibility truth bounds what fusion got right: a pixel fused within tolerance of
+    // its background was seen by some frame (the slack is the splat's rounding).
+    assert!(
+        e.truly_seen_share >= e.fused_share * e.fused.within_tolerance - 0.02,
+        "truly seen {:.3}, fused {:.3} ({:.3} within tolerance)",
+        e.truly_seen_share,
+        e.fused_share,
+        e.fused.within_tolerance
+    );
 }

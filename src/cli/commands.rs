@@ -916,6 +916,7 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
             frames: a.fusion_frames,
             width: a.fusion_width,
             height: a.fusion_height,
+            input: a.fusion_input.into(),
             fusion: depthfill::fusion::FusionConfig {
                 window: a.fusion_window,
                 pose_source: a.pose_source,

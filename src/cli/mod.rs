@@ -338,6 +338,10 @@ struct EvalArgs {
     fusion_height: usize,
     #[arg(long, default_value_t = 10)]
     fusion_window: usize,
+    /// Input disparity of the fusion sequences (as --synth-input); `matcher` fattens the
+    /// obstacles' outlines as a real matcher does.
+    #[arg(long, value_enum, default_value = "noise")]
+    fusion_input: SynthInputArg,
     /// As `run --fusion-require-agreement`.
     #[arg(long)]
     fusion_require_agreement: bool,

@@ -9,7 +9,7 @@ use crate::frame::Frame;
 use crate::fusion::{Fusion, FusionConfig};
 use crate::inpaint::Inpainter;
 use crate::pose::{self, Iso, PoseSample, PoseSource, SampleKind};
-use crate::synth::{self, Motion, Sequence, Split, SynthConfig};
+use crate::synth::{self, Motion, Sequence, Split, SynthConfig, SynthInput};
 
 #[derive(Clone, Debug)]
 pub struct FusionEvalConfig {
@@ -18,6 +18,9 @@ pub struct FusionEvalConfig {
     pub frames: usize,
     pub width: usize,
     pub height: usize,
+    /// The frames' input disparity: drawn noise, or our matcher on the rendered pair (which
+    /// fattens obstacles' outlines onto the background beside them, as a real matcher does).
+    pub input: SynthInput,
     pub fusion: FusionConfig,
 }
 
@@ -53,7 +56,7 @@ pub struct ObstacleKind {
     pub kind: String,
     pub hole_px: u64,
     pub fused_share: f64,
-    pub seen_share: f64,
+    pub truly_seen_share: f64,
     pub fusion_then_inpainter: HoleError,
     pub inpainter_alone: HoleError,
     pub ratio: f64,
@@ -82,12 +85,12 @@ pub struct FusionEval {
     pub fusion_then_inpainter: HoleError,
     pub inpainter_alone: HoleError,
     pub ratio: f64,
-    /// Hole pixels that at least one neighbour saw (a static surface on the pixel's ray, not
-    /// in front of this frame's measurement): what fusion could fill at most, with the vote
-    /// asking for one view instead of `min_views`.
-    pub seen_share: f64,
-    /// The ratio if every seen pixel were filled exactly and the rest kept the errors of
-    /// fusion then the inpainter: how far fusion alone can move it on these sequences.
+    /// Hole pixels whose hidden background some frame of the window truly saw, by synth's
+    /// exact geometry and poses: the background point lands in that frame's image, on no
+    /// obstacle, and nothing lies in front of it there. What any fusion could fill at most.
+    pub truly_seen_share: f64,
+    /// The ratio if every truly seen pixel were filled exactly and the rest kept the errors
+    /// of fusion then the inpainter: how far fusion alone can move it on these sequences.
     pub ratio_if_seen_exact: f64,
     /// The same figures split by whether the obstacle moves (moving, then standing still).
     pub by_obstacle: Vec<ObstacleKind>,
@@ -158,6 +161,62 @@ fn moving_ids(seq: &Sequence) -> std::collections::HashSet<u16> {
         .collect()
 }
 
+/// One frame as synth rendered it, for the visibility truth.
+struct TrueView {
+    visible: crate::Disparity,
+    instances: crate::disparity::Grid<u16>,
+    camera: crate::calib::StereoCamera,
+    /// Camera → map.
+    pose: Iso,
+}
+
+/// For each hole pixel `px` of frame `c` (with `truth`, its hidden background): whether a
+/// frame within ±`window` saw that background point, on no obstacle of its own and with its
+/// true surface there within the vote's tolerance (0.5 px + 3 %) of the point.
+fn truly_seen(
+    views: &[TrueView],
+    c: usize,
+    window: usize,
+    truth: &crate::Disparity,
+    px: &[usize],
+) -> Vec<bool> {
+    use rayon::prelude::*;
+    let cur = &views[c];
+    let w = truth.width;
+    let cam = cur.camera;
+    let (lo, hi) = (c.saturating_sub(window), (c + window).min(views.len() - 1));
+    let to_nb: Vec<(usize, Iso)> = (lo..=hi)
+        .filter(|&j| j != c)
+        .map(|j| (j, views[j].pose.inverse() * cur.pose))
+        .collect();
+    px.par_iter()
+        .map(|&p| {
+            let d = truth.data[p] as f64;
+            let z = cam.fx * cam.baseline / (d + cam.doffs);
+            let (u, v) = ((p % w) as f64, (p / w) as f64);
+            let x = nalgebra::Point3::new((u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z);
+            to_nb.iter().any(|(j, t)| {
+                let nb = &views[*j];
+                let q = t * x;
+                if q.z <= 0.1 {
+                    return false;
+                }
+                let nc = nb.camera;
+                let (pu, pv) = (
+                    (nc.fx * q.x / q.z + nc.cx).round(),
+                    (nc.fy * q.y / q.z + nc.cy).round(),
+                );
+                if pu < 0.0 || pv < 0.0 || pu >= w as f64 || pv >= truth.height as f64 {
+                    return false;
+                }
+                let i = pv as usize * w + pu as usize;
+                let dj = (nc.fx * nc.baseline / q.z - nc.doffs) as f32;
+                nb.instances.data[i] == 0 && (nb.visible.data[i] - dj).abs() <= 0.5 + 0.03 * dj
+            })
+        })
+        .collect()
+}
+
 fn add_error(e: &mut HoleError, filled: &crate::Disparity, truth: &crate::Disparity, px: &[usize]) {
     for &i in px {
         let t = truth.data[i];
@@ -213,6 +272,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             frames: cfg.frames,
             seed: cfg.split.seed_offset() + k as u64,
             motion: Motion::Varied,
+            input: cfg.input,
             ..SynthConfig::default()
         })?;
         let mut truths = Vec::new();
@@ -224,16 +284,18 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             pose_source: PoseSource::Icp,
             ..cfg.fusion.clone()
         });
-        let mut seen = Fusion::new(FusionConfig {
-            min_views: 1,
-            ..cfg.fusion.clone()
-        });
         let mut fused_frames = Vec::new();
         let mut icp_frames = Vec::new();
-        let mut seen_frames = Vec::new();
+        let mut views = Vec::new();
         for i in 0..cfg.frames {
             let f = seq.frame(i);
             truths.push(f.ground_truth.clone());
+            views.push(TrueView {
+                visible: f.visible.clone(),
+                instances: f.instances.clone(),
+                camera: f.camera,
+                pose: seq.camera_in_map(i),
+            });
             movers.push(
                 f.instances
                     .data
@@ -245,7 +307,6 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             let t = Instant::now();
             icp_frames.extend(icp.push(frame.clone()));
             icp_s += t.elapsed().as_secs_f64();
-            seen_frames.extend(seen.push(frame.clone()));
             let t = Instant::now();
             let r = fusion.push(frame);
             fusion_s += t.elapsed().as_secs_f64();
@@ -257,13 +318,6 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         let t = Instant::now();
         icp_frames.extend(icp.finish());
         icp_s += t.elapsed().as_secs_f64();
-        seen_frames.extend(seen.finish());
-        let mut seen_at: Vec<Option<Box<crate::disparity::Grid<f32>>>> = vec![None; cfg.frames];
-        for f in seen_frames {
-            if let Some(s) = seen_at.get_mut(f.index as usize) {
-                *s = f.fused;
-            }
-        }
         let exact: Vec<Iso> = (0..cfg.frames).map(|i| seq.camera_in_map(i)).collect();
         let est: Vec<Option<Iso>> = icp_frames
             .iter()
@@ -292,31 +346,28 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             alone.fused = None;
             let with = crate::pipeline::fill_frame(inpainter, frame, false)?;
             add_error(&mut out.fusion_then_inpainter, &with.filled, truth, &px);
-            let seen = seen_at.get(i).and_then(|s| s.as_deref());
-            let unseen: Vec<usize> = match seen {
-                Some(s) => {
-                    let u: Vec<usize> = px.iter().copied().filter(|&p| s.data[p] <= 0.0).collect();
-                    seen_px += (px.len() - u.len()) as u64;
-                    u
-                }
-                None => px.clone(),
-            };
+            let seen = truly_seen(&views, i, cfg.fusion.window, truth, &px);
+            let unseen: Vec<usize> = px
+                .iter()
+                .zip(&seen)
+                .filter(|(_, &s)| !s)
+                .map(|(&p, _)| p)
+                .collect();
+            seen_px += (px.len() - unseen.len()) as u64;
             add_error(&mut unseen_err, &with.filled, truth, &unseen);
             let without = crate::pipeline::fill_frame(inpainter, alone, false)?;
             add_error(&mut out.inpainter_alone, &without.filled, truth, &px);
             for (k, kind) in kinds.iter_mut().enumerate() {
-                let kpx: Vec<usize> = px
+                let (kpx, kseen): (Vec<usize>, Vec<bool>) = px
                     .iter()
-                    .copied()
-                    .filter(|&p| movers[i][p] == (k == 0))
-                    .collect();
+                    .zip(&seen)
+                    .filter(|(&p, _)| movers[i][p] == (k == 0))
+                    .unzip();
                 kind.hole_px += kpx.len() as u64;
                 add_error(&mut kind.fusion_then_inpainter, &with.filled, truth, &kpx);
                 add_error(&mut kind.inpainter_alone, &without.filled, truth, &kpx);
                 kind_fused[k] += kpx.iter().filter(|&&p| with.fused_px.data[p] != 0).count() as u64;
-                if let Some(s) = seen {
-                    kind_seen[k] += kpx.iter().filter(|&&p| s.data[p] > 0.0).count() as u64;
-                }
+                kind_seen[k] += kseen.iter().filter(|&&s| s).count() as u64;
             }
         }
     }
@@ -325,14 +376,14 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
     finish(&mut out.fusion_then_inpainter);
     finish(&mut out.inpainter_alone);
     out.ratio = out.fusion_then_inpainter.mae_px / out.inpainter_alone.mae_px.max(1e-12);
-    out.seen_share = seen_px as f64 / out.hole_px.max(1) as f64;
+    out.truly_seen_share = seen_px as f64 / out.hole_px.max(1) as f64;
     // Summed errors, both over all hole pixels: unseen_err.mae_px is not yet divided.
     out.ratio_if_seen_exact =
         unseen_err.mae_px / (out.inpainter_alone.mae_px * out.hole_px.max(1) as f64).max(1e-12);
     for (k, mut kind) in kinds.into_iter().enumerate() {
         let n = kind.hole_px.max(1) as f64;
         kind.fused_share = kind_fused[k] as f64 / n;
-        kind.seen_share = kind_seen[k] as f64 / n;
+        kind.truly_seen_share = kind_seen[k] as f64 / n;
         finish(&mut kind.fusion_then_inpainter);
         finish(&mut kind.inpainter_alone);
         kind.ratio = kind.fusion_then_inpainter.mae_px / kind.inpainter_alone.mae_px.max(1e-12);
@@ -444,8 +495,8 @@ pub fn markdown(e: &FusionEval) -> String {
          | hole MAE, fusion then inpainter | {:.3} px |\n\
          | hole MAE, inpainter alone | {:.3} px |\n\
          | ratio | {:.2}× |\n\
-         | hole pixels some neighbour saw (what fusion could fill at most) | {:.1} % |\n\
-         | ratio if every seen pixel were exact | {:.2}× |\n\
+         | hole pixels some frame of the window truly saw (what fusion could fill at most) | {:.1} % |\n\
+         | ratio if every truly seen pixel were exact | {:.2}× |\n\
          | ICP translation error per step (mean / max) | {:.2} % / {:.2} % |\n\
          | ICP rotation error per step (mean / max) | {:.3}° / {:.3}° |\n\
          | ICP drift over 10 frames | {:.3} m ({:.2} %), {:.3}° |\n\
@@ -462,7 +513,7 @@ pub fn markdown(e: &FusionEval) -> String {
         e.fusion_then_inpainter.mae_px,
         e.inpainter_alone.mae_px,
         e.ratio,
-        100.0 * e.seen_share,
+        100.0 * e.truly_seen_share,
         e.ratio_if_seen_exact,
         e.icp.translation_pct_mean,
         e.icp.translation_pct_max,
@@ -475,7 +526,7 @@ pub fn markdown(e: &FusionEval) -> String {
         e.icp_ms_per_frame
     );
     let mut kinds = String::from(
-        "\n| obstacles | hole pixels | filled from other frames | seen by a neighbour | hole MAE, fusion then inpainter | inpainter alone | ratio |\n\
+        "\n| obstacles | hole pixels | filled from other frames | truly seen by a frame of the window | hole MAE, fusion then inpainter | inpainter alone | ratio |\n\
          |---|---|---|---|---|---|---|\n",
     );
     for k in &e.by_obstacle {
@@ -484,7 +535,7 @@ pub fn markdown(e: &FusionEval) -> String {
             k.kind,
             k.hole_px,
             100.0 * k.fused_share,
-            100.0 * k.seen_share,
+            100.0 * k.truly_seen_share,
             k.fusion_then_inpainter.mae_px,
             k.inpainter_alone.mae_px,
             k.ratio

@@ -176,7 +176,7 @@ impl Fusion {
         let exclude = frame
             .mask
             .as_ref()
-            .map(|m| crate::disparity::dilate(m, self.cfg.mask_dilate));
+            .map(|m| exclusion(&frame.disparity, m, &self.cfg));
         let tiles = tiles(&frame, exclude.as_ref());
         // The pose is this stage's to set: it marks the entry resolved.
         frame.pose = None;
@@ -579,6 +579,47 @@ impl Entry {
     fn resolved(&self) -> bool {
         self.frame.pose.is_some()
     }
+}
+
+/// The pixels of a frame that fusion takes nothing from: its obstacles, and the ring of
+/// `mask_dilate` pixels around them except where a pixel there lies clearly behind every
+/// measured obstacle pixel near it. A matcher fattens an obstacle's outline onto the
+/// background beside it, and a segmentation may stop short of the outline: both leave the
+/// obstacle's disparity in the ring, which this test catches. A ring pixel behind the obstacle
+/// by more than twice the vote's tolerance is background seen past it, and that is what the
+/// frames around a hole see of the background just behind its obstacle.
+fn exclusion(d: &crate::Disparity, m: &Mask, cfg: &FusionConfig) -> Mask {
+    use rayon::prelude::*;
+    let r = cfg.mask_dilate;
+    let ring = crate::disparity::dilate(m, r);
+    let (w, h) = (d.width, d.height);
+    let mut out = ring.clone();
+    out.data
+        .par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, o) in row.iter_mut().enumerate() {
+                let i = y * w + x;
+                let disp = d.data[i];
+                if ring.data[i] == 0 || m.data[i] != 0 || disp <= 0.0 {
+                    continue;
+                }
+                // The farthest measured obstacle pixel within the ring's reach.
+                let mut farthest = f32::MAX;
+                for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
+                    let (ms, ds) = (&m.data[yy * w..(yy + 1) * w], &d.data[yy * w..(yy + 1) * w]);
+                    for xx in x.saturating_sub(r)..(x + r + 1).min(w) {
+                        if ms[xx] != 0 && ds[xx] > 0.0 {
+                            farthest = farthest.min(ds[xx]);
+                        }
+                    }
+                }
+                if farthest < f32::MAX && disp + 2.0 * cfg.tolerance(farthest) < farthest {
+                    *o = 0;
+                }
+            }
+        });
+    out
 }
 
 fn tiles(frame: &Frame, exclude: Option<&Mask>) -> Vec<(f32, f32)> {
