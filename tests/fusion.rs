@@ -324,13 +324,31 @@ fn a_pose_source_that_disagrees_with_icp_is_set_aside() {
             }
         }
     }
-    let r = faulty(fr, PoseSource::Tf);
+    let r = faulty(fr.clone(), PoseSource::Tf);
     assert_eq!(r.steps_log, 0);
     assert_eq!(r.steps_icp, 5);
     assert!(
         r.warnings.iter().all(|w| w.contains("differs from ICP")),
         "{:?}",
         r.warnings
+    );
+    // Trusted (`--trust-log-poses`), the log's poses are taken as they are: the user's
+    // localisation over ICP, and the output /tf follows the log.
+    let cfg = FusionConfig {
+        check_log_poses: false,
+        ..window(3, PoseSource::Tf)
+    };
+    let (out, r) = fuse_all(cfg, fr);
+    assert_eq!((r.steps_log, r.steps_icp, r.fallbacks), (5, 0, 0));
+    assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+    let (p1, p5) = (
+        out[1].pose.as_ref().unwrap().transform,
+        out[5].pose.as_ref().unwrap().transform,
+    );
+    let climb = (p5.translation.vector - p1.translation.vector).z;
+    assert!(
+        (climb - 0.8).abs() < 0.05,
+        "the output poses climb with the log's: {climb:.3} m from frame 1 to 5"
     );
 }
 

@@ -117,6 +117,7 @@ pub(super) fn run_options(
             window: a.fusion_window as usize,
             pose_source: a.pose_source,
             lone_view: !a.fusion_require_agreement,
+            check_log_poses: !a.trust_log_poses,
             ..Default::default()
         },
         mesh: a.mesh.into(),
@@ -921,6 +922,7 @@ pub(super) fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
                 window: a.fusion_window,
                 pose_source: a.pose_source,
                 lone_view: !a.fusion_require_agreement,
+                check_log_poses: !a.trust_log_poses,
                 ..Default::default()
             },
         };

@@ -171,6 +171,7 @@ depthfill run drive.mcap --spawn --inpainter classical:row\n  \
 depthfill run cameras.mcap --left-topic /stereo/left/image_rect --right-topic /stereo/right/image_rect\n  \
 depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap\n  \
 depthfill run drive.mcap --fusion-window 5 --pose-source icp --out filled.mcap\n  \
+depthfill run drive.mcap --trust-log-poses --out filled.mcap\n  \
 depthfill run drive.mcap --mask-topic /seg/instances --mask-labels 24,26 --mask-grow 3\n  \
 depthfill run s3://fleet/logs/drive.mcap --start 30s --end 90s --out part.mcap --no-rerun\n  \
 depthfill run --manifest units.jsonl --index 3    # one unit of `depthfill plan`")]
@@ -345,6 +346,9 @@ struct EvalArgs {
     /// As `run --fusion-require-agreement`.
     #[arg(long)]
     fusion_require_agreement: bool,
+    /// As `run --trust-log-poses`.
+    #[arg(long)]
+    trust_log_poses: bool,
     /// Ego-motion of the fusion runs (as `run --pose-source`).
     #[arg(long, value_enum, default_value = "auto")]
     pose_source: depthfill::pose::PoseSource,
@@ -621,6 +625,11 @@ pub(crate) struct RunArgs {
     /// poses are checked against ICP and set aside, with a warning, when they disagree.
     #[arg(long, value_enum, default_value = "auto")]
     pose_source: depthfill::pose::PoseSource,
+    /// Use the log's poses as they are, without the ICP check (ICP still gives the steps the
+    /// log has no pose for). For logs with good localisation whose disparity a matcher made:
+    /// on such disparity ICP settles short of the step and the check sets exact poses aside.
+    #[arg(long)]
+    trust_log_poses: bool,
     /// Exit 0 even when frames of a log with a mask topic got no mask (segmentation at a
     /// lower rate than disparity); they are written unfilled and counted either way.
     #[arg(long)]

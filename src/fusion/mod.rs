@@ -44,6 +44,10 @@ pub struct FusionConfig {
     /// A log pose whose step differs from ICP's by more than this (m, degrees; plus 10 % of
     /// the step across it and 50 % along it) is not used where the data fit it worse.
     pub max_disagreement: (f64, f64),
+    /// Whether log poses are checked against ICP at all (`--trust-log-poses` turns it off).
+    /// On disparity a matcher made ICP settles short of the step, and the check then sets
+    /// exact poses aside for its own (RESULTS.md).
+    pub check_log_poses: bool,
     pub icp: icp::IcpConfig,
 }
 
@@ -62,6 +66,7 @@ impl Default for FusionConfig {
             mask_dilate: 3,
             fill_invalid: false,
             max_disagreement: (0.1, 0.5),
+            check_log_poses: true,
             icp: icp::IcpConfig::default(),
         }
     }
@@ -345,9 +350,11 @@ impl Fusion {
         // street the forward translation is weakly constrained, so a pose wrong only in the
         // distance driven can pass; errors across the street, in height or in rotation are
         // caught.
+        let trusted = from_log.is_some() && !self.cfg.check_log_poses;
         let icp = self
             .prev_surface
             .as_ref()
+            .filter(|_| !trusted)
             .and_then(|dst| match (&from_log, &self.last_motion) {
                 (Some((log, _, _)), _) => icp::align(surface, dst, log, &self.cfg.icp.check()),
                 (None, Some(prev)) => icp::align_symmetric(surface, dst, prev, &self.cfg.icp),
