@@ -597,10 +597,11 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     if let Some(r) = &fusion_report {
         tracing::info!(
             "fusion: {} of {} hole pixels from other frames; motion from the log for {} steps, \
-             ICP for {}, none for {} ({} log poses set aside)",
+             the camera images for {}, ICP for {}, none for {} ({} log poses set aside)",
             r.fused_px,
             r.hole_px,
             r.steps_log,
+            r.steps_vo,
             r.steps_icp,
             r.steps_none,
             r.fallbacks

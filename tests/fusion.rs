@@ -250,6 +250,90 @@ fn an_outline_the_matcher_fattened_is_never_fused_and_background_beside_an_obsta
     );
 }
 
+/// Mean translation error per step of the poses `out` carries, in % of the true step.
+fn step_error_pct(seq: &Sequence, out: &[Frame]) -> f64 {
+    let mut sum = 0.0;
+    for i in 1..out.len() {
+        let (a, b) = (
+            out[i - 1].pose.as_ref().unwrap().transform,
+            out[i].pose.as_ref().unwrap().transform,
+        );
+        let est = (a.inverse() * b).translation.vector;
+        let truth = (seq.camera_in_map(i - 1).inverse() * seq.camera_in_map(i))
+            .translation
+            .vector;
+        sum += 100.0 * (est - truth).norm() / truth.norm();
+    }
+    sum / (out.len() - 1) as f64
+}
+
+#[test]
+fn on_disparity_the_matcher_made_the_camera_images_give_the_step_icp_misses() {
+    // Val street 1000001 as a log of camera images would give it: our matcher's disparity and
+    // the rectified pair. ICP on that disparity settles far short of each step; tracking
+    // the left image's corners does not.
+    let seq = Sequence::new(SynthConfig {
+        width: 640,
+        height: 192,
+        frames: 7,
+        seed: Split::Val.seed_offset() + 1,
+        motion: Motion::Varied,
+        input: depthfill::synth::SynthInput::Matcher,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let fr = frames(&seq);
+    assert!(fr.iter().all(|f| f.images.is_some()));
+    let (out, r) = fuse_all(window(1, PoseSource::Icp), fr.clone());
+    assert_eq!((r.steps_vo, r.steps_icp), (6, 0), "{:?}", r.warnings);
+    let with_images = step_error_pct(&seq, &out);
+    let without: Vec<Frame> = fr
+        .into_iter()
+        .map(|mut f| {
+            f.images = None;
+            f
+        })
+        .collect();
+    let (out, r) = fuse_all(window(1, PoseSource::Icp), without);
+    assert_eq!((r.steps_vo, r.steps_icp), (0, 6));
+    let icp = step_error_pct(&seq, &out);
+    assert!(
+        with_images < 5.0 && icp > 10.0 * with_images,
+        "error per step: {with_images:.2} % from the images, {icp:.2} % by ICP"
+    );
+}
+
+#[test]
+fn images_with_nothing_to_track_leave_the_step_to_icp() {
+    let seq = sequence(Motion::Varied, 8.0, 4, 3);
+    let (plain, _) = fuse_all(window(1, PoseSource::Icp), frames(&seq));
+    let fr: Vec<Frame> = frames(&seq)
+        .into_iter()
+        .map(|mut f| {
+            let (w, h) = (f.disparity.width, f.disparity.height);
+            let flat = depthfill::stereo::Grey {
+                width: w,
+                height: h,
+                data: vec![30000; w * h],
+            };
+            f.images = Some(Box::new(depthfill::frame::StereoImages {
+                left: flat.clone(),
+                right: flat,
+                colour: None,
+            }));
+            f
+        })
+        .collect();
+    let (out, r) = fuse_all(window(1, PoseSource::Icp), fr);
+    assert_eq!((r.steps_vo, r.steps_icp), (0, 3), "{:?}", r.warnings);
+    for (a, b) in out.iter().zip(&plain) {
+        assert_eq!(
+            a.pose.as_ref().unwrap().transform,
+            b.pose.as_ref().unwrap().transform
+        );
+    }
+}
+
 #[test]
 fn neighbours_without_a_mask_contribute_nothing() {
     let seq = sequence(Motion::Varied, 8.0, 7, 3);

@@ -621,13 +621,16 @@ pub(crate) struct RunArgs {
     #[arg(long)]
     fusion_require_agreement: bool,
     /// Where the ego-motion for fusion comes from: `auto` (the log's /tf, else odometry,
-    /// else a PoseStamped topic, else ICP), `tf`, `odom`, `icp`, or `none` (no fusion). Log
-    /// poses are checked against ICP and set aside, with a warning, when they disagree.
+    /// else a PoseStamped topic, else estimated), `tf`, `odom`, `icp` (estimated from the
+    /// frames: the left camera images' corners where the log has camera images, else ICP on
+    /// the disparity), or `none` (no fusion). Log poses are checked against the estimate and
+    /// set aside, with a warning, when they disagree.
     #[arg(long, value_enum, default_value = "auto")]
     pose_source: depthfill::pose::PoseSource,
-    /// Use the log's poses as they are, without the ICP check (ICP still gives the steps the
-    /// log has no pose for). For logs with good localisation whose disparity a matcher made:
-    /// on such disparity ICP settles short of the step and the check sets exact poses aside.
+    /// Use the log's poses as they are, without the check (the estimate still gives the
+    /// steps the log has no pose for). For logs with good localisation and disparity from a
+    /// matcher but no camera images: on such disparity ICP settles short of the step, and the
+    /// check can set exact poses aside.
     #[arg(long)]
     trust_log_poses: bool,
     /// Exit 0 even when frames of a log with a mask topic got no mask (segmentation at a

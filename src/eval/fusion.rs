@@ -94,6 +94,9 @@ pub struct FusionEval {
     pub ratio_if_seen_exact: f64,
     /// The same figures split by whether the obstacle moves (moving, then standing still).
     pub by_obstacle: Vec<ObstacleKind>,
+    /// Steps of the estimated ego-motion (the "ICP" figures) taken from the camera images and
+    /// by ICP: images only where the frames have them (matcher-made input).
+    pub estimated_steps: (u64, u64),
     /// ICP ego-motion against the exact poses, over all sequences and per sequence.
     pub icp: PoseError,
     pub icp_per_sequence: Vec<SequencePoseError>,
@@ -141,7 +144,14 @@ pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
         mask: Some(f.mask),
         mask_expected: true,
         camera: f.camera,
-        images: None,
+        // Rendered for matcher-made input: the images a log the matcher ran on carries.
+        images: f.images.map(|(left, right)| {
+            Box::new(crate::frame::StereoImages {
+                left,
+                right,
+                colour: None,
+            })
+        }),
         confidence: None,
         poses,
         fused: None,
@@ -318,6 +328,8 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         let t = Instant::now();
         icp_frames.extend(icp.finish());
         icp_s += t.elapsed().as_secs_f64();
+        out.estimated_steps.0 += icp.report().steps_vo;
+        out.estimated_steps.1 += icp.report().steps_icp;
         let exact: Vec<Iso> = (0..cfg.frames).map(|i| seq.camera_in_map(i)).collect();
         let est: Vec<Option<Iso>> = icp_frames
             .iter()
@@ -470,8 +482,14 @@ impl PoseAcc {
 
 /// The report as a Markdown table.
 pub fn markdown(e: &FusionEval) -> String {
-    let mut per_seq = String::from(
-        "\n| sequence (seed) | ICP translation error per step, mean / max | rotation, mean / max |\n\
+    // The estimated ego-motion is ICP's unless the frames had images to track.
+    let est = if e.estimated_steps.0 > 0 {
+        "image odometry"
+    } else {
+        "ICP"
+    };
+    let mut per_seq = format!(
+        "\n| sequence (seed) | {est} translation error per step, mean / max | rotation, mean / max |\n\
          |---|---|---|\n",
     );
     for q in &e.icp_per_sequence {
@@ -497,11 +515,12 @@ pub fn markdown(e: &FusionEval) -> String {
          | ratio | {:.2}× |\n\
          | hole pixels some frame of the window truly saw (what fusion could fill at most) | {:.1} % |\n\
          | ratio if every truly seen pixel were exact | {:.2}× |\n\
-         | ICP translation error per step (mean / max) | {:.2} % / {:.2} % |\n\
-         | ICP rotation error per step (mean / max) | {:.3}° / {:.3}° |\n\
-         | ICP drift over 10 frames | {:.3} m ({:.2} %), {:.3}° |\n\
+         | estimated ego-motion, steps from the camera images / by ICP | {} / {} |\n\
+         | {est} translation error per step (mean / max) | {:.2} % / {:.2} % |\n\
+         | {est} rotation error per step (mean / max) | {:.3}° / {:.3}° |\n\
+         | {est} drift over 10 frames | {:.3} m ({:.2} %), {:.3}° |\n\
          | fusion stage | {:.1} ms/frame |\n\
-         | fusion stage, ICP alone for ego-motion, window ±1 | {:.1} ms/frame |\n",
+         | fusion stage, {est} alone for ego-motion, window ±1 | {:.1} ms/frame |\n",
         e.sequences,
         e.window,
         e.pose_source,
@@ -515,6 +534,8 @@ pub fn markdown(e: &FusionEval) -> String {
         e.ratio,
         100.0 * e.truly_seen_share,
         e.ratio_if_seen_exact,
+        e.estimated_steps.0,
+        e.estimated_steps.1,
         e.icp.translation_pct_mean,
         e.icp.translation_pct_max,
         e.icp.rotation_deg_mean,

@@ -9,6 +9,7 @@
 //! ICP or to no fusion across that frame. State depends only on the window.
 
 pub mod icp;
+pub mod vo;
 
 use std::collections::VecDeque;
 
@@ -44,6 +45,12 @@ pub struct FusionConfig {
     /// A log pose whose step differs from ICP's by more than this (m, degrees; plus 10 % of
     /// the step across it and 50 % along it) is not used where the data fit it worse.
     pub max_disagreement: (f64, f64),
+    /// Where both frames of a step have camera images (logs the matcher made disparity for)
+    /// and the log gives no pose, the step comes from tracking image corners
+    /// ([`vo`]) instead of ICP, which a matcher's disparity misleads (RESULTS.md); ICP
+    /// remains where tracking fails.
+    pub visual_odometry: bool,
+    pub vo: vo::VoConfig,
     /// Whether log poses are checked against ICP at all (`--trust-log-poses` turns it off).
     /// On disparity a matcher made ICP settles short of the step, and the check then sets
     /// exact poses aside for its own (RESULTS.md).
@@ -67,6 +74,8 @@ impl Default for FusionConfig {
             fill_invalid: false,
             max_disagreement: (0.1, 0.5),
             check_log_poses: true,
+            visual_odometry: true,
+            vo: vo::VoConfig::default(),
             icp: icp::IcpConfig::default(),
         }
     }
@@ -89,6 +98,9 @@ pub struct FusionReport {
     /// Frame steps whose motion came from the log's poses, from ICP, or that had none.
     pub steps_log: u64,
     pub steps_icp: u64,
+    /// Steps whose motion came from the camera images (`FusionConfig::visual_odometry`).
+    #[serde(default)]
+    pub steps_vo: u64,
     pub steps_none: u64,
     /// Log poses set aside for ICP's (missing transform, disagreement).
     pub fallbacks: u64,
@@ -350,6 +362,39 @@ impl Fusion {
         // street the forward translation is weakly constrained, so a pose wrong only in the
         // distance driven can pass; errors across the street, in height or in rotation are
         // caught.
+        // Where the frames have camera images, a log pose is checked against their step
+        // instead of ICP's, which the matcher's disparity misleads.
+        if let (Some((log, source, pose)), true, true) = (
+            &from_log,
+            self.cfg.visual_odometry,
+            self.cfg.check_log_poses,
+        ) {
+            if let Some(t) = self.visual_step(i) {
+                let (off, dt, da) = self.disagree(log, &t);
+                if off {
+                    self.report.fallbacks += 1;
+                    self.report.steps_vo += 1;
+                    self.warn(format!(
+                        "{what}: the step from {source} differs from the camera images' by \
+                         {dt:.3} m and {da:.2}°; using the images'"
+                    ));
+                    return Some(t);
+                }
+                self.report.steps_log += 1;
+                self.anchor = Some(*pose);
+                return Some(*log);
+            }
+        }
+        if from_log.is_none() && self.cfg.visual_odometry {
+            if let Some(t) = self.visual_step(i) {
+                let dt = (cur_stamp - prev_stamp) as f64 * 1e-9;
+                let speed = t.translation.vector.norm() / dt;
+                if speed <= self.cfg.max_speed {
+                    self.report.steps_vo += 1;
+                    return Some(t);
+                }
+            }
+        }
         let trusted = from_log.is_some() && !self.cfg.check_log_poses;
         let icp = self
             .prev_surface
@@ -362,9 +407,7 @@ impl Fusion {
             });
         match (from_log, icp) {
             (Some((log, source, pose)), Some(icp)) => {
-                let d = icp.transform.inverse() * log;
-                let (dt, da) = (d.translation.vector.norm(), pose::angle_deg(&d));
-                let (max_t, max_a) = self.cfg.max_disagreement;
+                let (off, dt, da) = self.disagree(&log, &icp.transform);
                 // ICP can settle wrong where the street leaves a direction unconstrained: the
                 // log pose is set aside only when the data fit it clearly worse.
                 let fits_worse = || {
@@ -373,19 +416,6 @@ impl Fusion {
                     let (n_icp, c_icp) = icp::fit_at(surface, dst, &icp.transform, &self.cfg.icp);
                     n_log * 20 < n_icp * 19 || c_log > 1.25 * c_icp
                 };
-                // Along the step ICP itself errs by up to about a tenth of it on streets that
-                // pin the forward motion only by a few poles and edges (RESULTS.md), so there
-                // the two may differ by half a step before the log pose is questioned; across
-                // it, and in rotation, ICP is tight.
-                let step = log.translation.vector;
-                let dir = step
-                    .try_normalize(1e-9)
-                    .unwrap_or_else(nalgebra::Vector3::z);
-                let along = d.translation.vector.dot(&dir);
-                let across = (d.translation.vector - dir * along).norm();
-                let off = across > max_t + 0.1 * step.norm()
-                    || along.abs() > max_t + 0.5 * step.norm()
-                    || da > max_a;
                 if off && fits_worse() {
                     self.report.fallbacks += 1;
                     self.warn(format!(
@@ -434,6 +464,45 @@ impl Fusion {
                 None
             }
         }
+    }
+
+    /// Whether a log's step and an estimated one disagree, with their distance (m) and angle
+    /// (°) apart. Along the step ICP itself errs by up to about a tenth of it on streets that
+    /// pin the forward motion only by a few poles and edges (RESULTS.md), so there the two
+    /// may differ by half a step before the log pose is questioned; across it, and in
+    /// rotation, the estimates are tight.
+    fn disagree(&self, log: &Iso, est: &Iso) -> (bool, f64, f64) {
+        let d = est.inverse() * log;
+        let (dt, da) = (d.translation.vector.norm(), pose::angle_deg(&d));
+        let (max_t, max_a) = self.cfg.max_disagreement;
+        let step = log.translation.vector;
+        let dir = step
+            .try_normalize(1e-9)
+            .unwrap_or_else(nalgebra::Vector3::z);
+        let along = d.translation.vector.dot(&dir);
+        let across = (d.translation.vector - dir * along).norm();
+        let off = across > max_t + 0.1 * step.norm()
+            || along.abs() > max_t + 0.5 * step.norm()
+            || da > max_a;
+        (off, dt, da)
+    }
+
+    /// Entry `i`'s step from the camera images of it and the entry before, where both have
+    /// them and enough corners track.
+    fn visual_step(&self, i: usize) -> Option<Iso> {
+        let (prev, cur) = (&self.buf[i - 1], &self.buf[i]);
+        let (a, b) = (prev.frame.images.as_ref()?, cur.frame.images.as_ref()?);
+        let guess = self.last_motion.unwrap_or_else(Iso::identity);
+        vo::step(
+            &a.left,
+            &prev.frame.disparity,
+            prev.exclude.as_ref(),
+            &b.left,
+            &cur.frame.camera,
+            &guess,
+            &self.cfg.vo,
+        )
+        .map(|(t, _)| t)
     }
 
     /// Neighbour `j` camera → camera `c`, chained through the steps between them.
