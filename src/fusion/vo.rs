@@ -17,7 +17,8 @@ use crate::stereo::Grey;
 
 #[derive(Clone, Debug)]
 pub struct VoConfig {
-    /// One corner at most per cell of this many pixels.
+    /// One corner at most per cell of this many pixels, so corners spread over the image
+    /// (20: the best of 16–32 on the synth val split, RESULTS.md).
     pub cell: usize,
     /// Pyramid levels (each half the size of the one before).
     pub levels: usize,
@@ -29,14 +30,15 @@ pub struct VoConfig {
     pub inlier_px: f64,
     /// Fewest inliers a motion is given from.
     pub min_inliers: usize,
-    /// Points farther than this are not used (their depth is unsure), m.
+    /// Points farther than this are not used, m: a tenth of a pixel of disparity is metres
+    /// of depth there, and the step's length is taken from the points' depth.
     pub max_depth: f32,
 }
 
 impl Default for VoConfig {
     fn default() -> Self {
         VoConfig {
-            cell: 24,
+            cell: 20,
             levels: 4,
             radius: 7,
             back_px: 0.5,
@@ -74,20 +76,6 @@ impl Plane {
             }
         }
         Plane { w, h, v }
-    }
-
-    /// Bilinear sample; None outside the image.
-    #[inline(always)]
-    fn at(&self, x: f32, y: f32) -> Option<f32> {
-        if x < 0.0 || y < 0.0 || x >= (self.w - 1) as f32 || y >= (self.h - 1) as f32 {
-            return None;
-        }
-        let (x0, y0) = (x as usize, y as usize);
-        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let i = y0 * self.w + x0;
-        let top = self.v[i] + fx * (self.v[i + 1] - self.v[i]);
-        let bot = self.v[i + self.w] + fx * (self.v[i + self.w + 1] - self.v[i + self.w]);
-        Some(top + fy * (bot - top))
     }
 }
 
@@ -159,8 +147,8 @@ fn corners(p: &Plane, cell: usize, usable: impl Fn(usize) -> bool + Sync) -> Vec
     if sorted.is_empty() {
         return Vec::new();
     }
-    sorted.sort_by(f32::total_cmp);
-    let floor = 0.1 * sorted[sorted.len() * 95 / 100];
+    let k = sorted.len() * 95 / 100;
+    let floor = 0.1 * *sorted.select_nth_unstable_by(k, f32::total_cmp).1;
     let mut out = Vec::new();
     for cy in (0..h).step_by(cell) {
         for cx in (0..w).step_by(cell) {
@@ -181,8 +169,39 @@ fn corners(p: &Plane, cell: usize, usable: impl Fn(usize) -> bool + Sync) -> Vec
     out
 }
 
+/// The (2·half + 1)² bilinear samples of `p` centred on (cx, cy) into `out`, row-major; None
+/// near the edge. The samples share one fractional offset, so their weights are computed once.
+fn patch(p: &Plane, cx: f32, cy: f32, half: usize, out: &mut Vec<f32>) -> Option<()> {
+    let (x0f, y0f) = (cx - half as f32, cy - half as f32);
+    if x0f < 0.0 || y0f < 0.0 {
+        return None;
+    }
+    let (x0, y0) = (x0f as usize, y0f as usize);
+    let n = 2 * half + 1;
+    if x0 + n >= p.w || y0 + n >= p.h {
+        return None;
+    }
+    let (fx, fy) = (x0f - x0 as f32, y0f - y0 as f32);
+    let (w00, w01, w10, w11) = (
+        (1.0 - fx) * (1.0 - fy),
+        fx * (1.0 - fy),
+        (1.0 - fx) * fy,
+        fx * fy,
+    );
+    out.clear();
+    for j in 0..n {
+        let row = (y0 + j) * p.w + x0;
+        let (top, bot) = (&p.v[row..row + n + 1], &p.v[row + p.w..row + p.w + n + 1]);
+        for i in 0..n {
+            out.push(w00 * top[i] + w01 * top[i + 1] + w10 * bot[i] + w11 * bot[i + 1]);
+        }
+    }
+    Some(())
+}
+
 /// Tracks the point `x0` of `a` into `b`, starting from `guess` (both at full resolution):
-/// translation-only Lucas–Kanade at each level, coarse to fine.
+/// translation-only Lucas–Kanade at each level, coarse to fine (inverse compositional: the
+/// template's gradients and their 2×2 normal matrix once per level).
 fn track(
     a: &[Plane],
     b: &[Plane],
@@ -190,48 +209,44 @@ fn track(
     guess: Vector2<f32>,
     r: usize,
 ) -> Option<Vector2<f32>> {
+    let n = 2 * r + 1;
+    let (mut big, mut win) = (
+        Vec::with_capacity((n + 2) * (n + 2)),
+        Vec::with_capacity(n * n),
+    );
+    let mut grads = Vec::with_capacity(n * n);
     let mut d = (guess - x0) / (1 << (a.len() - 1)) as f32;
     for lvl in (0..a.len()).rev() {
         let s = 1.0 / (1 << lvl) as f32;
-        let (pa, pb) = (&a[lvl], &b[lvl]);
         let c = x0 * s;
-        let n = 2 * r + 1;
-        // Template and its gradients.
-        let mut t = Vec::with_capacity(n * n);
+        // The template with a one-pixel margin, for central differences.
+        patch(&a[lvl], c.x, c.y, r + 1, &mut big)?;
+        let m = n + 2;
+        grads.clear();
         let (mut gxx, mut gxy, mut gyy) = (0.0f32, 0.0f32, 0.0f32);
-        for j in 0..n {
-            for i in 0..n {
-                let (x, y) = (c.x + i as f32 - r as f32, c.y + j as f32 - r as f32);
-                let v = pa.at(x, y)?;
-                let gx = 0.5 * (pa.at(x + 1.0, y)? - pa.at(x - 1.0, y)?);
-                let gy = 0.5 * (pa.at(x, y + 1.0)? - pa.at(x, y - 1.0)?);
+        for j in 1..=n {
+            for i in 1..=n {
+                let k = j * m + i;
+                let gx = 0.5 * (big[k + 1] - big[k - 1]);
+                let gy = 0.5 * (big[k + m] - big[k - m]);
                 gxx += gx * gx;
                 gxy += gx * gy;
                 gyy += gy * gy;
-                t.push((v, gx, gy));
+                grads.push((big[k], gx, gy));
             }
         }
         let det = gxx * gyy - gxy * gxy;
         if det <= 1e-12 {
             return None;
         }
-        for _ in 0..12 {
+        for _ in 0..10 {
+            patch(&b[lvl], c.x + d.x, c.y + d.y, r, &mut win)?;
             let (mut bx, mut by) = (0.0f32, 0.0f32);
-            let mut k = 0;
-            for j in 0..n {
-                for i in 0..n {
-                    let (x, y) = (
-                        c.x + d.x + i as f32 - r as f32,
-                        c.y + d.y + j as f32 - r as f32,
-                    );
-                    let (v, gx, gy) = t[k];
-                    k += 1;
-                    let e = pb.at(x, y)? - v;
-                    bx += gx * e;
-                    by += gy * e;
-                }
+            for (&v, &(t, gx, gy)) in win.iter().zip(&grads) {
+                let e = v - t;
+                bx += gx * e;
+                by += gy * e;
             }
-            // Inverse compositional: the template's Hessian, once per level.
             let step = Vector2::new(gyy * bx - gxy * by, gxx * by - gxy * bx) / det;
             d -= step;
             if step.norm_squared() < 1e-4 {
