@@ -304,6 +304,52 @@ fn on_disparity_the_matcher_made_the_camera_images_give_the_step_icp_misses() {
 }
 
 #[test]
+fn a_log_pose_that_disagrees_with_the_images_is_set_aside_for_their_step() {
+    let seq = Sequence::new(SynthConfig {
+        width: 640,
+        height: 192,
+        frames: 6,
+        seed: Split::Val.seed_offset() + 1,
+        motion: Motion::Varied,
+        input: depthfill::synth::SynthInput::Matcher,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let exact = frames(&seq);
+    let (_, r) = fuse_all(window(3, PoseSource::Tf), exact.clone());
+    assert_eq!(
+        (r.steps_log, r.fallbacks),
+        (5, 0),
+        "exact /tf: {:?}",
+        r.warnings
+    );
+    // /tf has the car drift half a metre to the left every frame.
+    let mut fr = exact;
+    for (i, f) in fr.iter_mut().enumerate() {
+        for s in f.poses.iter_mut() {
+            if s.kind == depthfill::pose::SampleKind::Tf {
+                s.transform.translation.vector.y += 0.5 * i as f64;
+            }
+        }
+    }
+    let (out, r) = fuse_all(window(3, PoseSource::Tf), fr);
+    assert_eq!(
+        (r.steps_log, r.steps_vo, r.fallbacks),
+        (0, 5, 5),
+        "{:?}",
+        r.warnings
+    );
+    assert!(
+        r.warnings
+            .iter()
+            .all(|w| w.contains("differs from the camera images'") && w.contains("stamp")),
+        "{:?}",
+        r.warnings
+    );
+    assert!(step_error_pct(&seq, &out) < 5.0);
+}
+
+#[test]
 fn images_with_nothing_to_track_leave_the_step_to_icp() {
     let seq = sequence(Motion::Varied, 8.0, 4, 3);
     let (plain, _) = fuse_all(window(1, PoseSource::Icp), frames(&seq));
