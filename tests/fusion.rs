@@ -267,21 +267,17 @@ fn step_error_pct(seq: &Sequence, out: &[Frame]) -> f64 {
     sum / (out.len() - 1) as f64
 }
 
+/// Val street 1000001 as a log of camera images would give it: our matcher's disparity and
+/// the rectified pair.
+fn image_street(frames: usize) -> Sequence {
+    val_1000001(640, 192, frames, depthfill::synth::SynthInput::Matcher)
+}
+
 #[test]
 fn on_disparity_the_matcher_made_the_camera_images_give_the_step_icp_misses() {
-    // Val street 1000001 as a log of camera images would give it: our matcher's disparity and
-    // the rectified pair. ICP on that disparity settles far short of each step; tracking
-    // the left image's corners does not.
-    let seq = Sequence::new(SynthConfig {
-        width: 640,
-        height: 192,
-        frames: 7,
-        seed: Split::Val.seed_offset() + 1,
-        motion: Motion::Varied,
-        input: depthfill::synth::SynthInput::Matcher,
-        ..SynthConfig::default()
-    })
-    .unwrap();
+    // ICP on the matcher's disparity settles far short of each step; tracking the left
+    // image's corners does not.
+    let seq = image_street(7);
     let fr = frames(&seq);
     assert!(fr.iter().all(|f| f.images.is_some()));
     let (out, r) = fuse_all(window(1, PoseSource::Icp), fr.clone());
@@ -305,16 +301,7 @@ fn on_disparity_the_matcher_made_the_camera_images_give_the_step_icp_misses() {
 
 #[test]
 fn a_log_pose_that_disagrees_with_the_images_is_set_aside_for_their_step() {
-    let seq = Sequence::new(SynthConfig {
-        width: 640,
-        height: 192,
-        frames: 6,
-        seed: Split::Val.seed_offset() + 1,
-        motion: Motion::Varied,
-        input: depthfill::synth::SynthInput::Matcher,
-        ..SynthConfig::default()
-    })
-    .unwrap();
+    let seq = image_street(6);
     let exact = frames(&seq);
     let (_, r) = fuse_all(window(3, PoseSource::Tf), exact.clone());
     assert_eq!(
@@ -339,13 +326,7 @@ fn a_log_pose_that_disagrees_with_the_images_is_set_aside_for_their_step() {
         "{:?}",
         r.warnings
     );
-    assert!(
-        r.warnings
-            .iter()
-            .all(|w| w.contains("differs from the camera images'") && w.contains("stamp")),
-        "{:?}",
-        r.warnings
-    );
+    warned_with_stamps(&r, "differs from the camera images'");
     assert!(step_error_pct(&seq, &out) < 5.0);
 }
 
@@ -504,6 +485,17 @@ fn a_time_jump_or_frames_out_of_order_break_the_chain_with_a_warning() {
     );
 }
 
+/// Every warning of the run says `what` and names the frame's stamp.
+fn warned_with_stamps(r: &depthfill::fusion::FusionReport, what: &str) {
+    assert!(
+        r.warnings
+            .iter()
+            .all(|w| w.contains(what) && w.contains("stamp")),
+        "{:?}",
+        r.warnings
+    );
+}
+
 #[test]
 fn an_icp_step_no_vehicle_could_make_breaks_the_chain_with_a_warning() {
     // The frames 1 ms apart: ICP finds the real step of about 0.8 m, hundreds of m/s.
@@ -515,23 +507,28 @@ fn an_icp_step_no_vehicle_could_make_breaks_the_chain_with_a_warning() {
     }
     let r = faulty(fr, PoseSource::Icp);
     assert_eq!((r.steps_icp, r.steps_none), (0, 4), "{:?}", r.warnings);
-    assert!(
-        r.warnings
-            .iter()
-            .all(|w| w.contains("not a vehicle's motion") && w.contains("stamp")),
-        "{:?}",
-        r.warnings
-    );
+    warned_with_stamps(&r, "not a vehicle's motion");
 }
 
 /// Val scene 1000001 at 1242×375 with varied motion: a street whose near side parked vans hide.
 fn val_street(frames: usize) -> Sequence {
+    val_1000001(1242, 375, frames, depthfill::synth::SynthInput::Noise)
+}
+
+/// Val scene 1000001 with varied motion.
+fn val_1000001(
+    width: usize,
+    height: usize,
+    frames: usize,
+    input: depthfill::synth::SynthInput,
+) -> Sequence {
     Sequence::new(SynthConfig {
-        width: 1242,
-        height: 375,
+        width,
+        height,
         frames,
         seed: Split::Val.seed_offset() + 1,
         motion: Motion::Varied,
+        input,
         ..SynthConfig::default()
     })
     .unwrap()
