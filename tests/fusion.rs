@@ -29,6 +29,20 @@ fn frames(seq: &Sequence) -> Vec<Frame> {
         .collect()
 }
 
+/// A camera parked before the static scenery of test scene 5, its obstacles taken away.
+fn parked_camera(frames: usize) -> Sequence {
+    let mut seq = sequence(Motion::Straight, 0.0, frames, 5);
+    seq.scene.objects.retain(|o| !o.is_obstacle());
+    seq
+}
+
+/// The exact background disparity of every frame.
+fn truths(seq: &Sequence) -> Vec<depthfill::Disparity> {
+    (0..seq.cfg.frames)
+        .map(|i| seq.frame(i).ground_truth)
+        .collect()
+}
+
 fn fuse_all(
     cfg: FusionConfig,
     frames: Vec<Frame>,
@@ -99,8 +113,7 @@ fn a_camera_moving_past_a_static_scene_fuses_the_truth_within_the_matchers_noise
 fn a_car_moving_across_a_static_scene_uncovers_background_that_is_fused_and_is_never_fused_itself()
 {
     // A parked camera; one car crossing the street 14 m ahead in front of the scenery.
-    let mut seq = sequence(Motion::Straight, 0.0, 12, 5);
-    seq.scene.objects.retain(|o| !o.is_obstacle());
+    let mut seq = parked_camera(12);
     let o = seq.pose(0).origin;
     let z = 14.0;
     seq.scene.objects.push(scene::Object {
@@ -139,9 +152,8 @@ fn a_car_moving_across_a_static_scene_uncovers_background_that_is_fused_and_is_n
 fn a_pixel_one_neighbour_alone_saw_takes_its_view_unless_agreement_is_required() {
     // A parked camera before static scenery; frame 1 has a box masked out. Frame 0 sees the
     // box's background; frame 2 has the same box masked (lone), or sees it too (both).
-    let mut seq = sequence(Motion::Straight, 0.0, 3, 5);
-    seq.scene.objects.retain(|o| !o.is_obstacle());
-    let truth: Vec<_> = (0..3).map(|i| seq.frame(i).ground_truth).collect();
+    let seq = parked_camera(3);
+    let truth = truths(&seq);
     let boxed = |f: &mut Frame| {
         let m = f.mask.as_mut().unwrap();
         for v in 100..160 {
@@ -200,9 +212,8 @@ fn an_outline_the_matcher_fattened_is_never_fused_and_background_beside_an_obsta
     // columns 200..240 and is masked; the matcher fattened it 3 px onto the background to its
     // right in the upper rows, not in the lower ones. In frame 1 the box has moved right to
     // 220..260, so frame 0 saw the background of frame 1's columns 240..260.
-    let mut seq = sequence(Motion::Straight, 0.0, 2, 5);
-    seq.scene.objects.retain(|o| !o.is_obstacle());
-    let truth: Vec<_> = (0..2).map(|i| seq.frame(i).ground_truth).collect();
+    let seq = parked_camera(2);
+    let truth = truths(&seq);
     let mut fr = frames(&seq);
     let measured0 = fr[0].disparity.clone();
     let w = fr[0].disparity.width;

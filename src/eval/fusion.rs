@@ -171,8 +171,10 @@ fn moving_ids(seq: &Sequence) -> std::collections::HashSet<u16> {
         .collect()
 }
 
-/// One frame as synth rendered it, for the visibility truth.
+/// One frame as synth rendered it: its truth for the hole errors and the visibility truth.
 struct TrueView {
+    /// The hidden background's exact disparity.
+    background: crate::Disparity,
     visible: crate::Disparity,
     instances: crate::disparity::Grid<u16>,
     camera: crate::calib::StereoCamera,
@@ -180,18 +182,13 @@ struct TrueView {
     pose: Iso,
 }
 
-/// For each hole pixel `px` of frame `c` (with `truth`, its hidden background): whether a
-/// frame within ±`window` saw that background point, on no obstacle of its own and with its
-/// true surface there within the vote's tolerance (0.5 px + 3 %) of the point.
-fn truly_seen(
-    views: &[TrueView],
-    c: usize,
-    window: usize,
-    truth: &crate::Disparity,
-    px: &[usize],
-) -> Vec<bool> {
+/// For each hole pixel `px` of frame `c`: whether a frame within ±`window` saw its hidden
+/// background point, on no obstacle of its own and with its true surface there within the
+/// vote's tolerance (0.5 px + 3 %) of the point.
+fn truly_seen(views: &[TrueView], c: usize, window: usize, px: &[usize]) -> Vec<bool> {
     use rayon::prelude::*;
     let cur = &views[c];
+    let truth = &cur.background;
     let w = truth.width;
     let cam = cur.camera;
     let (lo, hi) = (c.saturating_sub(window), (c + window).min(views.len() - 1));
@@ -201,8 +198,9 @@ fn truly_seen(
         .collect();
     px.par_iter()
         .map(|&p| {
-            let d = truth.data[p] as f64;
-            let z = cam.fx * cam.baseline / (d + cam.doffs);
+            let Some(z) = cam.depth(truth.data[p]).map(f64::from) else {
+                return false;
+            };
             let (u, v) = ((p % w) as f64, (p / w) as f64);
             let x = nalgebra::Point3::new((u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z);
             to_nb.iter().any(|(j, t)| {
@@ -220,7 +218,7 @@ fn truly_seen(
                     return false;
                 }
                 let i = pv as usize * w + pu as usize;
-                let dj = (nc.fx * nc.baseline / q.z - nc.doffs) as f32;
+                let dj = nc.disparity(q.z) as f32;
                 nb.instances.data[i] == 0 && (nb.visible.data[i] - dj).abs() <= 0.5 + 0.03 * dj
             })
         })
@@ -285,7 +283,6 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             input: cfg.input,
             ..SynthConfig::default()
         })?;
-        let mut truths = Vec::new();
         let moving = moving_ids(&seq);
         let mut movers: Vec<Vec<bool>> = Vec::new();
         let mut fusion = Fusion::new(cfg.fusion.clone());
@@ -299,8 +296,8 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         let mut views = Vec::new();
         for i in 0..cfg.frames {
             let f = seq.frame(i);
-            truths.push(f.ground_truth.clone());
             views.push(TrueView {
+                background: f.ground_truth.clone(),
                 visible: f.visible.clone(),
                 instances: f.instances.clone(),
                 camera: f.camera,
@@ -330,7 +327,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         icp_s += t.elapsed().as_secs_f64();
         out.estimated_steps.0 += icp.report().steps_vo;
         out.estimated_steps.1 += icp.report().steps_icp;
-        let exact: Vec<Iso> = (0..cfg.frames).map(|i| seq.camera_in_map(i)).collect();
+        let exact: Vec<Iso> = views.iter().map(|v| v.pose).collect();
         let est: Vec<Option<Iso>> = icp_frames
             .iter()
             .map(|f| f.pose.as_ref().map(|p| p.transform))
@@ -344,7 +341,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
         pose_err.append(one);
         for frame in fused_frames {
             let i = frame.index as usize;
-            let truth = &truths[i];
+            let truth = &views[i].background;
             let mask = frame.mask.clone().expect("synth frames have masks");
             let px: Vec<usize> = (0..mask.data.len())
                 .filter(|&p| mask.data[p] != 0 && truth.data[p] > 0.0)
@@ -358,7 +355,7 @@ pub fn evaluate(cfg: &FusionEvalConfig, inpainter: &dyn Inpainter) -> Result<Fus
             alone.fused = None;
             let with = crate::pipeline::fill_frame(inpainter, frame, false)?;
             add_error(&mut out.fusion_then_inpainter, &with.filled, truth, &px);
-            let seen = truly_seen(&views, i, cfg.fusion.window, truth, &px);
+            let seen = truly_seen(&views, i, cfg.fusion.window, &px);
             let unseen: Vec<usize> = px
                 .iter()
                 .zip(&seen)

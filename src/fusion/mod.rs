@@ -358,10 +358,6 @@ impl Fusion {
                 }
             }
         }
-        // Checking a log pose starts at it and needs only a coarser fit. Down a straight
-        // street the forward translation is weakly constrained, so a pose wrong only in the
-        // distance driven can pass; errors across the street, in height or in rotation are
-        // caught.
         // Where the frames have camera images, a log pose is checked against their step
         // instead of ICP's, which the matcher's disparity misleads.
         if let (Some((log, source, pose)), true, true) = (
@@ -387,14 +383,16 @@ impl Fusion {
         }
         if from_log.is_none() && self.cfg.visual_odometry {
             if let Some(t) = self.visual_step(i) {
-                let dt = (cur_stamp - prev_stamp) as f64 * 1e-9;
-                let speed = t.translation.vector.norm() / dt;
-                if speed <= self.cfg.max_speed {
+                if speed(&t, prev_stamp, cur_stamp) <= self.cfg.max_speed {
                     self.report.steps_vo += 1;
                     return Some(t);
                 }
             }
         }
+        // Checking a log pose starts at it and needs only a coarser fit. Down a straight
+        // street the forward translation is weakly constrained, so a pose wrong only in the
+        // distance driven can pass; errors across the street, in height or in rotation are
+        // caught.
         let trusted = from_log.is_some() && !self.cfg.check_log_poses;
         let icp = self
             .prev_surface
@@ -440,15 +438,14 @@ impl Fusion {
                 Some(log)
             }
             (None, Some(icp)) => {
-                let dt = (cur_stamp - prev_stamp) as f64 * 1e-9;
-                let speed = icp.transform.translation.vector.norm() / dt;
+                let speed = speed(&icp.transform, prev_stamp, cur_stamp);
                 if speed > self.cfg.max_speed {
                     self.report.steps_none += 1;
                     self.warn(format!(
                         "{what}: ICP's step is {:.2} m in {:.0} ms ({speed:.0} m/s), not a \
                          vehicle's motion; not fused with the frames before",
                         icp.transform.translation.vector.norm(),
-                        dt * 1e3
+                        (cur_stamp - prev_stamp) as f64 * 1e-6
                     ));
                     return None;
                 }
@@ -633,6 +630,11 @@ impl Fusion {
         self.report.fused_px += fused;
         Some(out)
     }
+}
+
+/// How fast (m/s) a step `t` between frames stamped `prev` and `cur` (ns) moves the camera.
+fn speed(t: &Iso, prev: u64, cur: u64) -> f64 {
+    t.translation.vector.norm() / ((cur - prev) as f64 * 1e-9)
 }
 
 /// The value the views agree on: the nearest group of at least `min_views` views within the

@@ -344,13 +344,7 @@ pub fn step(
         return None;
     }
     let (a, b) = (pyramid(prev_img, cfg.levels), pyramid(cur_img, cfg.levels));
-    let fb = (cam.fx * cam.baseline) as f32;
-    let depth = |i: usize| {
-        let d = prev_disp.data[i];
-        (d > 0.0)
-            .then(|| fb / (d + cam.doffs as f32))
-            .filter(|&z| z > 0.0 && z <= cfg.max_depth)
-    };
+    let depth = |i: usize| cam.depth(prev_disp.data[i]).filter(|&z| z <= cfg.max_depth);
     let usable = |i: usize| depth(i).is_some() && exclude.is_none_or(|m| m.data[i] == 0);
     let pts = corners(&a[0], cfg.cell, usable);
     let to_cur = guess.inverse();
