@@ -126,6 +126,8 @@ struct Entry {
     /// This camera → the previous entry's camera; None where the chain breaks. Known once
     /// the entry's `frame.pose` is set.
     step: Option<Iso>,
+    /// Number in stream order, naming the entry's ICP surface.
+    id: u64,
 }
 
 pub struct Fusion {
@@ -134,10 +136,11 @@ pub struct Fusion {
     buf: VecDeque<Entry>,
     /// Index in `buf` of the next frame to emit.
     center: usize,
-    /// The surface of the newest resolved entry (ICP's target for the next).
-    prev_surface: Option<icp::Surface>,
-    /// The surface before it, whose buffers the next surface is written into.
-    spare_surface: Option<icp::Surface>,
+    /// ICP's surfaces of the latest entries that needed them, by entry id (two at most: a
+    /// stale one lends its buffers to the next).
+    surfaces: Vec<(u64, icp::Surface)>,
+    /// Id of the next entry.
+    next_id: u64,
     /// The previous step: where ICP starts when the log has no pose.
     last_motion: Option<Iso>,
     /// Chained pose for the output `/tf`.
@@ -157,8 +160,8 @@ impl Fusion {
             tracker: PoseTracker::default(),
             buf: VecDeque::new(),
             center: 0,
-            prev_surface: None,
-            spare_surface: None,
+            surfaces: Vec::new(),
+            next_id: 0,
             last_motion: None,
             odom: Iso::identity(),
             anchor: None,
@@ -202,7 +205,9 @@ impl Fusion {
             exclude,
             tiles,
             step: None,
+            id: self.next_id,
         });
+        self.next_id += 1;
         self.emit(false)
     }
 
@@ -252,16 +257,8 @@ impl Fusion {
         if n == 0 || self.buf[n - 1].resolved() {
             return;
         }
-        let cur = &self.buf[n - 1];
-        let surface = icp::surface_in(
-            &cur.frame.disparity,
-            cur.exclude.as_ref(),
-            &cur.frame.camera,
-            self.cfg.icp.max_depth,
-            self.spare_surface.take(),
-        );
         self.anchor = None;
-        let step = self.motion(n - 1, &surface);
+        let step = self.motion(n - 1);
         self.last_motion = step;
         // Where the log gives the camera's pose, the output pose is that pose (so
         // `depthfill_odom` is the log's root, and a fleet unit's poses match a whole run's);
@@ -282,7 +279,47 @@ impl Fusion {
             root: ODOM_FRAME.into(),
             transform: odom,
         }));
-        self.spare_surface = self.prev_surface.replace(surface);
+    }
+
+    /// Computes ICP's surfaces of entries `i - 1` and `i` where they are not at hand. They
+    /// are made only when ICP runs: a step from the camera images or a trusted log pose
+    /// needs none.
+    fn make_surfaces(&mut self, i: usize) {
+        let want = [self.buf[i - 1].id, self.buf[i].id];
+        for k in [i - 1, i] {
+            let e = &self.buf[k];
+            if self.surfaces.iter().any(|(id, _)| *id == e.id) {
+                continue;
+            }
+            let spare = self
+                .surfaces
+                .iter()
+                .position(|(id, _)| !want.contains(id))
+                .map(|j| self.surfaces.swap_remove(j).1);
+            let s = icp::surface_in(
+                &e.frame.disparity,
+                e.exclude.as_ref(),
+                &e.frame.camera,
+                self.cfg.icp.max_depth,
+                spare,
+            );
+            self.surfaces.push((e.id, s));
+        }
+    }
+
+    /// ICP's surfaces of entries `i` and `i - 1` (source and target), once
+    /// [`Self::make_surfaces`] made them.
+    fn surfaces(&self, i: usize) -> (&icp::Surface, &icp::Surface) {
+        let of = |k: usize| {
+            let id = self.buf[k].id;
+            let (_, s) = self
+                .surfaces
+                .iter()
+                .find(|(j, _)| *j == id)
+                .expect("made by make_surfaces");
+            s
+        };
+        (of(i), of(i - 1))
     }
 
     /// Whether steps are to come from the log's poses.
@@ -306,7 +343,7 @@ impl Fusion {
 
     /// This camera → previous camera for entry `i`, or None (with a warning where it is a
     /// fault of the log rather than its start).
-    fn motion(&mut self, i: usize, surface: &icp::Surface) -> Option<Iso> {
+    fn motion(&mut self, i: usize) -> Option<Iso> {
         if i == 0 {
             return None;
         }
@@ -394,24 +431,25 @@ impl Fusion {
         // distance driven can pass; errors across the street, in height or in rotation are
         // caught.
         let trusted = from_log.is_some() && !self.cfg.check_log_poses;
-        let icp = self
-            .prev_surface
-            .as_ref()
-            .filter(|_| !trusted)
-            .and_then(|dst| match (&from_log, &self.last_motion) {
-                (Some((log, _, _)), _) => icp::align(surface, dst, log, &self.cfg.icp.check()),
-                (None, Some(prev)) => icp::align_symmetric(surface, dst, prev, &self.cfg.icp),
-                (None, None) => icp::align_from_rest(surface, dst, &self.cfg.icp),
-            });
+        if !trusted {
+            self.make_surfaces(i);
+        }
+        let icp = (!trusted).then(|| self.surfaces(i)).and_then(|(src, dst)| {
+            match (&from_log, &self.last_motion) {
+                (Some((log, _, _)), _) => icp::align(src, dst, log, &self.cfg.icp.check()),
+                (None, Some(prev)) => icp::align_symmetric(src, dst, prev, &self.cfg.icp),
+                (None, None) => icp::align_from_rest(src, dst, &self.cfg.icp),
+            }
+        });
         match (from_log, icp) {
             (Some((log, source, pose)), Some(icp)) => {
                 let (off, dt, da) = self.disagree(&log, &icp.transform);
                 // ICP can settle wrong where the street leaves a direction unconstrained: the
                 // log pose is set aside only when the data fit it clearly worse.
                 let fits_worse = || {
-                    let dst = self.prev_surface.as_ref().expect("ICP ran against it");
-                    let (n_log, c_log) = icp::fit_at(surface, dst, &log, &self.cfg.icp);
-                    let (n_icp, c_icp) = icp::fit_at(surface, dst, &icp.transform, &self.cfg.icp);
+                    let (src, dst) = self.surfaces(i);
+                    let (n_log, c_log) = icp::fit_at(src, dst, &log, &self.cfg.icp);
+                    let (n_icp, c_icp) = icp::fit_at(src, dst, &icp.transform, &self.cfg.icp);
                     n_log * 20 < n_icp * 19 || c_log > 1.25 * c_icp
                 };
                 if off && fits_worse() {
@@ -421,8 +459,8 @@ impl Fusion {
                          {da:.2}°; using ICP"
                     ));
                     // Refined with the full fit from the check's result.
-                    let dst = self.prev_surface.as_ref()?;
-                    let full = icp::align(surface, dst, &icp.transform, &self.cfg.icp)
+                    let (src, dst) = self.surfaces(i);
+                    let full = icp::align(src, dst, &icp.transform, &self.cfg.icp)
                         .map_or(icp.transform, |f| f.transform);
                     self.report.steps_icp += 1;
                     Some(full)
