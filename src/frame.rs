@@ -5,12 +5,15 @@ use crate::calib::StereoCamera;
 use crate::disparity::{Disparity, Grid, Mask};
 use crate::stereo::Grey;
 
-/// A rectified camera pair, for logs that carry images rather than disparity: the matching
-/// stage turns it into the frame's disparity.
+/// The rectified camera images of a frame. In a log that carries images rather than
+/// disparity the matching stage turns the pair into the frame's disparity; in a log whose
+/// disparity is given, the left image comes along alone (for the ego-motion from the images
+/// and the points' colours).
 #[derive(Clone, Debug)]
 pub struct StereoImages {
     pub left: Grey,
-    pub right: Grey,
+    /// None where the log gives the disparity: nothing is matched.
+    pub right: Option<Grey>,
     /// The left image's colour (RGB per pixel, row-major); None for grey images.
     pub colour: Option<Vec<[u8; 3]>>,
 }
@@ -33,8 +36,8 @@ pub struct Frame {
     /// went missing (counted and reported), not one of a log without segmentation.
     pub mask_expected: bool,
     pub camera: StereoCamera,
-    /// The image pair the disparity is (or is to be) matched from (boxed: most frames of
-    /// disparity logs have none, and frames move between stages by value).
+    /// The image pair the disparity is (or is to be) matched from, or the left image of a
+    /// disparity log (boxed: frames move between stages by value).
     pub images: Option<Box<StereoImages>>,
     /// The matcher's confidence per pixel (0–1), once matched.
     pub confidence: Option<Box<Grid<f32>>>,

@@ -837,10 +837,11 @@ fn match_stage(
     let mut seconds = 0.0;
     for item in rx.iter() {
         let out = match item {
-            Item::Ok(mut frame) if frame.images.is_some() => {
+            Item::Ok(mut frame) if frame.images.as_ref().is_some_and(|i| i.right.is_some()) => {
                 let t = Instant::now();
                 let im = frame.images.as_ref().expect("checked");
-                let r = matcher.run(&im.left, &im.right, &cfg);
+                let right = im.right.as_ref().expect("checked");
+                let r = matcher.run(&im.left, right, &cfg);
                 seconds += t.elapsed().as_secs_f64();
                 match r {
                     Ok(m) => {

@@ -82,8 +82,8 @@ pub fn measured_frames(
         if !frames.takes(f.index) {
             return Ok(());
         }
-        if let Some(im) = f.images.take() {
-            match matcher.run(&im.left, &im.right, &stereo) {
+        if let Some((left, right)) = f.images.take().and_then(|im| Some((im.left, im.right?))) {
+            match matcher.run(&left, &right, &stereo) {
                 Ok(m) => f.disparity = m.disparity,
                 Err(e) => {
                     tracing::warn!("{}: {}: {e}", path.display(), f.describe());

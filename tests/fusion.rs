@@ -9,6 +9,7 @@ use depthfill::frame::Frame;
 use depthfill::fusion::{Fusion, FusionConfig};
 use depthfill::pose::PoseSource;
 use depthfill::synth::{scene, Motion, Sequence, Split, SynthConfig};
+use std::process::Command;
 
 fn sequence(motion: Motion, speed: f32, frames: usize, seed: u64) -> Sequence {
     Sequence::new(SynthConfig {
@@ -355,8 +356,8 @@ fn images_with_nothing_to_track_leave_the_step_to_icp() {
                 data: vec![30000; w * h],
             };
             f.images = Some(Box::new(depthfill::frame::StereoImages {
-                left: flat.clone(),
-                right: flat,
+                left: flat,
+                right: None,
                 colour: None,
             }));
             f
@@ -856,4 +857,84 @@ fn the_fusion_report_gives_icps_error_per_sequence_and_they_make_up_the_split() 
         e.fused_share,
         e.fused.within_tolerance
     );
+}
+
+/// A recording of a stereo matcher's disparity beside the left camera's rectified images
+/// (what a stereo_image_proc log holds): the fusion stage takes the ego-motion from the
+/// images, since ICP on a matcher's disparity settles near no motion. Without poses in the
+/// log the steps come from the images; with the exact `/tf` every pose is kept, none set
+/// aside for a misled ICP. The points carry the image's colours.
+#[test]
+fn a_disparity_log_with_the_left_camera_images_takes_its_ego_motion_from_them() {
+    let Some(py) = python() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let with_tf = dir.path().join("matched.mcap");
+    run_ok(
+        bin()
+            .args([
+                "synth", "--input", "matcher", "--motion", "varied", "--split", "val",
+            ])
+            .args([
+                "--seed", "1", "--frames", "8", "--width", "640", "--height", "192",
+            ])
+            .arg("--out")
+            .arg(&with_tf),
+    );
+    // The same log as a recorder without the vehicle's poses wrote it.
+    let no_tf = dir.path().join("no_tf.mcap");
+    let dropped = json(&run_ok(
+        Command::new(&py)
+            .arg(root().join("tests/python/drop_topics.py"))
+            .args([&with_tf, &no_tf])
+            .args(["/tf", "/tf_static"]),
+    ));
+    assert_eq!(dropped["dropped"], 9, "{dropped}");
+    for (log, name) in [(&no_tf, "no_tf"), (&with_tf, "with_tf")] {
+        let (out, summary) = (
+            dir.path().join(format!("{name}_out.mcap")),
+            dir.path().join(format!("{name}.json")),
+        );
+        let r = run_ok(
+            bin()
+                .arg("run")
+                .arg(log)
+                .args([
+                    "--inpainter",
+                    "classical:harmonic",
+                    "--no-rerun",
+                    "--no-progress",
+                ])
+                .arg("--out")
+                .arg(&out)
+                .arg("--summary-json")
+                .arg(&summary),
+        );
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(
+            err.contains("camera images /stereo/left/image_rect"),
+            "{name}: {err}"
+        );
+        let s: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        let f = &s["fusion"];
+        let steps = |k: &str| f[k].as_u64().unwrap();
+        if name == "no_tf" {
+            assert_eq!((steps("steps_vo"), steps("steps_icp")), (7, 0), "{f}");
+        } else {
+            assert_eq!((steps("steps_log"), steps("fallbacks")), (7, 0), "{f}");
+        }
+        assert!(steps("fused_px") > 0, "{name}: {f}");
+        let o = read_output(&py, &out);
+        let colours = &o["topics"]["/depthfill/points"]["distinct_rgb"];
+        let per_cloud = colours
+            .as_array()
+            .unwrap_or_else(|| panic!("{name}: the clouds have no rgb field"));
+        assert_eq!(per_cloud.len(), 8, "{name}: {colours}");
+        assert!(
+            per_cloud.iter().all(|n| n.as_u64().unwrap() > 10),
+            "{name}: distinct colours per cloud {colours}"
+        );
+    }
 }

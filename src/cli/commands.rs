@@ -99,6 +99,7 @@ pub(super) fn run_options(
                 camera_info: a.camera_info_topic.clone(),
                 left: a.left_topic.clone(),
                 right: a.right_topic.clone(),
+                image: a.image_topic.clone(),
             },
             stereo: a.stereo,
             assume_rectified: a.assume_rectified,

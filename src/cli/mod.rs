@@ -597,6 +597,11 @@ pub(crate) struct RunArgs {
     /// Right camera image topic (default: an image topic named *right*, *rect* preferred).
     #[arg(long)]
     right_topic: Option<String>,
+    /// The left camera's rectified images in a log whose disparity is given: the ego-motion
+    /// of the fusion stage is then taken from them, and points get their colours (default:
+    /// the one image topic named *left* and *rect*, if there is one).
+    #[arg(long)]
+    image_topic: Option<String>,
     /// Take the camera images as rectified even though their CameraInfo has a distortion
     /// D ≠ 0 or a rotation R ≠ I (image_rect topics often keep the raw camera's CameraInfo).
     #[arg(long)]

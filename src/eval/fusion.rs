@@ -144,11 +144,12 @@ pub fn frame_of(seq: &Sequence, i: usize, f: synth::SynthFrame) -> Frame {
         mask: Some(f.mask),
         mask_expected: true,
         camera: f.camera,
-        // Rendered for matcher-made input: the images a log the matcher ran on carries.
-        images: f.images.map(|(left, right)| {
+        // Rendered for matcher-made input: a log of a matcher's disparity carries the left
+        // camera's images beside it.
+        images: f.images.map(|(left, _)| {
             Box::new(crate::frame::StereoImages {
                 left,
-                right,
+                right: None,
                 colour: None,
             })
         }),

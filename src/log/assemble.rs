@@ -27,6 +27,10 @@ pub struct TopicFlags {
     /// Left and right camera image topics (stereo input).
     pub left: Option<String>,
     pub right: Option<String>,
+    /// The left camera's rectified images in a log whose disparity is given, for the
+    /// ego-motion from the images and the points' colours (default: the one topic named
+    /// *left* and *rect*).
+    pub image: Option<String>,
 }
 
 #[derive(Clone, Debug)]
@@ -77,6 +81,8 @@ enum Role {
     CameraInfo,
     Left,
     Right,
+    /// The left camera image of a log whose disparity is given.
+    Image,
     Pose,
 }
 
@@ -291,6 +297,8 @@ struct Pending {
     mask: Option<(u64, Mask)>,
     /// Stereo input: the left image (and its colour) and, once paired, the right one.
     pair: Option<PendingPair>,
+    /// A disparity frame's left camera image, once paired.
+    image: Option<(u64, GreyAndColour)>,
 }
 
 struct PendingPair {
@@ -317,6 +325,8 @@ pub struct Assembler {
     /// Stereo input: the left and right image topics (the disparity topic is then None).
     left_topic: Option<String>,
     right_topic: Option<String>,
+    /// Disparity input: the left camera's images, paired with the frames like masks.
+    image_topic: Option<String>,
     /// Decided role per channel id (None = not ours).
     roles: HashMap<u16, Option<Role>>,
     /// Whether topics were fixed up front (flags or summary) or are discovered as they come.
@@ -327,9 +337,11 @@ pub struct Assembler {
     pending: VecDeque<Pending>,
     masks: VecDeque<Waiting<Mask>>,
     rights: VecDeque<Waiting<Grey>>,
+    images: VecDeque<Waiting<GreyAndColour>>,
     /// Newest log time of a disparity or mask message: the pairing window's clock.
     newest_log_time: u64,
     warned_full: bool,
+    warned_image_size: bool,
     next_index: u64,
     out: VecDeque<Event>,
     /// Pose samples read since the last frame was released.
@@ -345,6 +357,7 @@ impl Assembler {
         let mut mask_topic = cfg.topics.mask.clone();
         let mut left_topic = cfg.topics.left.clone();
         let mut right_topic = cfg.topics.right.clone();
+        let mut image_topic = cfg.topics.image.clone();
         if let Some(chs) = channels {
             let exists = |t: &str| chs.iter().any(|c| c.topic == t);
             let list = || {
@@ -358,6 +371,7 @@ impl Assembler {
                 .chain(mask_topic.iter())
                 .chain(left_topic.iter())
                 .chain(right_topic.iter())
+                .chain(image_topic.iter())
                 .chain(cfg.topics.camera_info.iter())
             {
                 if !exists(t) {
@@ -399,6 +413,7 @@ impl Assembler {
             for (flag, t) in [
                 ("--left-topic", &left_topic),
                 ("--right-topic", &right_topic),
+                ("--image-topic", &image_topic),
             ] {
                 if let Some(t) = t {
                     let schema = schema_of(t);
@@ -432,6 +447,23 @@ impl Assembler {
             if mask_topic.is_none() {
                 mask_topic = pick(chs, mask_score, "mask", "--mask-topic")?;
             }
+            if disparity_topic.is_some() && image_topic.is_none() {
+                // Optional: only a rectified left image topic, and only one.
+                let rect: Vec<&str> = chs
+                    .iter()
+                    .filter(|c| left_score(c) == 2)
+                    .map(|c| c.topic.as_str())
+                    .collect();
+                match rect[..] {
+                    [t] => image_topic = Some(t.to_string()),
+                    [] => {}
+                    _ => tracing::info!(
+                        "several rectified left image topics ({}); pass --image-topic for \
+                         ego-motion from the camera images",
+                        rect.join(", ")
+                    ),
+                }
+            }
             for (c, role) in chs
                 .iter()
                 .filter_map(|c| Some((c, unreadable_image_role(c)?)))
@@ -444,7 +476,7 @@ impl Assembler {
                 );
             }
             tracing::info!(
-                "topics: disparity {}, mask {}",
+                "topics: disparity {}, mask {}{}",
                 match (&disparity_topic, &left_topic, &right_topic) {
                     (Some(d), _, _) => d.clone(),
                     (None, Some(l), Some(r)) => format!("matched from {l} and {r}"),
@@ -452,10 +484,23 @@ impl Assembler {
                 },
                 mask_topic
                     .as_deref()
-                    .unwrap_or("(none: frames pass through unfilled)")
+                    .unwrap_or("(none: frames pass through unfilled)"),
+                match (&disparity_topic, &image_topic) {
+                    (Some(_), Some(t)) => format!(", camera images {t}"),
+                    _ => String::new(),
+                }
             );
         }
+        // Matching takes the left images as they are.
+        let matching = left_topic.is_some() || right_topic.is_some();
+        if let (Some(t), true) = (&image_topic, matching) {
+            tracing::warn!(
+                "--image-topic {t} is ignored: the disparity is matched from the camera pair"
+            );
+        }
+        let image_topic = image_topic.filter(|_| !matching);
         Ok(Assembler {
+            image_topic,
             discovered: channels.is_none(),
             cfg,
             disparity_topic,
@@ -467,8 +512,10 @@ impl Assembler {
             pending: VecDeque::new(),
             masks: VecDeque::new(),
             rights: VecDeque::new(),
+            images: VecDeque::new(),
             newest_log_time: 0,
             warned_full: false,
+            warned_image_size: false,
             next_index: 0,
             out: VecDeque::new(),
             poses: Vec::new(),
@@ -506,6 +553,8 @@ impl Assembler {
             Some(Role::Left)
         } else if Some(t) == self.right_topic.as_deref() {
             Some(Role::Right)
+        } else if Some(t) == self.image_topic.as_deref() {
+            Some(Role::Image)
         } else if Some(t) == self.mask_topic.as_deref() {
             Some(Role::Mask)
         } else if self.cfg.read_poses
@@ -562,6 +611,7 @@ impl Assembler {
             Role::CameraInfo => self.on_camera(msg, topic, encoding, schema),
             Role::Left => self.on_left(msg, topic, encoding, schema),
             Role::Right => self.on_right(msg, topic, encoding, schema),
+            Role::Image => self.on_image(msg, topic, encoding, schema),
             Role::Pose => Ok(()),
         };
         if let Err((reason, error)) = result {
@@ -655,6 +705,7 @@ impl Assembler {
             f_t,
             mask: None,
             pair: None,
+            image: None,
         });
         Ok(())
     }
@@ -690,6 +741,7 @@ impl Assembler {
             f_t: None,
             mask: None,
             pair: Some(pair),
+            image: None,
         });
         Ok(())
     }
@@ -716,9 +768,42 @@ impl Assembler {
         Ok(())
     }
 
-    /// Queues a new frame in stamp order, with the waiting mask closest in stamp.
+    /// A disparity log's left camera image goes to the waiting frame closest in stamp, like
+    /// a mask, or waits for one.
+    fn on_image(
+        &mut self,
+        msg: &mcap::Message,
+        topic: &str,
+        encoding: &str,
+        schema: &str,
+    ) -> Result<(), (SkipReason, Error)> {
+        let (stamp, _, image) = camera_image(msg, topic, encoding, schema)?;
+        let tol = self.cfg.stamp_tolerance_ns;
+        let item = Waiting {
+            stamp,
+            log_time: msg.log_time,
+            item: image,
+        };
+        offer(&mut self.pending, tol, &mut self.images, item, |p| {
+            p.pair.is_none().then_some(&mut p.image)
+        });
+        Ok(())
+    }
+
+    /// Queues a new frame in stamp order, with the waiting mask (and camera image) closest
+    /// in stamp.
     fn add_pending(&mut self, mut p: Pending) {
         let stamp = p.stamp;
+        if p.pair.is_none() {
+            if let Some(i) = closest(
+                self.images.iter().map(|m| m.stamp),
+                stamp,
+                self.cfg.stamp_tolerance_ns,
+            ) {
+                let m = self.images.remove(i).expect("index from the buffer");
+                p.image = Some((m.stamp, m.item));
+            }
+        }
         if let Some(i) = closest(
             self.masks.iter().map(|m| m.stamp),
             stamp,
@@ -967,7 +1052,8 @@ impl Assembler {
                 + q.colour.as_ref().map_or(0, |c| c.len() * 3)
                 + q.right.as_ref().map_or(0, |r| r.1.data.len() * 2)
         });
-        p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len()) + pair
+        let image = p.image.as_ref().map_or(0, |(_, i)| image_bytes(i));
+        p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len()) + pair + image
     }
 
     /// Emits pending frames, in stamp order, once their mask is known or cannot come any more
@@ -984,6 +1070,11 @@ impl Assembler {
                 .rights
                 .iter()
                 .map(|r| r.item.data.len() * 2)
+                .sum::<usize>()
+            + self
+                .images
+                .iter()
+                .map(|i| image_bytes(&i.item))
                 .sum::<usize>();
         while let Some(front) = self.pending.front() {
             // A mask (right image) with the very same stamp cannot be bettered.
@@ -995,7 +1086,9 @@ impl Assembler {
                 .pair
                 .as_ref()
                 .is_none_or(|q| q.right.as_ref().is_some_and(|(rs, _)| *rs == front.stamp));
-            let exact = (no_masks || exact_mask) && exact_right;
+            let exact_image = self.image_topic.is_none()
+                || front.image.as_ref().is_some_and(|(s, _)| *s == front.stamp);
+            let exact = (no_masks || exact_mask) && exact_right && exact_image;
             let full = held > PAIR_BUFFER_BYTES;
             if !(all || exact || expired(front.log_time) || full) {
                 break;
@@ -1028,6 +1121,13 @@ impl Assembler {
             held -= r.item.data.len() * 2;
             self.rights.pop_front();
         }
+        while let Some(i) = self.images.front() {
+            if !(all || expired(i.log_time) || held > PAIR_BUFFER_BYTES) {
+                break;
+            }
+            held -= image_bytes(&i.item);
+            self.images.pop_front();
+        }
     }
 
     fn make_frame(&mut self, p: Pending) -> Event {
@@ -1058,7 +1158,7 @@ impl Assembler {
             }
         }
         let images = match p.pair {
-            None => None,
+            None => self.camera_image_of(p.image, &p.topic, p.stamp, &p.disparity),
             Some(pair) => match self.stereo_images(&p.topic, p.stamp, &p.frame_id, pair) {
                 Ok(i) => Some(Box::new(i)),
                 Err((reason, error)) => {
@@ -1089,6 +1189,39 @@ impl Assembler {
             pose: None,
             context: false,
         })
+    }
+
+    /// A disparity frame's left camera image, where it has one of the disparity's size.
+    fn camera_image_of(
+        &mut self,
+        image: Option<(u64, GreyAndColour)>,
+        topic: &str,
+        stamp: u64,
+        disparity: &Disparity,
+    ) -> Option<Box<StereoImages>> {
+        let (_, (left, colour)) = image?;
+        if !left.same_size(disparity) {
+            if !self.warned_image_size {
+                self.warned_image_size = true;
+                tracing::warn!(
+                    "{} at stamp {} ns: the camera image on {} is {}×{}, the disparity {}×{}; \
+                     the images are not used (ego-motion comes from the log's poses or ICP)",
+                    topic,
+                    stamp,
+                    self.image_topic.as_deref().unwrap_or("the image topic"),
+                    left.width,
+                    left.height,
+                    disparity.width,
+                    disparity.height
+                );
+            }
+            return None;
+        }
+        Some(Box::new(StereoImages {
+            left,
+            right: None,
+            colour,
+        }))
     }
 
     /// A complete, rectified pair of the same size, or why not.
@@ -1151,7 +1284,7 @@ impl Assembler {
         }
         Ok(StereoImages {
             left: pair.left,
-            right,
+            right: Some(right),
             colour: pair.colour,
         })
     }
@@ -1198,6 +1331,11 @@ fn offer<T>(
 }
 
 /// A camera image message as grey levels (and colour).
+/// Bytes a camera image (and its colour) holds.
+fn image_bytes((grey, colour): &GreyAndColour) -> usize {
+    grey.data.len() * 2 + colour.as_ref().map_or(0, |c| c.len() * 3)
+}
+
 fn camera_image(
     msg: &mcap::Message,
     topic: &str,
@@ -1611,7 +1749,29 @@ mod tests {
             f_t: None,
             mask: None,
             pair: None,
+            image: None,
         }
+    }
+
+    #[test]
+    fn a_disparity_frame_keeps_its_camera_image_only_where_the_sizes_agree() {
+        let mut a = Assembler::new(AssemblerConfig::default(), None).unwrap();
+        let with_image = |w: usize, h: usize| {
+            let mut p = pending("/disparity", "cam");
+            p.f_t = Some((500.0, 0.1));
+            p.image = Some((0, (Grey::new(w, h), None)));
+            p
+        };
+        let Event::Frame(f) = a.make_frame(with_image(16, 8)) else {
+            panic!("a frame");
+        };
+        let im = f.images.expect("the image of the disparity's size comes along");
+        assert!(im.right.is_none(), "nothing to match in a disparity log");
+        // Another size cannot be the disparity's view: the frame goes on without it.
+        let Event::Frame(f) = a.make_frame(with_image(8, 8)) else {
+            panic!("the frame is kept");
+        };
+        assert!(f.images.is_none());
     }
 
     #[test]
