@@ -88,6 +88,20 @@ impl Grid<f32> {
     pub fn valid_count(&self) -> usize {
         self.data.iter().filter(|d| **d > 0.0).count()
     }
+    /// How strongly the measured values lock to whole pixels, as a stereo matcher's sub-pixel
+    /// fit makes them: the valid pixels whose fractional part lies within 1/8 px of a whole
+    /// pixel over those within 1/8 px of a half (1 for values spread evenly; symmetric in
+    /// 1/16 px steps, OpenCV's disparity resolution). None under 1000 valid pixels.
+    pub fn subpixel_locking(&self) -> Option<f64> {
+        let (mut whole, mut half, mut n) = (0usize, 0usize, 0usize);
+        for &d in self.data.iter().filter(|d| **d > 0.0 && d.is_finite()) {
+            let f = d - d.floor();
+            n += 1;
+            whole += !(0.125..=0.875).contains(&f) as usize;
+            half += ((f - 0.5).abs() < 0.125) as usize;
+        }
+        (n >= 1000).then(|| whole as f64 / half.max(1) as f64)
+    }
     /// A copy with the pixels set in `mask` (same size) made invalid.
     pub fn without(&self, mask: &Grid<u8>) -> Self {
         let mut out = self.clone();
@@ -442,6 +456,33 @@ pub fn dilate(m: &Mask, r: usize) -> Mask {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sub_pixel_locking_is_about_one_for_even_values_and_large_for_a_matchers() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut even = Disparity::new(100, 50);
+        for v in even.data.iter_mut() {
+            *v = rng.random_range(1.0..60.0);
+        }
+        let k = even.subpixel_locking().unwrap();
+        assert!((0.9..1.1).contains(&k), "{k}");
+        // A parabola fit pulls sub-pixel values towards whole pixels.
+        let mut locked = even.clone();
+        for v in locked.data.iter_mut() {
+            let (w, f) = (v.floor(), *v - v.floor());
+            *v = w + 0.5 + (f - 0.5).signum() * (2.0 * (f - 0.5).abs()).sqrt() * 0.5;
+        }
+        assert!(locked.subpixel_locking().unwrap() > 2.0);
+        // 1/16-px steps (OpenCV's resolution) spread evenly are not locking.
+        let mut sixteenths = even.clone();
+        for v in sixteenths.data.iter_mut() {
+            *v = (*v * 16.0).floor() / 16.0;
+        }
+        let k = sixteenths.subpixel_locking().unwrap();
+        assert!((0.9..1.1).contains(&k), "{k}");
+        assert_eq!(Disparity::new(10, 10).subpixel_locking(), None);
+    }
 
     #[test]
     fn dilation_marks_every_pixel_within_r_of_a_set_one_up_to_the_frame_edges() {

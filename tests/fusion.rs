@@ -304,6 +304,10 @@ fn on_disparity_the_matcher_made_the_camera_images_give_the_step_icp_misses() {
         .collect();
     let (out, r) = fuse_all(window(1, PoseSource::Icp), without);
     assert_eq!((r.steps_vo, r.steps_icp), (0, 6));
+    // Without the images ICP has only the matcher's disparity, and the run says so once.
+    assert_eq!(r.warnings.len(), 1, "{:?}", r.warnings);
+    warned_with_stamps(&r, "locks to whole pixels");
+    assert!(r.warnings[0].contains("--image-topic"), "{:?}", r.warnings);
     let icp = step_error_pct(&seq, &out);
     assert!(
         with_images < 5.0 && icp > 10.0 * with_images,

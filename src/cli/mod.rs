@@ -171,6 +171,7 @@ depthfill run drive.mcap --spawn --inpainter classical:row\n  \
 depthfill run cameras.mcap --left-topic /stereo/left/image_rect --right-topic /stereo/right/image_rect\n  \
 depthfill run drive.mcap --pair-window 3s --allow-unmasked --no-clobber --out filled.mcap\n  \
 depthfill run drive.mcap --fusion-window 5 --pose-source icp --out filled.mcap\n  \
+depthfill run drive.mcap --image-topic /stereo/left/image_rect --out filled.mcap\n  \
 depthfill run drive.mcap --trust-log-poses --out filled.mcap\n  \
 depthfill run drive.mcap --mask-topic /seg/instances --mask-labels 24,26 --mask-grow 3\n  \
 depthfill run s3://fleet/logs/drive.mcap --start 30s --end 90s --out part.mcap --no-rerun\n  \

@@ -141,6 +141,8 @@ pub struct Fusion {
     surfaces: Vec<(u64, icp::Surface)>,
     /// Id of the next entry.
     next_id: u64,
+    /// Whether ICP was warned to run on disparity locked to whole pixels.
+    warned_locking: bool,
     /// The previous step: where ICP starts when the log has no pose.
     last_motion: Option<Iso>,
     /// Chained pose for the output `/tf`.
@@ -149,6 +151,11 @@ pub struct Fusion {
     anchor: Option<Iso>,
     report: FusionReport,
 }
+
+/// Sub-pixel locking ([`crate::Disparity::subpixel_locking`]) above which ICP is warned about:
+/// drawn-noise synth disparity is at 0.8–1.0, our matcher's at 3.6–5.4 on synth and 2.6 on
+/// the KITTI frame, OpenCV StereoSGBM's 4.7 there.
+const LOCKED: f64 = 2.0;
 
 /// Root frame of the poses written to the output `/tf`.
 pub const ODOM_FRAME: &str = "depthfill_odom";
@@ -162,6 +169,7 @@ impl Fusion {
             center: 0,
             surfaces: Vec::new(),
             next_id: 0,
+            warned_locking: false,
             last_motion: None,
             odom: Iso::identity(),
             anchor: None,
@@ -279,6 +287,27 @@ impl Fusion {
             root: ODOM_FRAME.into(),
             transform: odom,
         }));
+    }
+
+    /// Warns, once a run, where ICP is to run on a frame without camera images whose
+    /// disparity locks to whole pixels the way a stereo matcher's sub-pixel fit does: on such
+    /// disparity ICP's steps fall well short (RESULTS.md), and nothing else here can tell.
+    fn warn_locking(&mut self, i: usize) {
+        let f = &self.buf[i].frame;
+        if self.warned_locking || f.images.is_some() {
+            return;
+        }
+        let Some(k) = f.disparity.subpixel_locking().filter(|k| *k > LOCKED) else {
+            return;
+        };
+        self.warned_locking = true;
+        let what = f.describe();
+        self.warn(format!(
+            "{what}: the disparity locks to whole pixels ({k:.1}× as many values near a whole \
+             pixel as near a half), as a stereo matcher's does, and ICP's ego-motion on such \
+             disparity falls well short of the steps; give the left camera images \
+             (--image-topic) or, with good poses in the log, --trust-log-poses"
+        ));
     }
 
     /// Computes ICP's surfaces of entries `i - 1` and `i` where they are not at hand. They
@@ -432,6 +461,7 @@ impl Fusion {
         // caught.
         let trusted = from_log.is_some() && !self.cfg.check_log_poses;
         if !trusted {
+            self.warn_locking(i);
             self.make_surfaces(i);
         }
         let icp = (!trusted).then(|| self.surfaces(i)).and_then(|(src, dst)| {

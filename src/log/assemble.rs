@@ -1765,7 +1765,9 @@ mod tests {
         let Event::Frame(f) = a.make_frame(with_image(16, 8)) else {
             panic!("a frame");
         };
-        let im = f.images.expect("the image of the disparity's size comes along");
+        let im = f
+            .images
+            .expect("the image of the disparity's size comes along");
         assert!(im.right.is_none(), "nothing to match in a disparity log");
         // Another size cannot be the disparity's view: the frame goes on without it.
         let Event::Frame(f) = a.make_frame(with_image(8, 8)) else {
