@@ -610,8 +610,7 @@ impl Assembler {
             Role::Mask => self.on_mask(msg, topic, encoding, schema),
             Role::CameraInfo => self.on_camera(msg, topic, encoding, schema),
             Role::Left => self.on_left(msg, topic, encoding, schema),
-            Role::Right => self.on_right(msg, topic, encoding, schema),
-            Role::Image => self.on_image(msg, topic, encoding, schema),
+            Role::Right | Role::Image => self.on_camera_image(msg, (topic, encoding, schema), role),
             Role::Pose => Ok(()),
         };
         if let Err((reason, error)) = result {
@@ -724,14 +723,7 @@ impl Assembler {
             colour,
             right: None,
         };
-        if let Some(i) = closest(
-            self.rights.iter().map(|r| r.stamp),
-            stamp,
-            self.cfg.stamp_tolerance_ns,
-        ) {
-            let r = self.rights.remove(i).expect("index from the buffer");
-            pair.right = Some((r.stamp, r.item));
-        }
+        pair.right = take_closest(&mut self.rights, stamp, self.cfg.stamp_tolerance_ns);
         self.add_pending(Pending {
             log_time: msg.log_time,
             stamp,
@@ -746,47 +738,37 @@ impl Assembler {
         Ok(())
     }
 
-    /// A right image goes to the waiting left image closest in stamp (taking it from a
-    /// farther one), or waits for one.
-    fn on_right(
+    /// A right image goes to the waiting left image closest in stamp, and a disparity log's
+    /// left camera image (`role` [`Role::Image`]) to the waiting disparity frame closest in
+    /// stamp, each taking it from a farther one; else it waits for one.
+    fn on_camera_image(
         &mut self,
         msg: &mcap::Message,
-        topic: &str,
-        encoding: &str,
-        schema: &str,
+        (topic, encoding, schema): (&str, &str, &str),
+        role: Role,
     ) -> Result<(), (SkipReason, Error)> {
-        let (stamp, _, (image, _)) = camera_image(msg, topic, encoding, schema)?;
+        let (stamp, _, (grey, colour)) = camera_image(msg, topic, encoding, schema)?;
         let tol = self.cfg.stamp_tolerance_ns;
-        let item = Waiting {
-            stamp,
-            log_time: msg.log_time,
-            item: image,
-        };
-        offer(&mut self.pending, tol, &mut self.rights, item, |p| {
-            p.pair.as_mut().map(|q| &mut q.right)
-        });
-        Ok(())
-    }
-
-    /// A disparity log's left camera image goes to the waiting frame closest in stamp, like
-    /// a mask, or waits for one.
-    fn on_image(
-        &mut self,
-        msg: &mcap::Message,
-        topic: &str,
-        encoding: &str,
-        schema: &str,
-    ) -> Result<(), (SkipReason, Error)> {
-        let (stamp, _, image) = camera_image(msg, topic, encoding, schema)?;
-        let tol = self.cfg.stamp_tolerance_ns;
-        let item = Waiting {
-            stamp,
-            log_time: msg.log_time,
-            item: image,
-        };
-        offer(&mut self.pending, tol, &mut self.images, item, |p| {
-            p.pair.is_none().then_some(&mut p.image)
-        });
+        let log_time = msg.log_time;
+        if role == Role::Image {
+            let item = Waiting {
+                stamp,
+                log_time,
+                item: (grey, colour),
+            };
+            offer(&mut self.pending, tol, &mut self.images, item, |p| {
+                p.pair.is_none().then_some(&mut p.image)
+            });
+        } else {
+            let item = Waiting {
+                stamp,
+                log_time,
+                item: grey,
+            };
+            offer(&mut self.pending, tol, &mut self.rights, item, |p| {
+                p.pair.as_mut().map(|q| &mut q.right)
+            });
+        }
         Ok(())
     }
 
@@ -794,24 +776,11 @@ impl Assembler {
     /// in stamp.
     fn add_pending(&mut self, mut p: Pending) {
         let stamp = p.stamp;
+        let tol = self.cfg.stamp_tolerance_ns;
         if p.pair.is_none() {
-            if let Some(i) = closest(
-                self.images.iter().map(|m| m.stamp),
-                stamp,
-                self.cfg.stamp_tolerance_ns,
-            ) {
-                let m = self.images.remove(i).expect("index from the buffer");
-                p.image = Some((m.stamp, m.item));
-            }
+            p.image = take_closest(&mut self.images, stamp, tol);
         }
-        if let Some(i) = closest(
-            self.masks.iter().map(|m| m.stamp),
-            stamp,
-            self.cfg.stamp_tolerance_ns,
-        ) {
-            let m = self.masks.remove(i).expect("index from the buffer");
-            p.mask = Some((m.stamp, m.item));
-        }
+        p.mask = take_closest(&mut self.masks, stamp, tol);
         // Kept in stamp order, so frames leave in stamp order whatever the file order.
         let at = self.pending.partition_point(|q| q.stamp <= p.stamp);
         self.pending.insert(at, p);
@@ -1441,6 +1410,13 @@ fn honour_disparity_limits(d: &mut Disparity, m: &ros2::DisparityImage) {
 }
 
 /// Index of the stamp closest to `target` within `tol`.
+/// Takes from `waiting` the item closest in stamp to `stamp` within `tol`, with its stamp.
+fn take_closest<T>(waiting: &mut VecDeque<Waiting<T>>, stamp: u64, tol: u64) -> Option<(u64, T)> {
+    let i = closest(waiting.iter().map(|w| w.stamp), stamp, tol)?;
+    let w = waiting.remove(i).expect("index from the buffer");
+    Some((w.stamp, w.item))
+}
+
 fn closest(stamps: impl Iterator<Item = u64>, target: u64, tol: u64) -> Option<usize> {
     stamps
         .enumerate()
