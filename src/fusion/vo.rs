@@ -22,7 +22,11 @@ pub struct VoConfig {
     pub cell: usize,
     /// Pyramid levels (each half the size of the one before).
     pub levels: usize,
-    /// Half side of the tracking window, px.
+    /// Half side of the tracking window, px. The tracker fits one translation to the window,
+    /// and as the camera moves forward a window's content grows about the focus of expansion,
+    /// which pulls the fit short of the corner's own motion the more the wider the window:
+    /// on the synth val split (matcher-made input) the error per step was 1.13 %, 0.95 % and
+    /// 0.88 % with 15×15, 11×11 and 9×9 windows, and at 7×7 one step failed (63 %).
     pub radius: usize,
     /// A track must come back to within this of its start, px.
     pub back_px: f32,
@@ -40,7 +44,7 @@ impl Default for VoConfig {
         VoConfig {
             cell: 20,
             levels: 4,
-            radius: 7,
+            radius: 4,
             back_px: 0.5,
             inlier_px: 1.5,
             min_inliers: 40,
