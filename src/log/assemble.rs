@@ -342,6 +342,7 @@ pub struct Assembler {
     newest_log_time: u64,
     warned_full: bool,
     warned_image_size: bool,
+    warned_image_decode: bool,
     next_index: u64,
     out: VecDeque<Event>,
     /// Pose samples read since the last frame was released.
@@ -516,6 +517,7 @@ impl Assembler {
             newest_log_time: 0,
             warned_full: false,
             warned_image_size: false,
+            warned_image_decode: false,
             next_index: 0,
             out: VecDeque::new(),
             poses: Vec::new(),
@@ -747,7 +749,21 @@ impl Assembler {
         (topic, encoding, schema): (&str, &str, &str),
         role: Role,
     ) -> Result<(), (SkipReason, Error)> {
-        let (stamp, _, (grey, colour)) = camera_image(msg, topic, encoding, schema)?;
+        let decoded = camera_image(msg, topic, encoding, schema);
+        if role == Role::Image {
+            // A disparity log's images only help the ego-motion: one that cannot be read is
+            // warned about, not a skipped frame.
+            if let Err((_, e)) = &decoded {
+                if !self.warned_image_decode {
+                    self.warned_image_decode = true;
+                    tracing::warn!(
+                        "{e}; frames go on without this topic's images where unreadable"
+                    );
+                }
+                return Ok(());
+            }
+        }
+        let (stamp, _, (grey, colour)) = decoded?;
         let tol = self.cfg.stamp_tolerance_ns;
         let log_time = msg.log_time;
         if role == Role::Image {
@@ -1727,6 +1743,54 @@ mod tests {
             pair: None,
             image: None,
         }
+    }
+
+    #[test]
+    fn a_disparity_logs_camera_images_come_with_their_frames_and_an_unreadable_one_skips_nothing() {
+        let chs = [
+            ch(1, "/disparity", ros2::DISPARITY_NAME),
+            ch(2, "/mask", ros2::IMAGE_NAME),
+            ch(3, "/stereo/left/image_rect", ros2::IMAGE_NAME),
+        ];
+        let image = |stamp: u64, encoding: &str| {
+            let data = [40u8, 200];
+            let img = ros2::Image {
+                header: header(stamp),
+                height: 1,
+                width: 2,
+                encoding: encoding.into(),
+                is_bigendian: 0,
+                step: 2,
+                data: &data,
+            };
+            message(
+                3,
+                "/stereo/left/image_rect",
+                ros2::IMAGE_NAME,
+                ros2::encode(&img),
+            )
+        };
+        let mut a = Assembler::new(AssemblerConfig::default(), Some(&chs)).unwrap();
+        for (stamp, encoding) in [(1_000_000, "mono8"), (2_000_000, "yuv422")] {
+            a.push(&image(stamp, encoding));
+            a.push(&disparity_msg(stamp));
+            a.push(&mask_msg(stamp, 0));
+        }
+        a.finish();
+        let events: Vec<Event> = std::iter::from_fn(|| a.pop()).collect();
+        let frames: Vec<&Frame> = events
+            .iter()
+            .filter_map(|e| match e {
+                Event::Frame(f) => Some(f),
+                Event::Skipped { .. } => None,
+            })
+            .collect();
+        assert_eq!(frames.len(), 2, "{events:?}");
+        assert_eq!(events.len(), 2, "nothing skipped: {events:?}");
+        let im = frames[0].images.as_ref().expect("the mono8 image");
+        assert_eq!(im.left.data, vec![40 * 257, 200 * 257]);
+        assert!(im.right.is_none());
+        assert!(frames[1].images.is_none(), "the yuv422 image is not read");
     }
 
     #[test]
