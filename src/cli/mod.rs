@@ -600,7 +600,8 @@ pub(crate) struct RunArgs {
     right_topic: Option<String>,
     /// The left camera's rectified images in a log whose disparity is given: the ego-motion
     /// of the fusion stage is then taken from them, and points get their colours (default:
-    /// the one image topic named *left* and *rect*, if there is one).
+    /// the one image topic named *left* and *rect*, if there is one; of image_rect and
+    /// image_rect_color, the colour one).
     #[arg(long)]
     image_topic: Option<String>,
     /// Take the camera images as rectified even though their CameraInfo has a distortion

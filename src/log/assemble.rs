@@ -449,12 +449,22 @@ impl Assembler {
                 mask_topic = pick(chs, mask_score, "mask", "--mask-topic")?;
             }
             if disparity_topic.is_some() && image_topic.is_none() {
-                // Optional: only a rectified left image topic, and only one.
-                let rect: Vec<&str> = chs
+                // Optional: only a rectified left image topic, and only one; of
+                // stereo_image_proc's `image_rect` and `image_rect_color`, the colour one.
+                let mut rect: Vec<&str> = chs
                     .iter()
                     .filter(|c| left_score(c) == 2)
                     .map(|c| c.topic.as_str())
                     .collect();
+                rect.dedup();
+                let colour: Vec<&str> = rect
+                    .iter()
+                    .copied()
+                    .filter(|t| t.contains("color") || t.contains("colour"))
+                    .collect();
+                if rect.len() > 1 && colour.len() == 1 {
+                    rect = colour;
+                }
                 match rect[..] {
                     [t] => image_topic = Some(t.to_string()),
                     [] => {}
@@ -1791,6 +1801,33 @@ mod tests {
         assert_eq!(im.left.data, vec![40 * 257, 200 * 257]);
         assert!(im.right.is_none());
         assert!(frames[1].images.is_none(), "the yuv422 image is not read");
+    }
+
+    #[test]
+    fn a_disparity_log_takes_its_one_rectified_left_image_topic_the_colour_one_of_two() {
+        let image_topic = |topics: &[&str]| {
+            let mut chs = vec![ch(1, "/stereo/disparity", ros2::DISPARITY_NAME)];
+            for (k, t) in topics.iter().enumerate() {
+                chs.push(ch(2 + k as u16, t, ros2::IMAGE_NAME));
+            }
+            Assembler::new(AssemblerConfig::default(), Some(&chs))
+                .unwrap()
+                .image_topic
+        };
+        assert_eq!(
+            image_topic(&["/stereo/left/image_rect", "/stereo/left/image_raw"]).as_deref(),
+            Some("/stereo/left/image_rect")
+        );
+        assert_eq!(
+            image_topic(&["/stereo/left/image_rect", "/stereo/left/image_rect_color"]).as_deref(),
+            Some("/stereo/left/image_rect_color")
+        );
+        // Two rigs: no guess (--image-topic chooses).
+        assert_eq!(
+            image_topic(&["/front/left/image_rect", "/rear/left/image_rect"]),
+            None
+        );
+        assert_eq!(image_topic(&["/stereo/left/image_raw"]), None);
     }
 
     #[test]
