@@ -189,12 +189,34 @@ fn unreadable_image_role(c: &ChannelInfo) -> Option<&'static str> {
     }
 }
 
+/// Of camera image topics that tie, the one colour topic (stereo_image_proc publishes
+/// `image_rect` and `image_rect_color`: the same view, and the colour one colours the points).
+fn colour_one<'a>(tops: &[&'a str]) -> Option<&'a str> {
+    let colour: Vec<&str> = tops
+        .iter()
+        .copied()
+        .filter(|t| t.contains("color") || t.contains("colour"))
+        .collect();
+    (tops.len() > 1 && colour.len() == 1).then(|| colour[0])
+}
+
 /// Picks the best-scoring channel; an error lists the candidates when two tie.
 fn pick(
     channels: &[ChannelInfo],
     score: fn(&ChannelInfo) -> u8,
     what: &'static str,
     flag: &'static str,
+) -> Result<Option<String>> {
+    pick_with(channels, score, what, flag, |_| None)
+}
+
+/// [`pick`], with `tie` choosing among the candidates that tie where it can.
+fn pick_with<'a>(
+    channels: &'a [ChannelInfo],
+    score: fn(&ChannelInfo) -> u8,
+    what: &'static str,
+    flag: &'static str,
+    tie: impl Fn(&[&'a str]) -> Option<&'a str>,
 ) -> Result<Option<String>> {
     let best = channels.iter().map(score).max().unwrap_or(0);
     if best == 0 {
@@ -207,6 +229,9 @@ fn pick(
         .collect();
     tops.dedup();
     if tops.len() > 1 {
+        if let Some(t) = tie(&tops) {
+            return Ok(Some(t.to_string()));
+        }
         return Err(Error::AmbiguousTopic {
             role: what,
             candidates: tops.iter().map(|t| t.to_string()).collect(),
@@ -436,10 +461,12 @@ impl Assembler {
             if disparity_topic.is_none() {
                 // No disparity: match the camera images.
                 if left_topic.is_none() {
-                    left_topic = pick(chs, left_score, "left image", "--left-topic")?;
+                    left_topic =
+                        pick_with(chs, left_score, "left image", "--left-topic", colour_one)?;
                 }
                 if right_topic.is_none() {
-                    right_topic = pick(chs, right_score, "right image", "--right-topic")?;
+                    right_topic =
+                        pick_with(chs, right_score, "right image", "--right-topic", colour_one)?;
                 }
                 if left_topic.is_none() || right_topic.is_none() {
                     return Err(Error::NoDisparityTopic { available: list() });
@@ -457,13 +484,8 @@ impl Assembler {
                     .map(|c| c.topic.as_str())
                     .collect();
                 rect.dedup();
-                let colour: Vec<&str> = rect
-                    .iter()
-                    .copied()
-                    .filter(|t| t.contains("color") || t.contains("colour"))
-                    .collect();
-                if rect.len() > 1 && colour.len() == 1 {
-                    rect = colour;
+                if let Some(t) = colour_one(&rect) {
+                    rect = vec![t];
                 }
                 match rect[..] {
                     [t] => image_topic = Some(t.to_string()),
@@ -1828,6 +1850,37 @@ mod tests {
             None
         );
         assert_eq!(image_topic(&["/stereo/left/image_raw"]), None);
+    }
+
+    #[test]
+    fn an_image_log_with_mono_and_colour_rectified_topics_matches_the_colour_pair() {
+        let topics = [
+            "/stereo/left/image_rect",
+            "/stereo/left/image_rect_color",
+            "/stereo/right/image_rect",
+            "/stereo/right/image_rect_color",
+        ];
+        let chs: Vec<ChannelInfo> = topics
+            .iter()
+            .enumerate()
+            .map(|(k, t)| ch(1 + k as u16, t, ros2::IMAGE_NAME))
+            .collect();
+        let a = Assembler::new(AssemblerConfig::default(), Some(&chs)).unwrap();
+        assert_eq!(
+            a.left_topic.as_deref(),
+            Some("/stereo/left/image_rect_color")
+        );
+        assert_eq!(
+            a.right_topic.as_deref(),
+            Some("/stereo/right/image_rect_color")
+        );
+        // Two colour topics of one side stay a choice for the user.
+        let mut two = chs.clone();
+        two.push(ch(9, "/stereo/left/image_rect_colour", ros2::IMAGE_NAME));
+        let e = Assembler::new(AssemblerConfig::default(), Some(&two))
+            .err()
+            .expect("ambiguous");
+        assert!(e.to_string().contains("--left-topic"), "{e}");
     }
 
     #[test]
