@@ -592,10 +592,12 @@ pub(crate) struct RunArgs {
     /// disparity topic (a log without one is matched anyway).
     #[arg(long)]
     stereo: bool,
-    /// Left camera image topic (default: an image topic named *left*, *rect* preferred).
+    /// Left camera image topic (default: an image topic named *left*, *rect* preferred, and of
+    /// image_rect and image_rect_color the colour one).
     #[arg(long)]
     left_topic: Option<String>,
-    /// Right camera image topic (default: an image topic named *right*, *rect* preferred).
+    /// Right camera image topic (default: an image topic named *right*, *rect* preferred, and
+    /// of image_rect and image_rect_color the colour one).
     #[arg(long)]
     right_topic: Option<String>,
     /// The left camera's rectified images in a log whose disparity is given: the ego-motion
