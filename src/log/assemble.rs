@@ -166,6 +166,10 @@ fn camera_image_score(c: &ChannelInfo, side: &str) -> u8 {
 fn left_score(c: &ChannelInfo) -> u8 {
     camera_image_score(c, "left")
 }
+/// A rectified left image topic, the only kind a disparity log's images are taken from.
+fn rect_left_score(c: &ChannelInfo) -> u8 {
+    (left_score(c) == 2) as u8
+}
 fn right_score(c: &ChannelInfo) -> u8 {
     camera_image_score(c, "right")
 }
@@ -476,26 +480,13 @@ impl Assembler {
                 mask_topic = pick(chs, mask_score, "mask", "--mask-topic")?;
             }
             if disparity_topic.is_some() && image_topic.is_none() {
-                // Optional: only a rectified left image topic, and only one; of
-                // stereo_image_proc's `image_rect` and `image_rect_color`, the colour one.
-                let mut rect: Vec<&str> = chs
-                    .iter()
-                    .filter(|c| left_score(c) == 2)
-                    .map(|c| c.topic.as_str())
-                    .collect();
-                rect.dedup();
-                if let Some(t) = colour_one(&rect) {
-                    rect = vec![t];
-                }
-                match rect[..] {
-                    [t] => image_topic = Some(t.to_string()),
-                    [] => {}
-                    _ => tracing::info!(
-                        "several rectified left image topics ({}); pass --image-topic for \
-                         ego-motion from the camera images",
-                        rect.join(", ")
-                    ),
-                }
+                // Optional, so a choice left open is no error: the frames go without images.
+                let (what, flag) = ("rectified left image", "--image-topic");
+                image_topic = pick_with(chs, rect_left_score, what, flag, colour_one)
+                    .unwrap_or_else(|e| {
+                        tracing::info!("{e} (for ego-motion from the camera images)");
+                        None
+                    });
             }
             for (c, role) in chs
                 .iter()
@@ -781,41 +772,40 @@ impl Assembler {
         (topic, encoding, schema): (&str, &str, &str),
         role: Role,
     ) -> Result<(), (SkipReason, Error)> {
-        let decoded = camera_image(msg, topic, encoding, schema);
-        if role == Role::Image {
-            // A disparity log's images only help the ego-motion: one that cannot be read is
-            // warned about, not a skipped frame.
-            if let Err((_, e)) = &decoded {
+        let tol = self.cfg.stamp_tolerance_ns;
+        let log_time = msg.log_time;
+        match (role, camera_image(msg, topic, encoding, schema)) {
+            (Role::Image, Ok((stamp, _, item))) => {
+                let item = Waiting {
+                    stamp,
+                    log_time,
+                    item,
+                };
+                offer(&mut self.pending, tol, &mut self.images, item, |p| {
+                    p.pair.is_none().then_some(&mut p.image)
+                });
+            }
+            // A disparity log's images only serve the ego-motion and the colours: one that
+            // cannot be read is warned about, not a skipped message.
+            (Role::Image, Err((_, e))) => {
                 if !self.warned_image_decode {
                     self.warned_image_decode = true;
                     tracing::warn!(
                         "{e}; frames go on without this topic's images where unreadable"
                     );
                 }
-                return Ok(());
             }
-        }
-        let (stamp, _, (grey, colour)) = decoded?;
-        let tol = self.cfg.stamp_tolerance_ns;
-        let log_time = msg.log_time;
-        if role == Role::Image {
-            let item = Waiting {
-                stamp,
-                log_time,
-                item: (grey, colour),
-            };
-            offer(&mut self.pending, tol, &mut self.images, item, |p| {
-                p.pair.is_none().then_some(&mut p.image)
-            });
-        } else {
-            let item = Waiting {
-                stamp,
-                log_time,
-                item: grey,
-            };
-            offer(&mut self.pending, tol, &mut self.rights, item, |p| {
-                p.pair.as_mut().map(|q| &mut q.right)
-            });
+            (_, decoded) => {
+                let (stamp, _, (grey, _)) = decoded?;
+                let item = Waiting {
+                    stamp,
+                    log_time,
+                    item: grey,
+                };
+                offer(&mut self.pending, tol, &mut self.rights, item, |p| {
+                    p.pair.as_mut().map(|q| &mut q.right)
+                });
+            }
         }
         Ok(())
     }
@@ -1065,12 +1055,12 @@ impl Assembler {
 
     fn pending_bytes(p: &Pending) -> usize {
         let pair = p.pair.as_ref().map_or(0, |q| {
-            q.left.data.len() * 2
-                + q.colour.as_ref().map_or(0, |c| c.len() * 3)
-                + q.right.as_ref().map_or(0, |r| r.1.data.len() * 2)
+            q.left.held_bytes()
+                + colour_bytes(&q.colour)
+                + q.right.as_ref().map_or(0, |r| r.1.held_bytes())
         });
-        let image = p.image.as_ref().map_or(0, |(_, i)| image_bytes(i));
-        p.disparity.data.len() * 4 + p.mask.as_ref().map_or(0, |m| m.1.data.len()) + pair + image
+        let image = p.image.as_ref().map_or(0, |(_, i)| i.held_bytes());
+        p.disparity.held_bytes() + p.mask.as_ref().map_or(0, |m| m.1.held_bytes()) + pair + image
     }
 
     /// Emits pending frames, in stamp order, once their mask is known or cannot come any more
@@ -1082,17 +1072,9 @@ impl Assembler {
         let no_masks = self.mask_topic.is_none() && !self.discovered;
         // Bytes held for pairing, counted once and kept up to date as items leave.
         let mut held: usize = self.pending.iter().map(Self::pending_bytes).sum::<usize>()
-            + self.masks.iter().map(|m| m.item.data.len()).sum::<usize>()
-            + self
-                .rights
-                .iter()
-                .map(|r| r.item.data.len() * 2)
-                .sum::<usize>()
-            + self
-                .images
-                .iter()
-                .map(|i| image_bytes(&i.item))
-                .sum::<usize>();
+            + waiting_bytes(&self.masks)
+            + waiting_bytes(&self.rights)
+            + waiting_bytes(&self.images);
         while let Some(front) = self.pending.front() {
             // A mask (right image) with the very same stamp cannot be bettered.
             let exact_mask = front
@@ -1124,27 +1106,11 @@ impl Assembler {
             let ev = self.make_frame(p);
             self.out.push_back(ev);
         }
-        while let Some(m) = self.masks.front() {
-            if !(all || expired(m.log_time) || held > PAIR_BUFFER_BYTES) {
-                break;
-            }
-            held -= m.item.data.len();
-            self.masks.pop_front();
-        }
-        while let Some(r) = self.rights.front() {
-            if !(all || expired(r.log_time) || held > PAIR_BUFFER_BYTES) {
-                break;
-            }
-            held -= r.item.data.len() * 2;
-            self.rights.pop_front();
-        }
-        while let Some(i) = self.images.front() {
-            if !(all || expired(i.log_time) || held > PAIR_BUFFER_BYTES) {
-                break;
-            }
-            held -= image_bytes(&i.item);
-            self.images.pop_front();
-        }
+        let stale =
+            |log_time: u64, held: usize| all || expired(log_time) || held > PAIR_BUFFER_BYTES;
+        forget_stale(&mut self.masks, &mut held, stale);
+        forget_stale(&mut self.rights, &mut held, stale);
+        forget_stale(&mut self.images, &mut held, stale);
     }
 
     fn make_frame(&mut self, p: Pending) -> Event {
@@ -1347,12 +1313,48 @@ fn offer<T>(
     }
 }
 
-/// A camera image message as grey levels (and colour).
-/// Bytes a camera image (and its colour) holds.
-fn image_bytes((grey, colour): &GreyAndColour) -> usize {
-    grey.data.len() * 2 + colour.as_ref().map_or(0, |c| c.len() * 3)
+/// Bytes an item held for pairing takes.
+trait HeldBytes {
+    fn held_bytes(&self) -> usize;
 }
 
+impl<T> HeldBytes for crate::disparity::Grid<T> {
+    fn held_bytes(&self) -> usize {
+        self.data.len() * std::mem::size_of::<T>()
+    }
+}
+
+impl HeldBytes for GreyAndColour {
+    fn held_bytes(&self) -> usize {
+        self.0.held_bytes() + colour_bytes(&self.1)
+    }
+}
+
+fn colour_bytes(c: &Option<Vec<[u8; 3]>>) -> usize {
+    c.as_ref().map_or(0, |c| c.len() * 3)
+}
+
+fn waiting_bytes<T: HeldBytes>(q: &VecDeque<Waiting<T>>) -> usize {
+    q.iter().map(|w| w.item.held_bytes()).sum()
+}
+
+/// Forgets the oldest waiting items while `stale(log time, bytes held)` says no frame can
+/// take them any more, keeping `held` up to date.
+fn forget_stale<T: HeldBytes>(
+    q: &mut VecDeque<Waiting<T>>,
+    held: &mut usize,
+    stale: impl Fn(u64, usize) -> bool,
+) {
+    while let Some(w) = q.front() {
+        if !stale(w.log_time, *held) {
+            break;
+        }
+        *held -= w.item.held_bytes();
+        q.pop_front();
+    }
+}
+
+/// A camera image message as grey levels (and colour).
 fn camera_image(
     msg: &mcap::Message,
     topic: &str,
@@ -1457,7 +1459,6 @@ fn honour_disparity_limits(d: &mut Disparity, m: &ros2::DisparityImage) {
     }
 }
 
-/// Index of the stamp closest to `target` within `tol`.
 /// Takes from `waiting` the item closest in stamp to `stamp` within `tol`, with its stamp.
 fn take_closest<T>(waiting: &mut VecDeque<Waiting<T>>, stamp: u64, tol: u64) -> Option<(u64, T)> {
     let i = closest(waiting.iter().map(|w| w.stamp), stamp, tol)?;
@@ -1465,6 +1466,7 @@ fn take_closest<T>(waiting: &mut VecDeque<Waiting<T>>, stamp: u64, tol: u64) -> 
     Some((w.stamp, w.item))
 }
 
+/// Index of the stamp closest to `target` within `tol`.
 fn closest(stamps: impl Iterator<Item = u64>, target: u64, tol: u64) -> Option<usize> {
     stamps
         .enumerate()
