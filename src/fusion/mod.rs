@@ -141,8 +141,9 @@ pub struct Fusion {
     surfaces: Vec<(u64, icp::Surface)>,
     /// Id of the next entry.
     next_id: u64,
-    /// Whether ICP was warned to run on disparity locked to whole pixels.
-    warned_locking: bool,
+    /// Whether the disparity was measured for sub-pixel locking (once a run: a log's matcher
+    /// does not change).
+    locking_checked: bool,
     /// The previous step: where ICP starts when the log has no pose.
     last_motion: Option<Iso>,
     /// Chained pose for the output `/tf`.
@@ -169,7 +170,7 @@ impl Fusion {
             center: 0,
             surfaces: Vec::new(),
             next_id: 0,
-            warned_locking: false,
+            locking_checked: false,
             last_motion: None,
             odom: Iso::identity(),
             anchor: None,
@@ -289,18 +290,22 @@ impl Fusion {
         }));
     }
 
-    /// Warns, once a run, where ICP is to run on a frame without camera images whose
-    /// disparity locks to whole pixels the way a stereo matcher's sub-pixel fit does: on such
-    /// disparity ICP's steps fall well short (RESULTS.md), and nothing else here can tell.
+    /// Warns where ICP is to run on a frame without camera images whose disparity locks to
+    /// whole pixels the way a stereo matcher's sub-pixel fit does: on such disparity ICP's
+    /// steps fall well short (RESULTS.md), and nothing else here can tell. Measured on the
+    /// first such frame with enough valid pixels, not on every frame.
     fn warn_locking(&mut self, i: usize) {
         let f = &self.buf[i].frame;
-        if self.warned_locking || f.images.is_some() {
+        if self.locking_checked || f.images.is_some() {
             return;
         }
-        let Some(k) = f.disparity.subpixel_locking().filter(|k| *k > LOCKED) else {
+        let Some(k) = f.disparity.subpixel_locking() else {
             return;
         };
-        self.warned_locking = true;
+        self.locking_checked = true;
+        if k <= LOCKED {
+            return;
+        }
         let what = f.describe();
         self.warn(format!(
             "{what}: the disparity locks to whole pixels ({k:.1}× as many values near a whole \
