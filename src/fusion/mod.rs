@@ -139,6 +139,9 @@ pub struct Fusion {
     /// ICP's surfaces of the latest entries that needed them, by entry id (two at most: a
     /// stale one lends its buffers to the next).
     surfaces: Vec<(u64, icp::Surface)>,
+    /// The image odometry's pyramids of the latest entries' left images, by entry id (two at
+    /// most: each frame's serves the step into it and the step out of it).
+    pyramids: Vec<(u64, vo::Pyramid)>,
     /// Id of the next entry.
     next_id: u64,
     /// Whether the disparity was measured for sub-pixel locking (once a run: a log's matcher
@@ -169,6 +172,7 @@ impl Fusion {
             buf: VecDeque::new(),
             center: 0,
             surfaces: Vec::new(),
+            pyramids: Vec::new(),
             next_id: 0,
             locking_checked: false,
             last_motion: None,
@@ -559,15 +563,32 @@ impl Fusion {
 
     /// Entry `i`'s step from the camera images of it and the entry before, where both have
     /// them and enough corners track.
-    fn visual_step(&self, i: usize) -> Option<Iso> {
+    fn visual_step(&mut self, i: usize) -> Option<Iso> {
         let (prev, cur) = (&self.buf[i - 1], &self.buf[i]);
-        let (a, b) = (prev.frame.images.as_ref()?, cur.frame.images.as_ref()?);
+        if prev.frame.images.is_none() || cur.frame.images.is_none() {
+            return None;
+        }
+        let want = [prev.id, cur.id];
+        self.pyramids.retain(|(id, _)| want.contains(id));
+        for e in [prev, cur] {
+            if let (Some(im), false) = (
+                &e.frame.images,
+                self.pyramids.iter().any(|(id, _)| *id == e.id),
+            ) {
+                let p = vo::Pyramid::new(&im.left, self.cfg.vo.levels);
+                self.pyramids.push((e.id, p));
+            }
+        }
+        let of = |id: u64| {
+            let (_, p) = self.pyramids.iter().find(|(j, _)| *j == id)?;
+            Some(p)
+        };
         let guess = self.last_motion.unwrap_or_else(Iso::identity);
         vo::step(
-            &a.left,
+            of(prev.id)?,
             &prev.frame.disparity,
             prev.exclude.as_ref(),
-            &b.left,
+            of(cur.id)?,
             &cur.frame.camera,
             &guess,
             &self.cfg.vo,

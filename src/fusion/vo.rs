@@ -83,13 +83,19 @@ impl Plane {
     }
 }
 
-fn pyramid(g: &Grey, levels: usize) -> Vec<Plane> {
-    let mut p = vec![Plane::of(g)];
-    while p.len() < levels && p.last().is_some_and(|l| l.w >= 64 && l.h >= 64) {
-        let next = p.last().expect("one level at least").half();
-        p.push(next);
+/// An image's pyramid, finest level first: made once a frame, since each frame's is used by
+/// the step into it and the step out of it.
+pub struct Pyramid(Vec<Plane>);
+
+impl Pyramid {
+    pub fn new(g: &Grey, levels: usize) -> Pyramid {
+        let mut p = vec![Plane::of(g)];
+        while p.len() < levels && p.last().is_some_and(|l| l.w >= 64 && l.h >= 64) {
+            let next = p.last().expect("one level at least").half();
+            p.push(next);
+        }
+        Pyramid(p)
     }
-    p
 }
 
 /// Corners: per cell, the pixel with the largest smaller eigenvalue of the structure tensor
@@ -331,23 +337,23 @@ fn solve(tracks: &[Track], cam: &StereoCamera, mut t: Iso, cfg: &VoConfig) -> Op
 }
 
 /// The step `cur camera → prev camera` (the convention of [`super::icp`]) from the left
-/// images, the previous frame's disparity and its obstacles (`exclude`, left out), starting
-/// from `guess` (the same direction). None where too few corners track.
-#[allow(clippy::too_many_arguments)]
+/// images' pyramids ([`Pyramid::new`] with `cfg.levels`), the previous frame's disparity and
+/// its obstacles (`exclude`, left out), starting from `guess` (the same direction). None where
+/// too few corners track.
 pub fn step(
-    prev_img: &Grey,
+    prev: &Pyramid,
     prev_disp: &Disparity,
     exclude: Option<&Mask>,
-    cur_img: &Grey,
+    cur: &Pyramid,
     cam: &StereoCamera,
     guess: &Iso,
     cfg: &VoConfig,
 ) -> Option<(Iso, usize)> {
-    let (w, h) = (prev_img.width, prev_img.height);
-    if (cur_img.width, cur_img.height) != (w, h) || (prev_disp.width, prev_disp.height) != (w, h) {
+    let (a, b) = (&prev.0, &cur.0);
+    let (w, h) = (a[0].w, a[0].h);
+    if (b[0].w, b[0].h) != (w, h) || (prev_disp.width, prev_disp.height) != (w, h) {
         return None;
     }
-    let (a, b) = (pyramid(prev_img, cfg.levels), pyramid(cur_img, cfg.levels));
     let depth = |i: usize| cam.depth(prev_disp.data[i]).filter(|&z| z <= cfg.max_depth);
     let usable = |i: usize| depth(i).is_some() && exclude.is_none_or(|m| m.data[i] == 0);
     let pts = corners(&a[0], cfg.cell, usable);
@@ -370,8 +376,8 @@ pub fn step(
                 (cam.fx * q.x / q.z + cam.cx) as f32,
                 (cam.fy * q.y / q.z + cam.cy) as f32,
             );
-            let x1 = track(&a, &b, x0, guess, cfg.radius)?;
-            let back = track(&b, &a, x1, x0, cfg.radius)?;
+            let x1 = track(a, b, x0, guess, cfg.radius)?;
+            let back = track(b, a, x1, x0, cfg.radius)?;
             ((back - x0).norm() <= cfg.back_px).then(|| Track {
                 p,
                 uv: Vector2::new(x1.x as f64, x1.y as f64),
