@@ -60,7 +60,7 @@ fn fill(c: &mut Criterion) {
     let f = sequence(1242, 375, 1).frame(0);
     let holes = three_car_holes(1242, 375);
     let model =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/depthfill-urban-v1.safetensors");
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/depthfill-urban-v2.safetensors");
     let gan = GanInpainter::load(&model).expect("shipped model");
     let methods: Vec<(&str, Box<dyn Inpainter>)> = vec![
         ("row", Box::new(RowBackground)),

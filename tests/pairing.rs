@@ -216,7 +216,7 @@ fn values_a_message_calls_invalid_never_become_points_and_outputs_stay_finite() 
         format!(
             "gan:{}",
             root()
-                .join("models/depthfill-urban-v1.safetensors")
+                .join("models/depthfill-urban-v2.safetensors")
                 .display()
         ),
         "classical:harmonic".to_string(),

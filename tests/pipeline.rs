@@ -246,7 +246,7 @@ fn a_log_without_calibration_skips_frames_and_says_why() {
 
 #[test]
 fn the_demo_writes_a_recording_and_an_output_log_with_the_shipped_model() {
-    let model = root().join("models/depthfill-urban-v1.safetensors");
+    let model = root().join("models/depthfill-urban-v2.safetensors");
     assert!(
         model.exists(),
         "the shipped model {} is missing",

@@ -667,10 +667,11 @@ pub(super) fn cmd_train(a: TrainArgs) -> Result<ExitCode> {
         .init
         .as_ref()
         .map(|p| depthfill::inpaint::resolve_model(&p.to_string_lossy()));
-    let model = match &init {
+    let mut model = match &init {
         Some(p) => depthfill::inpaint::gan::model_config(p)?.0,
         None => model,
     };
+    model.robust_norm |= a.robust_norm;
     let source = match &a.data {
         Some(d) => Source::Folder(d.clone()),
         None if !a.from_log.is_empty() => Source::Logs {

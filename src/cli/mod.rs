@@ -21,7 +21,7 @@ use depthfill::sinks::rerun::RerunTarget;
 use depthfill::StereoCamera;
 
 /// The shipped model, relative to the working directory (the repository root).
-const DEFAULT_INPAINTER: &str = "gan:models/depthfill-urban-v1.safetensors";
+const DEFAULT_INPAINTER: &str = "gan:models/depthfill-urban-v2.safetensors";
 
 /// clap's view of a library enum: the same variants, converted where the command uses them,
 /// so the library carries no command-line derives.
@@ -234,7 +234,7 @@ Splits never share scenes: the scene seed is --seed plus 0 (train), 1000000 (val
 depthfill train --out runs/full --variant full --width 16 --steps 20000\n  \
 depthfill train --out runs/full --resume --steps 40000\n  \
 depthfill train --out runs/mb --data path/to/pfm_folder --variant ca\n  \
-depthfill train --out runs/mine --init models/depthfill-urban-v1.safetensors \\\n      \
+depthfill train --out runs/mine --init models/depthfill-urban-v2.safetensors \\\n      \
 --from-log drive1.mcap drive2.mcap --holdout 5 --steps 400 --lr 5e-5\n\n\
 Data: synth scenes of the train split rendered on the fly (default); --data DIR: a synth \
 dataset split folder (disparity/, ground_truth/, mask/), Cityscapes 16-bit disparity PNGs or \
@@ -244,10 +244,10 @@ Middlebury PFMs (random rectangle and stroke holes, original values as ground tr
     /// Compare inpainters on the same holes with the paper's metrics (JSON + Markdown).
     #[command(after_help = "Examples:\n  \
 depthfill eval --out eval/\n  \
-depthfill eval --methods gan:models/depthfill-urban-v1.safetensors,classical:harmonic \\\n      \
+depthfill eval --methods gan:models/depthfill-urban-v2.safetensors,classical:harmonic \\\n      \
 --middlebury path/to/middlebury/Motorcycle\n  \
 depthfill eval --synth-scenes 0 --log drive1.mcap --holdout 5 \\\n      \
---methods gan:runs/mine/latest/generator.safetensors,gan:models/depthfill-urban-v1.safetensors\n\n\
+--methods gan:runs/mine/latest/generator.safetensors,gan:models/depthfill-urban-v2.safetensors\n\n\
 Datasets: the synth test split (obstacle masks, exact hidden background); with --middlebury, \
 seeded random 64×64 and 128×128 holes over valid ground truth; with --kitti, car-sized boxes \
 of static background with LiDAR truth; with --log, boxes over the measured pixels of a log's \
@@ -270,7 +270,7 @@ struct EvalArgs {
         long,
         value_delimiter = ',',
         default_value = concat!(
-            "gan:models/depthfill-urban-v1.safetensors,",
+            "gan:models/depthfill-urban-v2.safetensors,",
             "classical:harmonic,classical:telea,classical:row"
         )
     )]
@@ -416,6 +416,11 @@ struct TrainArgs {
     /// channel) instead of painting the hole from nothing.
     #[arg(long)]
     prior: bool,
+    /// Normalise each crop by the 1st–99th percentiles of its context instead of its
+    /// extremes, so that a matcher's few wild values do not squeeze the scene; with --init it
+    /// switches this on over the initial model's configuration.
+    #[arg(long)]
+    robust_norm: bool,
     /// Rerun recording of validation samples at each checkpoint.
     #[arg(long)]
     rrd: Option<PathBuf>,
@@ -472,7 +477,7 @@ struct BenchArgs {
     #[arg(long, default_value_t = 40)]
     frames: usize,
     /// Model for the GAN figures and pipeline runs.
-    #[arg(long, default_value = "models/depthfill-urban-v1.safetensors")]
+    #[arg(long, default_value = "models/depthfill-urban-v2.safetensors")]
     model: PathBuf,
     /// Scratch folder for logs and outputs (default: a temporary folder).
     #[arg(long)]

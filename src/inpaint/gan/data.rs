@@ -91,20 +91,31 @@ pub struct Normaliser {
 }
 
 impl Normaliser {
-    /// From the values of valid (> 0) pixels outside the hole; None when fewer than
-    /// `min_valid` such pixels exist. The range gets a margin for hidden values beyond it.
-    pub fn fit(values: &[f32], hole: &[f32], min_valid: usize) -> Option<Self> {
-        let mut lo = f32::MAX;
-        let mut hi = f32::MIN;
-        let mut n = 0;
-        for (v, h) in values.iter().zip(hole) {
-            if *v > 0.0 && *h == 0.0 {
-                lo = lo.min(*v);
-                hi = hi.max(*v);
-                n += 1;
-            }
+    /// From the values of valid (> 0) pixels outside the hole, `trim` of them left out at
+    /// either end (0: the extremes); None when fewer than `min_valid` such pixels exist. The
+    /// range gets a margin for hidden values beyond it.
+    pub fn fit(values: &[f32], hole: &[f32], min_valid: usize, trim: f32) -> Option<Self> {
+        let mut known: Vec<f32> = values
+            .iter()
+            .zip(hole)
+            .filter(|(v, h)| **v > 0.0 && **h == 0.0)
+            .map(|(v, _)| *v)
+            .collect();
+        let n = known.len();
+        if n < min_valid || n == 0 {
+            return None;
         }
-        (n >= min_valid).then(|| Normaliser {
+        let k = ((n as f32 * trim) as usize).min((n - 1) / 2);
+        let (lo, hi) = if k == 0 {
+            known
+                .iter()
+                .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+        } else {
+            let lo = *known.select_nth_unstable_by(k, f32::total_cmp).1;
+            let hi = *known.select_nth_unstable_by(n - 1 - k, f32::total_cmp).1;
+            (lo, hi)
+        };
+        Some(Normaliser {
             mid: 0.5 * (lo + hi),
             half: (0.5 * (hi - lo) * 1.25).max(1.0),
         })
@@ -219,9 +230,30 @@ mod tests {
     fn normaliser_maps_the_context_into_the_unit_range() {
         let vals = [5.0, 10.0, 0.0, 15.0];
         let hole = [0.0, 0.0, 0.0, 1.0];
-        let n = Normaliser::fit(&vals, &hole, 2).unwrap();
+        let n = Normaliser::fit(&vals, &hole, 2, 0.0).unwrap();
         assert_eq!(n.mid, 7.5);
         assert!((n.forward(5.0) + 0.8).abs() < 1e-6);
         assert!((n.inverse(n.forward(9.0)) - 9.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn a_trimmed_normaliser_keeps_a_few_wild_values_from_setting_the_range() {
+        // A street from 10 to 30 px with 0.5 % of a matcher's wild matches at 90 px.
+        let mut vals: Vec<f32> = (0..1000).map(|i| 10.0 + 20.0 * i as f32 / 999.0).collect();
+        for v in vals.iter_mut().step_by(200) {
+            *v = 90.0;
+        }
+        let hole = vec![0.0; vals.len()];
+        let plain = Normaliser::fit(&vals, &hole, 2, 0.0).unwrap();
+        let trimmed = Normaliser::fit(&vals, &hole, 2, 0.01).unwrap();
+        assert!(plain.forward(90.0) > 0.79 && plain.forward(30.0) < -0.3);
+        assert!((trimmed.forward(30.0) - 0.8).abs() < 0.02, "{trimmed:?}");
+        assert!((trimmed.forward(10.0) + 0.8).abs() < 0.02, "{trimmed:?}");
+        assert_eq!(trimmed.forward(90.0), 1.0, "clamped");
+        // Too few values for anything to be left out: the extremes, as untrimmed.
+        assert_eq!(
+            Normaliser::fit(&vals[..50], &hole[..50], 2, 0.01),
+            Normaliser::fit(&vals[..50], &hole[..50], 2, 0.0)
+        );
     }
 }

@@ -86,16 +86,16 @@ pub fn read_config(path: &Path, bytes: &[u8]) -> Result<(Config, usize)> {
 }
 
 /// The shipped model's path relative to the repository (and the default `--inpainter`).
-pub const SHIPPED_MODEL: &str = "models/depthfill-urban-v1.safetensors";
+pub const SHIPPED_MODEL: &str = "models/depthfill-urban-v2.safetensors";
 
 /// The shipped model, compiled in so that an installed binary needs no source tree.
 static SHIPPED_WEIGHTS: &[u8] = include_bytes!(concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/models/depthfill-urban-v1.safetensors"
+    "/models/depthfill-urban-v2.safetensors"
 ));
 
 /// A weights file's bytes. A file that is not there but is named as the shipped model
-/// (`…/models/depthfill-urban-v1.safetensors`) is the copy compiled into the binary; a file
+/// (`…/models/depthfill-urban-v2.safetensors`) is the copy compiled into the binary; a file
 /// that is there always wins, so a retrained model in its place is used.
 pub fn read_weights(path: &Path) -> Result<Vec<u8>> {
     match std::fs::read(path) {
@@ -118,12 +118,17 @@ pub fn model_config(path: &Path) -> Result<(Config, usize)> {
 }
 
 /// Sets every variable of a generator's `vm` (built with `cfg`) from the weights at `path`:
-/// the start of fine-tuning. A file of another configuration, or with a tensor missing or of
-/// another shape, is an error naming the file.
+/// the start of fine-tuning. A file of another configuration (the crops' normalisation
+/// aside, which fine-tuning may change), or with a tensor missing or of another shape, is an
+/// error naming the file.
 pub fn init_from(vm: &candle_nn::VarMap, path: &Path, cfg: &Config) -> Result<()> {
     let bytes = read_weights(path)?;
     let (file_cfg, _) = read_config(path, &bytes)?;
     let bad = |m: String| Error::Model(format!("{}: {m}", path.display()));
+    let file_cfg = Config {
+        robust_norm: cfg.robust_norm,
+        ..file_cfg
+    };
     if file_cfg != *cfg {
         return Err(bad(format!(
             "its configuration {file_cfg:?} is not the model's {cfg:?}"
@@ -524,7 +529,7 @@ impl GanInpainter {
             known_share = known_px as f32 / (n * n) as f32,
             "GAN region"
         );
-        let norm = data::Normaliser::fit(&x, &m, data::min_context(n))?;
+        let norm = data::Normaliser::fit(&x, &m, data::min_context(n), self.config().norm_trim())?;
         let prior = if self.config().prior {
             data::crop_prior(&x, &m, n, n, &norm)
         } else {
@@ -1066,6 +1071,35 @@ mod tests {
             serde_json::from_str(r#"{"width":8,"sa":true,"sd":true,"vl":true,"size":128}"#)
                 .unwrap();
         assert!(!cfg.prior);
+        assert!(!cfg.robust_norm);
+    }
+
+    #[test]
+    fn fine_tuning_may_change_the_normalisation_of_a_model_but_not_its_shape() {
+        let dir = tempfile::tempdir().unwrap();
+        let plain = Config::variant("full", 4, 32).unwrap();
+        let p = untrained_with(dir.path(), plain, false);
+        let build = |cfg: Config| {
+            let m = VarMap::new();
+            Generator::new(cfg, VarBuilder::from_varmap(&m, DType::F32, &Device::Cpu)).unwrap();
+            m
+        };
+        let robust = Config {
+            robust_norm: true,
+            ..plain
+        };
+        init_from(&build(robust), &p, &robust).unwrap();
+        let wider = Config { width: 8, ..robust };
+        let e = init_from(&build(wider), &p, &wider)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("g.safetensors") && e.contains("configuration"),
+            "{e}"
+        );
+        // The normalisation is the model's own: written with it, loaded with it.
+        let q = untrained_with(dir.path(), robust, false);
+        assert!(GanInpainter::load(&q).unwrap().config().robust_norm);
     }
 
     #[test]

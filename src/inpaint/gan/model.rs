@@ -28,6 +28,12 @@ pub struct Config {
     /// weights written before the option existed.
     #[serde(default)]
     pub prior: bool,
+    /// Each crop's disparity range is taken between the 1st and 99th percentiles of its
+    /// context instead of its extremes, so that a matcher's few wild values do not squeeze the
+    /// scene into a sliver of the network's range. Absent (false) in weights written before
+    /// the option existed.
+    #[serde(default)]
+    pub robust_norm: bool,
 }
 
 impl Config {
@@ -47,10 +53,19 @@ impl Config {
             vl,
             size,
             prior: false,
+            robust_norm: false,
         })
     }
     pub fn with_prior(self, prior: bool) -> Self {
         Config { prior, ..self }
+    }
+    /// Share of each crop's context values left out at either end of its range.
+    pub fn norm_trim(&self) -> f32 {
+        if self.robust_norm {
+            0.01
+        } else {
+            0.0
+        }
     }
     pub fn variant_name(&self) -> &'static str {
         match (self.sa, self.sd, self.vl) {

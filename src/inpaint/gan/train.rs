@@ -314,14 +314,16 @@ fn discount(hole: &[f32], n: usize, gamma: f32) -> Vec<f32> {
 
 /// Draws an example: a crop (random scale) with an obstacle hole (true hidden ground truth),
 /// a rectangle or free-form strokes (original values as ground truth).
-/// With `prior`, the example carries the harmonic fill of its crop (see [`crop_prior`]).
+/// A residual `model` gets the harmonic fill of its crop with the example (see [`crop_prior`]);
+/// the crop is normalised as `model` normalises at inference.
 pub fn make_example(
     samples: &[Sample],
     rng: &mut ChaCha8Rng,
     n: usize,
     gamma: f32,
-    prior: bool,
+    model: &Config,
 ) -> Result<Example> {
+    let prior = model.prior;
     for _ in 0..MAX_DRAWS {
         let s = &samples[rng.random_range(0..samples.len())];
         let (w, h) = (s.input.width, s.input.height);
@@ -382,7 +384,8 @@ pub fn make_example(
             .zip(&x)
             .map(|(hm, v)| if *hm > 0.0 || *v <= 0.0 { 1.0 } else { 0.0 })
             .collect();
-        let Some(norm) = Normaliser::fit(&x, &mask, super::data::min_context(n)) else {
+        let Some(norm) = Normaliser::fit(&x, &mask, super::data::min_context(n), model.norm_trim())
+        else {
             continue;
         };
         let target_raw: Vec<f32> = hole_px
@@ -877,15 +880,7 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
     let val_samples = load_samples_of(&val_source, 64, val_frames)?;
     let mut vrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7A11);
     let val: Vec<Example> = (0..32)
-        .map(|_| {
-            make_example(
-                &val_samples,
-                &mut vrng,
-                n,
-                cfg.discount_gamma,
-                cfg.model.prior,
-            )
-        })
+        .map(|_| make_example(&val_samples, &mut vrng, n, cfg.discount_gamma, &cfg.model))
         .collect::<Result<_>>()?;
     let mut trainer = Trainer::new(cfg.clone())?;
     let latest = cfg.out_dir.join("latest");
@@ -926,7 +921,7 @@ pub fn train(cfg: TrainConfig, mut progress: impl FnMut(usize, &Losses)) -> Resu
         );
         let ex: Vec<Example> = (0..cfg.batch)
             .map(|_| {
-                let e = make_example(&samples, &mut rng, n, cfg.discount_gamma, cfg.model.prior)?;
+                let e = make_example(&samples, &mut rng, n, cfg.discount_gamma, &cfg.model)?;
                 Ok(if cfg.hflip && rng.random_bool(0.5) {
                     e.mirrored(n)
                 } else {
@@ -1022,6 +1017,11 @@ fn log_samples(rec: &rerun::RecordingStream, t: &Trainer, ex: &[Example], n: usi
 mod tests {
     use super::*;
 
+    /// A plain (non-residual, min/max-normalised) model of input size `n`.
+    fn plain(n: usize) -> Config {
+        Config::variant("full", 4, n).expect("a variant")
+    }
+
     fn tiny(sa: bool, sd: bool) -> TrainConfig {
         let model = Config {
             width: 4,
@@ -1030,6 +1030,7 @@ mod tests {
             vl: true,
             size: 32,
             prior: false,
+            robust_norm: false,
         };
         TrainConfig::new(
             model,
@@ -1138,7 +1139,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let n = 32;
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let e = make_example(&samples, &mut rng, n, 0.9, false).unwrap();
+        let e = make_example(&samples, &mut rng, n, 0.9, &plain(n)).unwrap();
         let (x, hole, local) = (e.x.clone(), e.hole.clone(), e.local);
         let m = e.mirrored(n);
         for y in 0..n {
@@ -1167,7 +1168,7 @@ mod tests {
         let run = || {
             let mut rng = ChaCha8Rng::seed_from_u64(9);
             let ex: Vec<Example> = (0..2)
-                .map(|_| make_example(&samples, &mut rng, 32, 0.9, false).unwrap())
+                .map(|_| make_example(&samples, &mut rng, 32, 0.9, &plain(32)).unwrap())
                 .collect();
             let mut t = Trainer::new(cfg.clone()).unwrap();
             let bt = batch_tensors(&ex, 32, &t.device).unwrap();
@@ -1187,7 +1188,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let ex: Vec<Example> = (0..2)
-            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false).unwrap())
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9, &plain(32)).unwrap())
             .collect();
         let mut t = Trainer::new(cfg).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
@@ -1211,7 +1212,7 @@ mod tests {
         let samples = load_samples(&cfg.source, 10).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let ex: Vec<Example> = (0..2)
-            .map(|_| make_example(&samples, &mut rng, 32, 0.9, false).unwrap())
+            .map(|_| make_example(&samples, &mut rng, 32, 0.9, &plain(32)).unwrap())
             .collect();
         let mut t = Trainer::new(cfg.clone()).unwrap();
         let bt = batch_tensors(&ex, 32, &t.device).unwrap();
