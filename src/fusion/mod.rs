@@ -136,12 +136,12 @@ pub struct Fusion {
     buf: VecDeque<Entry>,
     /// Index in `buf` of the next frame to emit.
     center: usize,
-    /// ICP's surfaces of the latest entries that needed them, by entry id (two at most: a
-    /// stale one lends its buffers to the next).
-    surfaces: Vec<(u64, icp::Surface)>,
-    /// The image odometry's pyramids of the latest entries' left images, by entry id (two at
-    /// most: each frame's serves the step into it and the step out of it).
-    pyramids: Vec<(u64, vo::Pyramid)>,
+    /// ICP's surfaces of the latest entries that needed them (a stale one lends its buffers
+    /// to the next).
+    surfaces: PerStep<icp::Surface>,
+    /// The image odometry's pyramids of the latest entries' left images (each frame's serves
+    /// the step into it and the step out of it).
+    pyramids: PerStep<vo::Pyramid>,
     /// Id of the next entry.
     next_id: u64,
     /// Whether the disparity was measured for sub-pixel locking (once a run: a log's matcher
@@ -171,8 +171,8 @@ impl Fusion {
             tracker: PoseTracker::default(),
             buf: VecDeque::new(),
             center: 0,
-            surfaces: Vec::new(),
-            pyramids: Vec::new(),
+            surfaces: PerStep::default(),
+            pyramids: PerStep::default(),
             next_id: 0,
             locking_checked: false,
             last_motion: None,
@@ -323,25 +323,17 @@ impl Fusion {
     /// are made only when ICP runs: a step from the camera images or a trusted log pose
     /// needs none.
     fn make_surfaces(&mut self, i: usize) {
-        let want = [self.buf[i - 1].id, self.buf[i].id];
-        for k in [i - 1, i] {
-            let e = &self.buf[k];
-            if self.surfaces.iter().any(|(id, _)| *id == e.id) {
-                continue;
-            }
-            let spare = self
-                .surfaces
-                .iter()
-                .position(|(id, _)| !want.contains(id))
-                .map(|j| self.surfaces.swap_remove(j).1);
-            let s = icp::surface_in(
-                &e.frame.disparity,
-                e.exclude.as_ref(),
-                &e.frame.camera,
-                self.cfg.icp.max_depth,
-                spare,
-            );
-            self.surfaces.push((e.id, s));
+        let (prev, cur) = (&self.buf[i - 1], &self.buf[i]);
+        for e in [prev, cur] {
+            self.surfaces.ensure([prev.id, cur.id], e.id, |spare| {
+                icp::surface_in(
+                    &e.frame.disparity,
+                    e.exclude.as_ref(),
+                    &e.frame.camera,
+                    self.cfg.icp.max_depth,
+                    spare,
+                )
+            });
         }
     }
 
@@ -349,13 +341,9 @@ impl Fusion {
     /// [`Self::make_surfaces`] made them.
     fn surfaces(&self, i: usize) -> (&icp::Surface, &icp::Surface) {
         let of = |k: usize| {
-            let id = self.buf[k].id;
-            let (_, s) = self
-                .surfaces
-                .iter()
-                .find(|(j, _)| *j == id)
-                .expect("made by make_surfaces");
-            s
+            self.surfaces
+                .get(self.buf[k].id)
+                .expect("made by make_surfaces")
         };
         (of(i), of(i - 1))
     }
@@ -565,30 +553,18 @@ impl Fusion {
     /// them and enough corners track.
     fn visual_step(&mut self, i: usize) -> Option<Iso> {
         let (prev, cur) = (&self.buf[i - 1], &self.buf[i]);
-        if prev.frame.images.is_none() || cur.frame.images.is_none() {
-            return None;
+        let (a, b) = (prev.frame.images.as_ref()?, cur.frame.images.as_ref()?);
+        for (e, im) in [(prev, a), (cur, b)] {
+            self.pyramids.ensure([prev.id, cur.id], e.id, |_| {
+                vo::Pyramid::new(&im.left, self.cfg.vo.levels)
+            });
         }
-        let want = [prev.id, cur.id];
-        self.pyramids.retain(|(id, _)| want.contains(id));
-        for e in [prev, cur] {
-            if let (Some(im), false) = (
-                &e.frame.images,
-                self.pyramids.iter().any(|(id, _)| *id == e.id),
-            ) {
-                let p = vo::Pyramid::new(&im.left, self.cfg.vo.levels);
-                self.pyramids.push((e.id, p));
-            }
-        }
-        let of = |id: u64| {
-            let (_, p) = self.pyramids.iter().find(|(j, _)| *j == id)?;
-            Some(p)
-        };
         let guess = self.last_motion.unwrap_or_else(Iso::identity);
         vo::step(
-            of(prev.id)?,
+            self.pyramids.get(prev.id)?,
             &prev.frame.disparity,
             prev.exclude.as_ref(),
-            of(cur.id)?,
+            self.pyramids.get(cur.id)?,
             &cur.frame.camera,
             &guess,
             &self.cfg.vo,
@@ -723,6 +699,38 @@ impl Fusion {
         }
         self.report.fused_px += fused;
         Some(out)
+    }
+}
+
+/// What a step derives from each of its two entries (ICP's surfaces, the image pyramids), by
+/// entry id, kept for the next step, which shares one entry: two at most.
+struct PerStep<T>(Vec<(u64, T)>);
+
+impl<T> Default for PerStep<T> {
+    fn default() -> Self {
+        PerStep(Vec::new())
+    }
+}
+
+impl<T> PerStep<T> {
+    fn get(&self, id: u64) -> Option<&T> {
+        self.0.iter().find(|(j, _)| *j == id).map(|(_, v)| v)
+    }
+
+    /// Makes entry `id`'s value where it is not at hand, for a step between the entries
+    /// `step`. `make` gets one that no entry of the step needs any more, if there is one, to
+    /// write into.
+    fn ensure(&mut self, step: [u64; 2], id: u64, make: impl FnOnce(Option<T>) -> T) {
+        if self.get(id).is_some() {
+            return;
+        }
+        let stale = self
+            .0
+            .iter()
+            .position(|(j, _)| !step.contains(j))
+            .map(|j| self.0.swap_remove(j).1);
+        let v = make(stale);
+        self.0.push((id, v));
     }
 }
 
