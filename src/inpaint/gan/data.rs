@@ -105,16 +105,10 @@ impl Normaliser {
         if n < min_valid || n == 0 {
             return None;
         }
+        // The k-th smallest and k-th largest (with k = 0 the extremes).
         let k = ((n as f32 * trim) as usize).min((n - 1) / 2);
-        let (lo, hi) = if k == 0 {
-            known
-                .iter()
-                .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)))
-        } else {
-            let lo = *known.select_nth_unstable_by(k, f32::total_cmp).1;
-            let hi = *known.select_nth_unstable_by(n - 1 - k, f32::total_cmp).1;
-            (lo, hi)
-        };
+        let lo = *known.select_nth_unstable_by(k, f32::total_cmp).1;
+        let hi = *known.select_nth_unstable_by(n - 1 - k, f32::total_cmp).1;
         Some(Normaliser {
             mid: 0.5 * (lo + hi),
             half: (0.5 * (hi - lo) * 1.25).max(1.0),
